@@ -1,0 +1,110 @@
+"""The CAN database both sides share: where it is, its hash, and its AUTOSAR E2E protection.
+
+The DBC file is the single source of truth for frame IDs, signal layout and the E2E data IDs
+(message attributes ``E2E_Profile`` = ``"P02"`` and ``E2E_DataID``). In a checkout it is
+``dbc/engine.dbc``; after ``pip install .`` it is installed as package data of
+``diagd.dbc_files``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import cantools
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+DBC_NAME = "engine.dbc"
+
+AIRPATH_ID = 0x100
+ACTUATION_ID = 0x101
+DTC_ID = 0x6F0
+RESIDUALS_ID = 0x6F1
+STATUS_ID = 0x6F2
+
+
+class DbcError(Exception):
+    """A DBC file is missing, unreadable or lacks what diagd needs."""
+
+
+def default_dbc_path() -> Path:
+    """Path of the shipped ``engine.dbc``: the checkout's ``dbc/`` first, else package data."""
+    checkout = Path(__file__).resolve().parent.parent / "dbc" / DBC_NAME
+    if checkout.is_file():
+        return checkout
+    try:
+        installed = resources.files("diagd.dbc_files") / DBC_NAME
+        with resources.as_file(installed) as p:
+            if Path(p).is_file():
+                return Path(p)
+    except (ModuleNotFoundError, FileNotFoundError):
+        pass
+    raise DbcError(
+        f"{DBC_NAME} not found in the checkout or the installed package; pass --dbc FILE"
+    )
+
+
+def dbc_sha256(path: str | Path | None = None) -> str:
+    """Hex SHA-256 of a DBC file's bytes (recorded in model files to catch a DBC mismatch)."""
+    p = Path(path) if path is not None else default_dbc_path()
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+@lru_cache(maxsize=8)
+def _load_cached(path: str) -> cantools.database.can.Database:
+    return cantools.database.load_file(path, strict=True)
+
+
+def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
+    """Load a DBC (default: the shipped one) with cantools, raising DbcError with the path on failure."""
+    p = Path(path) if path is not None else default_dbc_path()
+    if not p.is_file():
+        raise DbcError(f"DBC file not found: {p}")
+    try:
+        db = _load_cached(str(p.resolve()))
+    except Exception as exc:  # cantools raises several parser exception types
+        raise DbcError(f"cannot parse DBC file {p}: {exc}") from exc
+    for name in ("ECM_AirPath", "ECM_Actuation"):
+        try:
+            db.get_message_by_name(name)
+        except KeyError:
+            raise DbcError(f"DBC file {p} has no message {name}") from None
+    return db
+
+
+@dataclass(frozen=True)
+class E2EProfile2:
+    """AUTOSAR E2E profile 2 as used here: byte 0 CRC, low nibble of byte 1 the alive counter."""
+
+    data_id: int
+
+    def protect(self, payload: bytes | bytearray, counter: int) -> bytes:
+        """Return the payload with the alive counter (0..15) and the CRC written in."""
+        buf = bytearray(payload)
+        buf[1] = (buf[1] & 0xF0) | (counter & 0x0F)
+        buf[0] = compute_profile2_crc(bytes(buf), self.data_id)
+        return bytes(buf)
+
+    def check(self, payload: bytes | bytearray) -> bool:
+        """True when byte 0 is the correct CRC of the rest of the payload."""
+        if len(payload) < 2:
+            return False
+        return compute_profile2_crc(bytes(payload), self.data_id) == payload[0]
+
+    @staticmethod
+    def counter(payload: bytes | bytearray) -> int:
+        return payload[1] & 0x0F
+
+
+def e2e_profiles(db: cantools.database.can.Database) -> dict[int, E2EProfile2]:
+    """Frame ID -> E2E profile 2 settings, read from the DBC's E2E_Profile/E2E_DataID attributes."""
+    out: dict[int, E2EProfile2] = {}
+    for msg in db.messages:
+        attrs = msg.dbc.attributes if msg.dbc is not None else {}
+        prof = attrs.get("E2E_Profile")
+        if prof is not None and prof.value == "P02":
+            out[msg.frame_id] = E2EProfile2(int(attrs["E2E_DataID"].value))
+    return out

@@ -1,0 +1,57 @@
+"""Names shared across modules: fault kinds, residual channels and the physical sample fields.
+
+Orders here are contracts: the classifier's five outputs follow FAULTS (the columns of the
+paper's target matrix, Figure 10), residual vectors follow CHANNELS (the --trace columns).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# Classifier output order = paper Figure 10 columns (speed, pressure, temperature, fuel, leak).
+FAULTS: tuple[str, ...] = ("speed_sensor", "map_sensor", "mat_sensor", "injector", "air_leak")
+NO_FAULT = "none"
+
+# Residual channel order, as in the --trace CSV (res_speed, res_pressure, res_temperature).
+CHANNELS: tuple[str, ...] = ("speed", "pressure", "temperature")
+
+# Physical sample fields as they cross module boundaries (units in the names).
+MEASURED_FIELDS: tuple[str, ...] = ("speed_rpm", "map_kpa", "mat_degc")  # CHANNELS order
+INPUT_FIELDS: tuple[str, ...] = ("throttle_deg", "fuel_gps")
+
+# DBC signal name for each field.
+SIGNAL_OF_FIELD: dict[str, str] = {
+    "map_kpa": "ManifoldPressure",
+    "mat_degc": "ManifoldTemperature",
+    "speed_rpm": "EngineSpeed",
+    "throttle_deg": "ThrottleAngle",
+    "fuel_gps": "FuelMassFlow",
+}
+
+TRUTH_COLUMNS: tuple[str, ...] = ("sample", "time_s", "fault", "magnitude")
+TRACE_COLUMNS: tuple[str, ...] = (
+    "sample",
+    "time_s",
+    "res_speed",
+    "res_pressure",
+    "res_temperature",
+    "res_combined",
+    "detected",
+    "fault",
+    "confidence",
+)
+
+SAMPLE_TIME_S = 0.02
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One 20 ms sample as decoded from an ECM_AirPath + ECM_Actuation pair."""
+
+    time_s: float  # timestamp of the sample's last frame, s
+    counter: int  # E2E alive counter 0..15
+    map_kpa: float
+    mat_degc: float
+    speed_rpm: float
+    throttle_deg: float
+    fuel_gps: float
