@@ -55,3 +55,18 @@ class Sample:
     speed_rpm: float
     throttle_deg: float
     fuel_gps: float
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """What the diagnosis core says about one sample (online `step` and batch replay alike)."""
+
+    sample: int  # 0-based sample index since the diagnoser started
+    time_s: float
+    residuals: tuple[float, float, float]  # filtered, scaled residuals, CHANNELS order
+    combined: float  # combined residual (paper eq. 9) of the filtered residuals
+    detected: bool  # a fault is detected at this sample
+    fault: str  # isolated fault: a FAULTS member, or NO_FAULT
+    confidence: float  # filtered classifier output of `fault`, 0..1 (0 when NO_FAULT)
+    class_outputs: tuple[float, ...] = ()  # filtered classifier outputs, FAULTS order
+    warming_up: bool = False  # model still settling after (re)start: no verdict is trusted
