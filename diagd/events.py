@@ -1,0 +1,71 @@
+"""Event log: JSON lines, one object per event, flushed as written so a crash loses nothing.
+
+Every event has ``event`` (its kind) and ``time_s`` (bus time: the frame timestamp live, the log
+timestamp in replay). Kinds: ``started``, ``stopped``, ``detection``, ``detection_cleared``,
+``isolation``, ``dtc_status``, ``communication_lost``, ``communication_restored``,
+``bad_frames`` (periodic summary), ``bad_lines`` (replay), ``bus_error``, ``bus_reconnected``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+
+class EventLog:
+    """Thread-safe JSON-lines writer; also calls subscribers (e.g. the demo's progress view)."""
+
+    def __init__(self, path: str | Path | None = None, *, stream: IO[str] | None = None) -> None:
+        self._lock = threading.Lock()
+        self._own = False
+        self._fh: IO[str] | None = None
+        if path is not None and str(path) == "-":
+            self._fh = sys.stdout
+        elif path is not None:
+            p = Path(path)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = p.open("a", encoding="utf-8", buffering=1)
+            self._own = True
+        elif stream is not None:
+            self._fh = stream
+        self._subscribers: list[Callable[[dict[str, Any]], None]] = []
+        self.counts: dict[str, int] = {}
+
+    def subscribe(self, fn: Callable[[dict[str, Any]], None]) -> None:
+        self._subscribers.append(fn)
+
+    def emit(self, event: str, time_s: float, **fields: Any) -> dict[str, Any]:
+        rec = {"event": event, "time_s": round(float(time_s), 6), **fields}
+        with self._lock:
+            self.counts[event] = self.counts.get(event, 0) + 1
+            if self._fh is not None:
+                self._fh.write(json.dumps(rec, default=_jsonable) + "\n")
+                self._fh.flush()
+        for fn in self._subscribers:
+            fn(rec)
+        return rec
+
+    def close(self) -> None:
+        with self._lock:
+            if self._own and self._fh is not None:
+                self._fh.close()
+            self._fh = None
+
+
+def _jsonable(obj: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(obj, (set, tuple)):
+        return list(obj)
+    return str(obj)
