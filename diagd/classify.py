@@ -1,0 +1,152 @@
+"""RBF fault classifier: filtered residuals in, one output per fault (FAULTS order) out.
+
+Trained on the paper's target matrix (Figure 10): the row of a sample is the one-hot vector of
+its true fault, all zeros where there is none. Its outputs are filtered by eq. 8 and a fault is
+isolated when its filtered output reaches the isolation threshold (0.5 in the paper).
+
+Inputs can be normalised per channel (``input_scale``, e.g. the detector thresholds) so the
+Gaussians see channels of comparable size; the paper feeds the scaled residuals as they are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diagd.rbf import RBFNetwork
+from diagd.schema import FAULTS, NO_FAULT
+
+
+def target_matrix(labels) -> np.ndarray:
+    """Paper Figure 10 targets (N, 5) from per-sample fault names ("none" or a FAULTS member)."""
+    labels = np.asarray(labels, dtype=object)
+    unknown = set(labels.tolist()) - set(FAULTS) - {NO_FAULT}
+    if unknown:
+        raise ValueError(f"unknown fault labels: {sorted(unknown)}")
+    return np.stack([(labels == f).astype(float) for f in FAULTS], axis=1)
+
+
+class FaultClassifier:
+    """Gaussian RBF classifier (k-means centres, p-NN widths, RLS weights) on three residuals."""
+
+    def __init__(
+        self,
+        n_centres: int = 50,
+        p: int = 2,
+        width_scale: float = 1.0,
+        mu: float = 1.0,
+        delta: float = 1e5,
+        w0: float = 1e-6,
+        solver: str = "rls",
+        bias: bool = False,
+        input_scale: tuple[float, float, float] | None = None,
+        threshold: float = 0.5,
+        seed: int = 0,
+    ):
+        self.n_centres = n_centres
+        self.p = p
+        self.width_scale = width_scale
+        self.mu = mu
+        self.delta = delta
+        self.w0 = w0
+        self.solver = solver
+        self.bias = bias
+        self.input_scale = input_scale
+        self.threshold = threshold
+        self.seed = seed
+
+    def _inputs(self, e: np.ndarray) -> np.ndarray:
+        e = np.atleast_2d(np.asarray(e, dtype=float))
+        if self.input_scale is not None:
+            e = e / np.asarray(self.input_scale)
+        return e
+
+    def fit(self, e: np.ndarray, labels) -> FaultClassifier:
+        """e: filtered residuals (N, 3); labels: per-sample fault names (N,)."""
+        T = target_matrix(labels)
+        self.net_ = RBFNetwork(
+            n_centres=self.n_centres,
+            p=self.p,
+            width_scale=self.width_scale,
+            linear=False,
+            bias=self.bias,
+            solver=self.solver,
+            mu=self.mu,
+            delta=self.delta,
+            w0=self.w0,
+            seed=self.seed,
+        ).fit(self._inputs(e), T)
+        self._compile()
+        return self
+
+    def _compile(self) -> None:
+        net = self.net_
+        inv = 1.0 / net.widths_**2
+        c = net.centres_
+        sc = np.ones(c.shape[1]) if self.input_scale is None else np.asarray(self.input_scale)
+        # Fold the input normalisation into the expanded distance: d2 = A e^2 + B e + c0.
+        a = inv[:, None] / sc**2
+        b = -2.0 * c * inv[:, None] / sc
+        self._AB = np.hstack([a, b])
+        self._c0 = (c**2).sum(1) * inv
+        k = len(c)
+        self._G = net.W_[:k]
+        self._b = net.W_[k] if net.bias else np.zeros(len(FAULTS))
+
+    def predict_raw(self, e: np.ndarray) -> np.ndarray:
+        """Unfiltered outputs (N, 5) for filtered residuals e (N, 3)."""
+        e = np.atleast_2d(np.asarray(e, dtype=float))
+        d2 = np.hstack((e * e, e)) @ self._AB.T + self._c0
+        return np.exp(-np.maximum(d2, 0.0)) @ self._G + self._b
+
+    def predict_one_raw(self, e: np.ndarray) -> np.ndarray:
+        d2 = self._AB @ np.concatenate((e * e, e)) + self._c0
+        return np.exp(-np.maximum(d2, 0.0)) @ self._G + self._b
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        return {f"classifier.{k}": v for k, v in self.net_.get_state().items()}
+
+    def settings(self) -> dict:
+        return {
+            "n_centres": self.n_centres,
+            "p": self.p,
+            "width_scale": self.width_scale,
+            "mu": self.mu,
+            "delta": self.delta,
+            "w0": self.w0,
+            "solver": self.solver,
+            "bias": self.bias,
+            "input_scale": None if self.input_scale is None else list(self.input_scale),
+            "threshold": self.threshold,
+            "seed": self.seed,
+        }
+
+    @classmethod
+    def from_state(cls, settings: dict, arrays: dict) -> FaultClassifier:
+        s = dict(settings)
+        if s.get("input_scale") is not None:
+            s["input_scale"] = tuple(float(v) for v in s["input_scale"])
+        clf = cls(**s)
+        clf.net_ = RBFNetwork(n_centres=clf.n_centres, bias=clf.bias).set_state(
+            {k: arrays[f"classifier.{k}"] for k in ("centres", "widths", "W")}
+        )
+        if clf.net_.W_.shape[1] != len(FAULTS):
+            raise ValueError(
+                f"classifier has {clf.net_.W_.shape[1]} outputs, expected {len(FAULTS)}"
+            )
+        clf._compile()
+        return clf
+
+
+def isolate(outputs: np.ndarray, detected: np.ndarray, threshold: float):
+    """Fault name (object array) and confidence per sample from filtered outputs (N, 5).
+
+    A detected sample is isolated to the fault with the largest filtered output if that output
+    reaches the threshold, else it is detected but unisolated ("none", confidence 0).
+    """
+    outputs = np.atleast_2d(outputs)
+    best = outputs.argmax(1)
+    conf = outputs[np.arange(len(outputs)), best]
+    ok = np.asarray(detected) & (conf >= threshold)
+    names = np.array(FAULTS, dtype=object)[best]
+    fault = np.where(ok, names, NO_FAULT).astype(object)
+    return fault, np.where(ok, conf, 0.0)
