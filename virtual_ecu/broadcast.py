@@ -1,0 +1,101 @@
+"""Send a scenario's frames on a live python-can bus, paced against absolute deadlines.
+
+Sample k of the whole session (across loops) is due at ``t0 + k * sample_time / speed`` on the
+monotonic clock, so pacing never drifts: a late sample is sent at once and the next one is due at
+its own deadline again. ``speed=None`` sends as fast as the bus takes frames.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from diagd.dbc import ACTUATION_ID, AIRPATH_ID
+from virtual_ecu.frames import FrameEncoder, iter_payloads
+from virtual_ecu.scenario import Scenario
+from virtual_ecu.simulate import simulate
+
+MAX_CONSECUTIVE_SEND_ERRORS = 50
+
+
+@dataclass
+class BroadcastStats:
+    samples: int = 0
+    frames: int = 0
+    send_errors: int = 0
+    loops: int = 0
+    late_samples: int = 0  # samples sent more than one sample time after their deadline
+    stopped: bool = False  # stopped by the stop event (not by the end of the scenario)
+    last_error: str = field(default="", repr=False)
+
+
+class BroadcastError(Exception):
+    """The bus keeps refusing frames."""
+
+
+def broadcast(
+    bus: can.BusABC,
+    scenario: Scenario,
+    *,
+    speed: float | None = 1.0,
+    loop: bool = False,
+    stop: threading.Event | None = None,
+    on_loop: Callable[[int, Scenario], None] | None = None,
+) -> BroadcastStats:
+    """Broadcast ``scenario`` on ``bus``; ``speed`` x real time (None = as fast as possible).
+
+    With ``loop`` the scenario repeats forever, loop i using seed ``scenario.seed + i`` (fresh
+    excitation, same faults) while the alive counter and the deadlines run on. Returns when the
+    scenario ends or ``stop`` is set. Send errors (e.g. a full SocketCAN queue) are counted and
+    the frame is dropped; ``MAX_CONSECUTIVE_SEND_ERRORS`` in a row raise BroadcastError.
+    """
+    if speed is not None and not speed > 0:
+        raise ValueError(f"speed must be > 0 or None, got {speed!r}")
+    stop = stop if stop is not None else threading.Event()
+    stats = BroadcastStats()
+    enc = FrameEncoder()
+    period = scenario.sample_time / speed if speed is not None else 0.0
+    t0 = time.monotonic()
+    consecutive = 0
+    i = 0
+    while True:
+        sc = scenario.with_seed(scenario.seed + i) if i else scenario
+        if on_loop is not None:
+            on_loop(i, sc)
+        result = simulate(sc)
+        for _k, ap, ac in iter_payloads(result, enc, first_sample=stats.samples):
+            if speed is not None:
+                due = t0 + stats.samples * period
+                delay = due - time.monotonic()
+                if delay > 0:
+                    if stop.wait(delay):
+                        stats.stopped = True
+                        return stats
+                elif -delay > period:
+                    stats.late_samples += 1
+            if stop.is_set():
+                stats.stopped = True
+                return stats
+            for fid, data in ((AIRPATH_ID, ap), (ACTUATION_ID, ac)):
+                try:
+                    bus.send(can.Message(arbitration_id=fid, is_extended_id=False, data=data))
+                except can.CanError as exc:
+                    stats.send_errors += 1
+                    stats.last_error = str(exc)
+                    consecutive += 1
+                    if consecutive >= MAX_CONSECUTIVE_SEND_ERRORS:
+                        raise BroadcastError(
+                            f"the bus refused {consecutive} frames in a row: {exc}"
+                        ) from None
+                else:
+                    consecutive = 0
+                    stats.frames += 1
+            stats.samples += 1
+        stats.loops += 1
+        i += 1
+        if not loop:
+            return stats

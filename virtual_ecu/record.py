@@ -1,0 +1,125 @@
+"""Record a scenario to a CAN log file (and its ground truth to CSV) without any bus.
+
+``.log`` is written directly in candump ``-L`` format, one frame a line,
+``(1700000000.000000) vcan0 100#0011223344556677``: fast and byte-for-byte reproducible.
+Any other suffix python-can knows (``.asc``, ``.blf``, ``.csv``, ``.trc``, ``.db``, ``.mf4``, ...)
+goes through ``can.Logger``; those writers may stamp headers with the wall clock, so only ``.log``
+(and python-can's ``.csv``) are guaranteed to be identical for the same scenario and seed.
+
+The truth CSV has the columns ``sample,time_s,fault,magnitude``: the 0-based sample index, the
+sample's time in seconds since the start of the run (its ECM_AirPath frame is stamped
+``start_time + time_s``), the fault kind or ``none``, and the fault's relative magnitude.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+from diagd.dbc import ACTUATION_ID, AIRPATH_ID
+from diagd.schema import TRUTH_COLUMNS
+from virtual_ecu.frames import (
+    ACTUATION_OFFSET_S,
+    DEFAULT_CHANNEL,
+    DEFAULT_START_TIME,
+    FrameEncoder,
+    iter_payloads,
+    messages,
+)
+from virtual_ecu.scenario import Scenario
+from virtual_ecu.simulate import SimResult, simulate
+
+
+class RecordError(Exception):
+    """The output could not be written (message names the file)."""
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    out_path: Path
+    truth_path: Path | None
+    samples: int
+    frames: int
+    clipped: int  # values clipped into their DBC range while encoding
+
+
+def candump_lines(
+    result: SimResult,
+    start_time: float = DEFAULT_START_TIME,
+    channel: str = DEFAULT_CHANNEL,
+    encoder: FrameEncoder | None = None,
+) -> list[str]:
+    """The run as candump -L lines (with newlines)."""
+    ts = result.scenario.sample_time
+    ap_prefix = f") {channel} {AIRPATH_ID:03X}#"
+    ac_prefix = f") {channel} {ACTUATION_ID:03X}#"
+    lines: list[str] = []
+    append = lines.append
+    for k, ap, ac in iter_payloads(result, encoder):
+        t = start_time + k * ts
+        append(f"({t:.6f}{ap_prefix}{ap.hex().upper()}\n")
+        append(f"({t + ACTUATION_OFFSET_S:.6f}{ac_prefix}{ac.hex().upper()}\n")
+    return lines
+
+
+def truth_lines(result: SimResult) -> list[str]:
+    """The truth CSV (header and one row per sample, with newlines)."""
+    lines = [",".join(TRUTH_COLUMNS) + "\n"]
+    for k, (t, f, m) in enumerate(
+        zip(result.time_s.tolist(), result.fault.tolist(), result.magnitude.tolist(), strict=True)
+    ):
+        lines.append(f"{k},{t:.6f},{f},{m:.6g}\n")
+    return lines
+
+
+def _write_atomically(path: Path, lines: list[str]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w", encoding="ascii", newline="\n") as fh:
+            fh.writelines(lines)
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise RecordError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def record(
+    scenario: Scenario,
+    out_path: str | Path,
+    truth_path: str | Path | None = None,
+    *,
+    start_time: float = DEFAULT_START_TIME,
+    channel: str = DEFAULT_CHANNEL,
+    result: SimResult | None = None,
+) -> RecordSummary:
+    """Simulate ``scenario`` (unless ``result`` is given) and write its frames and ground truth."""
+    out = Path(out_path)
+    res = result if result is not None else simulate(scenario)
+    enc = FrameEncoder()
+    if out.suffix.lower() == ".log":
+        _write_atomically(out, candump_lines(res, start_time, channel, enc))
+    else:
+        try:
+            logger = can.Logger(str(out))
+        except ValueError as exc:
+            raise RecordError(
+                f"cannot write {out}: {exc} (use .log for candump -L, or .asc .blf .csv .trc ...)"
+            ) from None
+        except OSError as exc:
+            raise RecordError(f"cannot write {out}: {exc.strerror or exc}") from None
+        try:
+            for msg in messages(res, start_time, channel, enc):
+                logger.on_message_received(msg)
+        finally:
+            logger.stop()
+    tpath = None
+    if truth_path is not None:
+        tpath = Path(truth_path)
+        _write_atomically(tpath, truth_lines(res))
+    return RecordSummary(out, tpath, len(res), 2 * len(res), enc.clipped)

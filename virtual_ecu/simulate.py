@@ -1,0 +1,312 @@
+"""Run a scenario through the engine model: excitation, faults, sensors; the samples the ECU sends.
+
+Sample k is taken at ``t_k = k * sample_time``. Its measured channels are the sensors' readings of
+the state at ``t_k``; its throttle angle and fuel command are what the ECU applies over
+``[t_k, t_k+1)`` (the feed-forward fuel is computed at ``t_k`` from the *true* engine state, so a
+sensor fault leaves the true engine alone). A run starts at the steady state of its first
+throttle value with the first sample's fuel.
+
+Integration: classical RK4 with ``substeps`` equal steps per sample (default 4, i.e. 5 ms at
+20 ms samples: about a third of the fastest pressure time constant, 11 ms at 5.4 krpm); the delayed
+cylinder fuel and port air flows are read once per step from a history on the step grid, by
+linear interpolation. The MAT sensor lag is integrated on the same grid.
+
+Sensors: speed (rpm), MAP (kPa absolute) and MAT (kelvin, after the sensor lag) are multiplied by
+(1 + m) during their sensor fault and by (1 + sd * N(0, 1)) noise (seeded). Throttle angle and
+fuel command are the ECU's own commands and carry no noise.
+
+Random streams: one ``numpy.random.SeedSequence(seed)`` spawns independent streams for throttle,
+fuel and noise, so changing the noise level does not change the excitation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagd.schema import NO_FAULT
+from virtual_ecu.mvem import SET_A, Params, delay_s, make_rhs, steady_state
+from virtual_ecu.scenario import Scenario
+
+KELVIN = 273.15
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """One simulated run; every array has ``scenario.samples`` entries.
+
+    Broadcast channels (exactly what goes on the bus, before DBC quantisation):
+    ``time_s`` (s since start), ``map_kpa``, ``mat_degc``, ``speed_rpm``, ``throttle_deg``,
+    ``fuel_gps`` (the commanded fuel). Ground truth: ``fault`` (kind or "none"), ``magnitude``.
+    True engine (noise- and fault-free sensors): ``true_map_kpa``, ``true_mat_degc`` (manifold air,
+    no sensor lag), ``true_speed_rpm``, ``true_lambda``, ``true_fuel_gps`` (what the injectors
+    deliver), ``true_air_throttle_gps``, ``true_air_port_gps``.
+    """
+
+    scenario: Scenario
+    time_s: np.ndarray
+    map_kpa: np.ndarray
+    mat_degc: np.ndarray
+    speed_rpm: np.ndarray
+    throttle_deg: np.ndarray
+    fuel_gps: np.ndarray
+    fault: np.ndarray
+    magnitude: np.ndarray
+    true_map_kpa: np.ndarray
+    true_mat_degc: np.ndarray
+    true_speed_rpm: np.ndarray
+    true_lambda: np.ndarray
+    true_fuel_gps: np.ndarray
+    true_air_throttle_gps: np.ndarray
+    true_air_port_gps: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.time_s)
+
+
+def ras(
+    rng: np.random.Generator, samples: int, lo: float, hi: float, hold_samples: tuple[int, int]
+):
+    """Random amplitude signal: uniform levels in [lo, hi] held for uniform random sample counts."""
+    h_lo, h_hi = hold_samples
+    n_seg = samples // h_lo + 1
+    holds = rng.integers(h_lo, h_hi + 1, size=n_seg)
+    levels = rng.uniform(lo, hi, size=n_seg)
+    return np.repeat(levels, holds)[:samples]
+
+
+def _hold_samples(sc: Scenario) -> tuple[int, int]:
+    lo = max(1, round(sc.hold_s[0] / sc.sample_time))
+    hi = max(lo, round(sc.hold_s[1] / sc.sample_time))
+    return lo, hi
+
+
+def fault_arrays(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample fault kind (str, "none" when healthy) and magnitude (0 when healthy)."""
+    kind = np.full(sc.samples, NO_FAULT, dtype="<U12")
+    mag = np.zeros(sc.samples)
+    for f in sc.faults:
+        kind[f.start : f.stop] = f.kind
+        mag[f.start : f.stop] = f.magnitude
+    return kind, mag
+
+
+def simulate(scenario: Scenario, params: Params = SET_A, substeps: int = 4) -> SimResult:
+    """Simulate ``scenario``: returns the broadcast samples, the ground truth and the true engine."""
+    sc = scenario
+    n_samp = sc.samples
+    ts = sc.sample_time
+    s_thr, s_fuel, s_noise = np.random.SeedSequence(sc.seed).spawn(3)
+    holds = _hold_samples(sc)
+    throttle = ras(np.random.default_rng(s_thr), n_samp, *sc.throttle_deg, holds)
+    rng_fuel = np.random.default_rng(s_fuel)
+    if sc.fuel == "ras":
+        fuel_ras_kgps = ras(rng_fuel, n_samp, *sc.fuel_gps, holds) * 1e-3
+        trim = np.zeros(n_samp)
+    else:
+        fuel_ras_kgps = None
+        trim = ras(rng_fuel, n_samp, -sc.fuel_trim, sc.fuel_trim, holds)
+    kind, mag = fault_arrays(sc)
+    speed_gain = np.where(kind == "speed_sensor", 1.0 + mag, 1.0)
+    map_gain = np.where(kind == "map_sensor", 1.0 + mag, 1.0)
+    mat_gain = np.where(kind == "mat_sensor", 1.0 + mag, 1.0)
+    leak = np.where(kind == "air_leak", mag, 0.0)
+    inj_gain = np.where(kind == "injector", 1.0 - mag, 1.0)
+
+    # throttle flow at choked flow per sample (the angle is held over a sample)
+    a = np.radians(params.alpha0_deg + params.alpha_gain * throttle)
+    thr_factor = (params.m_at1_kg_sqrtk_per_s_bar * params.p_a_bar / math.sqrt(params.t_a_k)) * (
+        1.0 - np.cos(a)
+    )
+
+    first_fuel_gps = None if fuel_ras_kgps is None else float(fuel_ras_kgps[0]) * 1e3
+    x0 = steady_state(float(throttle[0]), params, fuel_gps=first_fuel_gps)
+    if fuel_ras_kgps is None and trim[0] != 0.0:
+        # start at the equilibrium of the first sample's trimmed fuel, so a run opens quietly
+        m_ap0 = _port(x0, params)
+        x0 = steady_state(
+            float(throttle[0]), params, fuel_gps=m_ap0 / params.l_th * (1 + trim[0]) * 1e3
+        )
+
+    out = _integrate(
+        x0,
+        params,
+        substeps,
+        ts,
+        sc.mat_lag_s,
+        thr_factor.tolist(),
+        None if fuel_ras_kgps is None else fuel_ras_kgps.tolist(),
+        trim.tolist(),
+        inj_gain.tolist(),
+        leak.tolist(),
+    )
+    p_bar, t_k, n_krpm, lam, t_sens, fuel_cmd, fuel_eng, m_at, m_ap = (np.asarray(v) for v in out)
+
+    z = np.random.default_rng(s_noise).standard_normal((3, n_samp)) * sc.sensor_rel_sd
+    speed_rpm = n_krpm * 1000.0 * speed_gain * (1.0 + z[0])
+    map_kpa = p_bar * 100.0 * map_gain * (1.0 + z[1])
+    mat_degc = t_sens * mat_gain * (1.0 + z[2]) - KELVIN
+    return SimResult(
+        scenario=sc,
+        time_s=np.arange(n_samp) * ts,
+        map_kpa=map_kpa,
+        mat_degc=mat_degc,
+        speed_rpm=speed_rpm,
+        throttle_deg=throttle,
+        fuel_gps=fuel_cmd * 1e3,
+        fault=kind,
+        magnitude=mag,
+        true_map_kpa=p_bar * 100.0,
+        true_mat_degc=t_k - KELVIN,
+        true_speed_rpm=n_krpm * 1000.0,
+        true_lambda=lam,
+        true_fuel_gps=fuel_eng * 1e3,
+        true_air_throttle_gps=m_at * 1e3,
+        true_air_port_gps=m_ap * 1e3,
+    )
+
+
+def _port(x, params: Params) -> float:
+    c = params.v_d_m3 * 1e8 / (120.0 * params.r_j_per_kg_k)
+    return max(c * (params.s_i * x[0] - params.y_i_bar) * x[2] / x[1], 0.0)
+
+
+def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l, leak_l):
+    """The hot loop: scalar math only, everything local. Returns per-sample lists."""
+    rhs = make_rhs(params)
+    h = ts / substeps
+    hh = 0.5 * h
+    h6 = h / 6.0
+    a_sens = 1.0 - math.exp(-h / mat_lag_s) if mat_lag_s > 0 else 1.0
+    inv_lth = 1.0 / params.l_th
+    c_ap = params.v_d_m3 * 1e8 / (120.0 * params.r_j_per_kg_k)
+    s_i, y_i = params.s_i, params.y_i_bar
+    pc, p1, p2, inv_pn, inv_pa = (
+        params.beta_pc,
+        params.beta_p1,
+        params.beta_p2,
+        1.0 / params.beta_pn,
+        1.0 / params.p_a_bar,
+    )
+    n_min = params.n_min_krpm
+
+    p, T, n, M, lam = (float(v) for v in x0)  # numpy scalars would make the loop 2x slower
+    t_s = T
+    m_ap0 = _port(x0, params)
+    mf0 = m_ap0 * inv_lth if fuel_l is None else fuel_l[0]
+    if fuel_l is None:
+        mf0 *= 1.0 + trim_l[0]
+    # delay histories on the step grid, as ring buffers (sized for the slowest allowed speed)
+    size = int(math.ceil(delay_s(n_min) / h)) + 3
+    hist_f = [mf0] * size
+    hist_a = [m_ap0] * size
+    w = 0  # next write index
+
+    N = len(thr_l)
+    o_p = [0.0] * N
+    o_t = [0.0] * N
+    o_n = [0.0] * N
+    o_l = [0.0] * N
+    o_s = [0.0] * N
+    o_cmd = [0.0] * N
+    o_eng = [0.0] * N
+    o_at = [0.0] * N
+    o_ap = [0.0] * N
+    rng = range(substeps)
+    for k in range(N):
+        thr = thr_l[k]
+        m_ap = c_ap * (s_i * p - y_i) * n / T
+        if m_ap < 0.0:
+            m_ap = 0.0
+        if fuel_l is None:
+            cmd = m_ap * inv_lth * (1.0 + trim_l[k])
+        else:
+            cmd = fuel_l[k]
+        m_fi = cmd * inj_l[k]
+        leak = leak_l[k]
+        pr = p * inv_pa
+        if pr < pc:
+            m_at = thr
+        elif pr >= 1.0:
+            m_at = 0.0
+        else:
+            d = pr**p1 - pr**p2
+            m_at = thr * math.sqrt(d) * inv_pn if d > 0.0 else 0.0
+        o_p[k] = p
+        o_t[k] = T
+        o_n[k] = n
+        o_l[k] = lam
+        o_s[k] = t_s
+        o_cmd[k] = cmd
+        o_eng[k] = m_fi
+        o_at[k] = m_at
+        o_ap[k] = m_ap
+        for _ in rng:
+            # delayed flows one crank revolution before the step's midpoint (second order in h),
+            # at least one step back (only pushed history), linear interpolation
+            s = 0.06 / (n if n > n_min else n_min) / h - 0.5
+            if s < 1.0:
+                s = 1.0
+            j = int(s)
+            fr = s - j
+            i1 = (w - j) % size
+            i2 = (i1 - 1) % size
+            f1 = hist_f[i1]
+            mf_del = f1 + fr * (hist_f[i2] - f1)
+            a1 = hist_a[i1]
+            map_del = a1 + fr * (hist_a[i2] - a1)
+
+            dp1, dT1, dn1, dM1, dl1, ap_now, mf_now = rhs(
+                p, T, n, M, lam, thr, m_fi, mf_del, map_del, leak
+            )
+            hist_f[w] = mf_now
+            hist_a[w] = ap_now
+            w += 1
+            if w == size:
+                w = 0
+            dp2, dT2, dn2, dM2, dl2, _, _ = rhs(
+                p + hh * dp1,
+                T + hh * dT1,
+                n + hh * dn1,
+                M + hh * dM1,
+                lam + hh * dl1,
+                thr,
+                m_fi,
+                mf_del,
+                map_del,
+                leak,
+            )
+            dp3, dT3, dn3, dM3, dl3, _, _ = rhs(
+                p + hh * dp2,
+                T + hh * dT2,
+                n + hh * dn2,
+                M + hh * dM2,
+                lam + hh * dl2,
+                thr,
+                m_fi,
+                mf_del,
+                map_del,
+                leak,
+            )
+            dp4, dT4, dn4, dM4, dl4, _, _ = rhs(
+                p + h * dp3,
+                T + h * dT3,
+                n + h * dn3,
+                M + h * dM3,
+                lam + h * dl3,
+                thr,
+                m_fi,
+                mf_del,
+                map_del,
+                leak,
+            )
+            p += h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4)
+            t_old = T
+            T += h6 * (dT1 + 2.0 * (dT2 + dT3) + dT4)
+            n += h6 * (dn1 + 2.0 * (dn2 + dn3) + dn4)
+            M += h6 * (dM1 + 2.0 * (dM2 + dM3) + dM4)
+            lam += h6 * (dl1 + 2.0 * (dl2 + dl3) + dl4)
+            t_s += a_sens * (0.5 * (t_old + T) - t_s)  # sensor lag, trapezoidal input
+    return o_p, o_t, o_n, o_l, o_s, o_cmd, o_eng, o_at, o_ap
