@@ -535,7 +535,7 @@ class DtcManager:
             if isinstance(cyc, int) and cyc >= 0:
                 self.operation_cycle = cyc
             else:
-                store.load_problems.append(f"state operation_cycle={cyc!r} ignored")
+                store.note_problem(f"state operation_cycle={cyc!r} ignored")
             self.cycle_open = bool(open_)
             self.load_problems = list(store.load_problems)
 

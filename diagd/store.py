@@ -257,7 +257,7 @@ class DtcStore:
             try:
                 rec = _row_to_stored(row)
             except (TypeError, ValueError) as exc:
-                self.load_problems.append(f"DTC store {self.path}: dtc row {row[0]!r}: {exc}")
+                self.note_problem(f"dtc row {row[0]!r}: {exc}")
                 continue
             out[rec.dtc] = rec
         return out
@@ -300,7 +300,7 @@ class DtcStore:
         try:
             return json.loads(row[0])
         except ValueError:
-            self.load_problems.append(f"DTC store {self.path}: setting {key!r} is not JSON")
+            self.note_problem(f"setting {key!r} is not JSON")
             return default
 
     def set_setting(self, key: str, value: Any) -> None:
@@ -323,8 +323,14 @@ class DtcStore:
             try:
                 out[key] = json.loads(text)
             except ValueError:
-                self.load_problems.append(f"DTC store {self.path}: {table} {key!r} is not JSON")
+                self.note_problem(f"{table} {key!r} is not JSON")
         return out
+
+    def note_problem(self, what: str) -> None:
+        """Record a problem found while reading the store (kept in ``load_problems``)."""
+        msg = f"DTC store {self.path}: {what}"
+        if msg not in self.load_problems:  # reading twice reports a bad row once
+            self.load_problems.append(msg)
 
     # -- maintenance ---------------------------------------------------------------------------
     def integrity_check(self) -> str:
