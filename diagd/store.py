@@ -152,6 +152,9 @@ class DtcStore:
             raise StoreError(f"DTC store {self.path}: cannot open: {exc}") from exc
         try:
             self._setup()
+        except sqlite3.Error as exc:
+            self._conn.close()
+            raise _open_error(self.path, exc) from exc
         except BaseException:
             self._conn.close()
             raise
@@ -160,22 +163,16 @@ class DtcStore:
     def _setup(self) -> None:
         c = self._conn
         where = f"DTC store {self.path}"
-        try:
-            app_id = c.execute("PRAGMA application_id").fetchone()[0]
-            tables = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        except sqlite3.DatabaseError as exc:
-            raise StoreCorruptError(f"{where}: not a readable SQLite database ({exc})") from exc
+        app_id = c.execute("PRAGMA application_id").fetchone()[0]
+        tables = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         if app_id not in (0, APPLICATION_ID) or (app_id == 0 and tables):
             raise StoreForeignError(
                 f"{where}: a SQLite database of another application "
                 f"(application_id {app_id:#x}, tables {sorted(tables)})"
             )
-        try:
-            mode = c.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            c.execute(f"PRAGMA synchronous={self.synchronous}")
-            check = [r[0] for r in c.execute("PRAGMA quick_check")]
-        except sqlite3.DatabaseError as exc:
-            raise StoreCorruptError(f"{where}: damaged ({exc})") from exc
+        mode = c.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        c.execute(f"PRAGMA synchronous={self.synchronous}")
+        check = [r[0] for r in c.execute("PRAGMA quick_check")]
         if check != ["ok"]:
             raise StoreCorruptError(f"{where}: integrity check failed: {'; '.join(check[:3])}")
         if mode.lower() != "wal":
@@ -355,6 +352,22 @@ class DtcStore:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+_SQLITE_CORRUPT, _SQLITE_NOTADB = 11, 26
+
+
+def _open_error(path: Path, exc: sqlite3.Error) -> StoreError:
+    """Corrupt/not-a-database errors become StoreCorruptError (the file may be moved aside);
+    anything else (cannot open, locked, I/O) is a plain StoreError: the file may be fine."""
+    code = getattr(exc, "sqlite_errorcode", None)  # Python >= 3.11
+    if code is not None:
+        corrupt = code & 0xFF in (_SQLITE_CORRUPT, _SQLITE_NOTADB)
+    else:
+        corrupt = any(w in str(exc) for w in ("not a database", "malformed"))
+    if corrupt:
+        return StoreCorruptError(f"DTC store {path}: not a readable SQLite database ({exc})")
+    return StoreError(f"DTC store {path}: cannot open: {exc}")
 
 
 def _row_to_stored(row: tuple) -> StoredDtc:

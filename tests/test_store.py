@@ -131,6 +131,18 @@ def test_damaged_page_is_detected(tmp_path: Path):
         DtcStore(path)
 
 
+def test_unopenable_path_is_not_called_corrupt(tmp_path: Path):
+    # A directory where the file should be: an error, but never a reason to move it aside.
+    path = tmp_path / "dtc.sqlite3"
+    path.mkdir()
+    with pytest.raises(StoreError, match="cannot open") as exc:
+        DtcStore(path)
+    assert not isinstance(exc.value, (StoreCorruptError, StoreForeignError))
+    with pytest.raises(StoreError, match="cannot open"):
+        DtcStore.open_or_recover(path)
+    assert path.is_dir() and list(tmp_path.iterdir()) == [path]
+
+
 def test_foreign_and_newer_files_are_refused(tmp_path: Path):
     other = tmp_path / "other.sqlite3"
     con = sqlite3.connect(other)
