@@ -18,6 +18,8 @@ SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from diagd.commands import live
+
     parser = argparse.ArgumentParser(
         prog="diagd",
         description=(
@@ -25,11 +27,11 @@ def build_parser() -> argparse.ArgumentParser:
             "daemon on a live bus: it decodes ECM_AirPath/ECM_Actuation frames, runs the "
             "independent RBF engine model, detects and isolates faults, keeps DTCs and answers UDS."
         ),
-        epilog="Start with `diagd demo` (no setup needed). `diagd SUBCOMMAND --help` for details.",
+        epilog=live.LIVE_EPILOG
+        + "\nStart with `diagd demo` (no setup needed). `diagd SUBCOMMAND --help` for details.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"diagd {__version__}")
-    from diagd.commands import live
-
     live.add_arguments(parser)
     parser.set_defaults(func=live.run)
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
