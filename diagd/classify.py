@@ -83,24 +83,26 @@ class FaultClassifier:
         inv = 1.0 / net.widths_**2
         c = net.centres_
         sc = np.ones(c.shape[1]) if self.input_scale is None else np.asarray(self.input_scale)
-        # Fold the input normalisation into the expanded distance: d2 = A e^2 + B e + c0.
-        a = inv[:, None] / sc**2
-        b = -2.0 * c * inv[:, None] / sc
-        self._AB = np.hstack([a, b])
-        self._c0 = (c**2).sum(1) * inv
+        # Minus the Gaussian distance, expanded and with the input normalisation folded in:
+        # -d2 = M [e*e, e, 1].
+        m = np.empty((len(c), 2 * c.shape[1] + 1))
+        m[:, : c.shape[1]] = -inv[:, None] / sc**2
+        m[:, c.shape[1] : 2 * c.shape[1]] = 2.0 * c * inv[:, None] / sc
+        m[:, -1] = -(c**2).sum(1) * inv
+        self._M = np.ascontiguousarray(m)
         k = len(c)
-        self._G = net.W_[:k]
-        self._b = net.W_[k] if net.bias else np.zeros(len(FAULTS))
+        self._Gt = np.ascontiguousarray(net.W_[:k].T)
+        self._b = net.W_[k].copy() if net.bias else np.zeros(len(FAULTS))
 
     def predict_raw(self, e: np.ndarray) -> np.ndarray:
         """Unfiltered outputs (N, 5) for filtered residuals e (N, 3)."""
         e = np.atleast_2d(np.asarray(e, dtype=float))
-        d2 = np.hstack((e * e, e)) @ self._AB.T + self._c0
-        return np.exp(-np.maximum(d2, 0.0)) @ self._G + self._b
+        w = np.hstack((e * e, e, np.ones((len(e), 1))))
+        return np.exp(w @ self._M.T) @ self._Gt.T + self._b
 
     def predict_one_raw(self, e: np.ndarray) -> np.ndarray:
-        d2 = self._AB @ np.concatenate((e * e, e)) + self._c0
-        return np.exp(-np.maximum(d2, 0.0)) @ self._G + self._b
+        """Unfiltered outputs (5,) for one filtered residual triple e (3,)."""
+        return self.predict_raw(np.asarray(e, dtype=float)[None, :])[0]
 
     def get_state(self) -> dict[str, np.ndarray]:
         return {f"classifier.{k}": v for k, v in self.net_.get_state().items()}

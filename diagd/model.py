@@ -124,13 +124,19 @@ class ModelConfig:
 
 
 def _regressor_layout(cfg: ModelConfig):
-    """Union regressor z(k) = [u_j(k-l) for j, l] + [y_i(k-l) for i, l] and each channel's columns."""
-    u_l = sorted({lag for lags in cfg.u_lags for lag in lags})
-    y_l = sorted({lag for lags in cfg.y_lags for lag in lags})
-    if any(lag < 0 for lag in u_l) or any(lag < 1 for lag in y_l):
+    """Union regressor z(k) = [u_j(k-l), l = 0..Lu] + [y_i(k-l), l = 1..Ly] and each channel's columns.
+
+    The union holds every lag up to the deepest one (unused terms get zero weights) so that
+    z(k) is a fixed gather from (u(k), y(k-1), z(k-1)) in the per-sample loop.
+    """
+    used_u = {lag for lags in cfg.u_lags for lag in lags}
+    used_y = {lag for lags in cfg.y_lags for lag in lags}
+    if any(lag < 0 for lag in used_u) or any(lag < 1 for lag in used_y) or not used_y:
         raise ValueError("input lags must be >= 0 and output lags >= 1")
-    terms = [("u", j, lag) for j in range(len(INPUTS)) for lag in u_l]
-    terms += [("y", i, lag) for i in range(len(CHANNELS)) for lag in y_l]
+    lu = max(used_u) if used_u else 0
+    ly = max(used_y)
+    terms = [("u", j, lag) for j in range(len(INPUTS)) for lag in range(0, lu + 1)]
+    terms += [("y", i, lag) for i in range(len(CHANNELS)) for lag in range(1, ly + 1)]
     cols = []
     for c in range(len(CHANNELS)):
         cols.append(
@@ -142,7 +148,7 @@ def _regressor_layout(cfg: ModelConfig):
         )
     if cfg.shared and len({tuple(c) for c in cols}) != 1:
         raise ValueError("a shared network needs the same lags for every channel")
-    return terms, cols, (max(u_l) if u_l else 0), max(y_l)
+    return terms, cols, lu, ly
 
 
 def build_regressors(cfg: ModelConfig, us: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -160,50 +166,50 @@ def build_regressors(cfg: ModelConfig, us: np.ndarray, ys: np.ndarray) -> np.nda
 class StackedRBF:
     """All channels' networks evaluated together on the union regressor, for the per-sample loop.
 
-    d2_i = sum_d a_id z_d^2 + b_id z_d + c_i (the Gaussian distance on each network's own
-    columns, expanded so that one matrix-vector product serves every node of every network);
-    out = exp(-d2) @ G + [z, 1] @ L.
+    With w = [z*z, z, 1], q = M w gives in its first K rows minus the Gaussian distances of every
+    node of every network (each on its own columns, expanded so that one matrix-vector product
+    serves them all) and in its last three rows the linear part and bias; then
+    out = G^T exp(q[:K]) + q[K:]. Few, fixed-size numpy calls: the loop runs 50 to 100k times/s.
     """
 
     def __init__(self, nets: list[RBFNetwork], cols: list[list[int]], dim: int, shared: bool):
-        blocks_a, blocks_b, consts, gs, lin = [], [], [], [], np.zeros((dim + 1, len(CHANNELS)))
         n_out = len(CHANNELS)
+        rows, gs = [], []
+        lin = np.zeros((n_out, 2 * dim + 1))
         for c, net in enumerate(nets):
-            idx = cols[0] if shared else cols[c]
+            idx = np.asarray(cols[0] if shared else cols[c], dtype=int)
             k = len(net.centres_)
             inv = 1.0 / net.widths_**2
-            a = np.zeros((k, dim))
-            b = np.zeros((k, dim))
-            a[:, idx] = inv[:, None]
-            b[:, idx] = -2.0 * net.centres_ * inv[:, None]
-            blocks_a.append(a)
-            blocks_b.append(b)
-            consts.append((net.centres_**2).sum(1) * inv)
+            m = np.zeros((k, 2 * dim + 1))
+            m[:, idx] = -inv[:, None]
+            m[:, dim + idx] = 2.0 * net.centres_ * inv[:, None]
+            m[:, 2 * dim] = -(net.centres_**2).sum(1) * inv
+            rows.append(m)
             g = np.zeros((k, n_out))
             w = net.W_
             out_cols = list(range(n_out)) if shared else [c]
             g[:, out_cols] = w[:k]
-            row = k
+            r = k
             if net.linear:
-                for m, d in enumerate(idx):
-                    lin[d, out_cols] += w[row + m]
-                row += len(idx)
+                for mm, d in enumerate(idx):
+                    lin[out_cols, dim + d] += w[r + mm]
+                r += len(idx)
             if net.bias:
-                lin[dim, out_cols] += w[row]
+                lin[out_cols, 2 * dim] += w[r]
             gs.append(g)
-        self.AB = np.hstack([np.vstack(blocks_a), np.vstack(blocks_b)])
-        self.c0 = np.concatenate(consts)
-        self.G = np.vstack(gs)
-        self.L = lin
+        self.K = sum(len(r) for r in rows)
+        self.M = np.ascontiguousarray(np.vstack(rows + [lin]))
+        self.Gt = np.ascontiguousarray(np.vstack(gs).T)
         self.dim = dim
 
-    def one(self, z: np.ndarray) -> np.ndarray:
-        d2 = self.AB @ np.concatenate((z * z, z)) + self.c0
-        return np.exp(-np.maximum(d2, 0.0)) @ self.G + z @ self.L[:-1] + self.L[-1]
-
     def many(self, Z: np.ndarray) -> np.ndarray:
-        d2 = np.hstack((Z * Z, Z)) @ self.AB.T + self.c0
-        return np.exp(-np.maximum(d2, 0.0)) @ self.G + Z @ self.L[:-1] + self.L[-1]
+        Z = np.atleast_2d(Z)
+        W = np.hstack((Z * Z, Z, np.ones((len(Z), 1))))
+        Q = W @ self.M.T
+        return np.exp(Q[:, : self.K]) @ self.Gt.T + Q[:, self.K :]
+
+    def one(self, z: np.ndarray) -> np.ndarray:
+        return self.many(z[None, :])[0]
 
 
 class EngineModel:
@@ -262,11 +268,16 @@ class EngineModel:
         self.y_depth_ = ly  # outputs y(k-1)..y(k-ly)
         self.stack_ = StackedRBF(self.nets_, cols, len(terms), self.config.shared)
         self.incremental_ = self.config.form == "incremental"
-        # Positions in the history buffers, for building z(k) with one fancy-index.
-        u_pos = [j * self.u_depth_ + lag for kind, j, lag in terms if kind == "u"]
-        y_pos = [j * self.y_depth_ + (lag - 1) for kind, j, lag in terms if kind == "y"]
-        self._u_pos = np.array(u_pos, dtype=int)
-        self._y_pos = np.array(y_pos, dtype=int)
+        # z(k) = src[gather_] with src = [u(k) (2), y(k-1) (3), z(k-1) (D)].
+        n_u, n_y = len(INPUTS), len(CHANNELS)
+        pos = {t: n for n, t in enumerate(terms)}
+        gather = []
+        for kind, j, lag in terms:
+            if kind == "u":
+                gather.append(j if lag == 0 else n_u + n_y + pos[("u", j, lag - 1)])
+            else:
+                gather.append(n_u + j if lag == 1 else n_u + n_y + pos[("y", j, lag - 1)])
+        self.gather_ = np.array(gather, dtype=int)
 
     # -- persistence ----------------------------------------------------------------------------
     def get_state(self) -> dict[str, np.ndarray]:
@@ -307,49 +318,54 @@ class EngineModel:
 
 
 class FreeRunner:
-    """Per-sample state of a free-running model: input and own-output histories (scaled)."""
+    """Per-sample state of a free-running model (scaled units): u(k), y(k-1) and z(k-1)."""
 
     def __init__(self, model: EngineModel):
         self.model = model
-        self.stack = model.stack_
+        st = model.stack_
+        self._M, self._Gt, self._K, self._D = st.M, st.Gt, st.K, st.dim
+        self._gather = model.gather_
+        self._incr = model.incremental_
+        self._w = np.ones(2 * st.dim + 1)
+        self._src = np.zeros(len(INPUTS) + len(CHANNELS) + st.dim)
+        self._lo, self._hi = CLIP_SCALED
         self.reset()
 
     def reset(self) -> None:
         self.started = False
-        self._u_hist = None
-        self._y_hist = None
 
     def start(self, us: np.ndarray, ys: np.ndarray) -> np.ndarray:
-        """(Re)start at the current sample from measured outputs ys (3,), scaled; returns ys."""
-        m = self.model
-        us = np.asarray(us, dtype=float)
-        ys = np.asarray(ys, dtype=float)
-        # Histories hold, per signal, [x(k), x(k-1), ...]: filled with the start value.
-        self._u_hist = np.repeat(us, m.u_depth_)
-        self._y_hist = np.repeat(ys, m.y_depth_)
-        self._y = ys.copy()
+        """(Re)start at the current sample from measured outputs ys (3,), scaled; returns ys.
+
+        The histories are filled as if the engine had sat at this sample's inputs and outputs.
+        """
+        n_u, n_y = len(INPUTS), len(CHANNELS)
+        src = self._src
+        src[:n_u] = us
+        src[n_u : n_u + n_y] = ys
+        for n, (kind, j, _) in enumerate(self.model.terms_):
+            src[n_u + n_y + n] = us[j] if kind == "u" else ys[j]
         self.started = True
-        return self._y
+        return src[n_u : n_u + n_y].copy()
 
     def step(self, us: np.ndarray) -> np.ndarray:
-        """Prediction y(k) (3,), scaled, from scaled inputs u(k) and the model's own past."""
-        m = self.model
-        ud = m.u_depth_
-        uh = self._u_hist
-        if ud > 1:
-            uh[1:] = uh[:-1].copy()
-        uh[0::ud] = us
-        z = np.concatenate((uh[m._u_pos], self._y_hist[m._y_pos]))
-        out = self.stack.one(z)
-        y = self._y + out if m.incremental_ else out
-        np.clip(y, CLIP_SCALED[0], CLIP_SCALED[1], out=y)
-        yd = m.y_depth_
-        yh = self._y_hist
-        if yd > 1:
-            yh[1:] = yh[:-1].copy()
-        yh[0::yd] = y
-        self._y = y
-        return y
+        """Prediction y(k) (3,), scaled, from scaled inputs u(k) (2,) and the model's own past."""
+        src = self._src
+        src[0:2] = us
+        z = src[self._gather]
+        w = self._w
+        d = self._D
+        np.multiply(z, z, out=w[:d])
+        w[d : 2 * d] = z
+        q = self._M @ w
+        k = self._K
+        out = self._Gt @ np.exp(q[:k]) + q[k:]
+        if self._incr:
+            out += src[2:5]
+        np.minimum(np.maximum(out, self._lo, out=out), self._hi, out=out)
+        src[2:5] = out
+        src[5:] = z
+        return out
 
     def run_scaled(self, us: np.ndarray, ys0: np.ndarray) -> np.ndarray:
         """Free-run over scaled inputs us (N, 2) from scaled start outputs ys0 (3,)."""
@@ -358,6 +374,7 @@ class FreeRunner:
         if n == 0:
             return out
         out[0] = self.start(us[0], ys0)
+        step = self.step
         for k in range(1, n):
-            out[k] = self.step(us[k])
+            out[k] = step(us[k])
         return out

@@ -111,6 +111,9 @@ class Diagnoser:
         self._count = 0
         self._runner = model.runner()
         self._det = ResidualDetector(detector)
+        if classifier is not None:
+            self._cM, self._cGt, self._cb = classifier._M, classifier._Gt, classifier._b
+            self._cw = np.ones(7)
         self.reset()
 
     # -- files ----------------------------------------------------------------------------------
@@ -163,12 +166,14 @@ class Diagnoser:
         self._count += 1
         detected = alarm and not warming
         if self.classifier is not None:
-            raw = self.classifier.predict_one_raw(np.array((e0, e1, e2)))
+            w = self._cw
+            w[0], w[1], w[2], w[3], w[4], w[5] = e0 * e0, e1 * e1, e2 * e2, e0, e1, e2
+            raw = self._cGt @ np.exp(self._cM @ w) + self._cb
             x = self.class_filter_x
             co = self._co = (1.0 - x) * raw + x * self._co
-            best = int(co.argmax())
-            conf = float(co[best])
             outs = tuple(co.tolist())
+            conf = max(outs)
+            best = outs.index(conf)
         else:
             conf, best, outs = 0.0, 0, (0.0,) * len(FAULTS)
         if detected and conf >= (self.classifier.threshold if self.classifier else math.inf):
