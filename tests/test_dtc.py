@@ -554,3 +554,73 @@ def test_docs_table_matches_code():
     assert m.group(1) == dtc_table_markdown(), (
         "docs/dtcs.md is stale: paste the output of `python -m diagd.dtc` between the markers"
     )
+
+
+# -- random operation sequences ----------------------------------------------------------------
+OPS = st.one_of(
+    st.tuples(
+        st.just("samples"),
+        st.integers(1, 60),
+        st.sampled_from((*FAULTS, NO_FAULT, NO_FAULT, "bogus")),
+        st.booleans(),
+    ),
+    st.tuples(st.sampled_from(("cycle", "end", "lost", "restored", "restart"))),
+    st.tuples(st.just("clear"), st.sampled_from((GROUP_ALL, GROUP_EMISSIONS, MAP, U0401))),
+    st.tuples(st.just("frames"), st.integers(0, 3), st.integers(0, 2), st.integers(1, 60)),
+)
+PERSISTED = ("status", "occurrence", "aging", "failed_cycles", "snapshot")
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(OPS, min_size=1, max_size=30))
+def test_random_operations_keep_invariants_and_the_store_in_step(tmp_path_factory, ops):
+    path = tmp_path_factory.mktemp("dtc") / "dtc.sqlite3"
+    store = DtcStore(path)
+    mgr = DtcManager(store)
+    drv = Driver(mgr)
+    acc = rej = 0
+    for op in ops:
+        t = drv.i * SAMPLE_TIME_S
+        if op[0] == "samples":
+            _, n, fault, warm = op
+            changes = drv.run(n, fault, warming_up=warm and fault != "bogus")
+        elif op[0] == "cycle":
+            changes = mgr.start_operation_cycle(t)
+        elif op[0] == "end":
+            changes = mgr.end_operation_cycle(t)
+        elif op[0] == "lost":
+            changes = mgr.communication_lost(t)
+        elif op[0] == "restored":
+            changes = mgr.communication_restored(t)
+        elif op[0] == "clear":
+            changes = mgr.clear(op[1], t)
+        elif op[0] == "frames":
+            changes = []
+            for _ in range(op[3]):
+                acc, rej = acc + op[1], rej + op[2]
+                changes += mgr.frame_stats(drv.i * SAMPLE_TIME_S, acc, rej)
+                drv.i += 1
+        else:  # restart: what was saved is what comes back
+            before = mgr.records()
+            store.close()
+            store = DtcStore(path)
+            mgr = DtcManager(store)
+            drv.mgr = mgr
+            for a, b in zip(before, mgr.records(), strict=True):
+                assert [getattr(a, f) for f in PERSISTED] == [getattr(b, f) for f in PERSISTED]
+            changes = []
+        for c in changes:
+            assert c.old_status != c.new_status or c.what == ("cleared",)
+            check_invariants(c.new_status)
+        saved = store.load_dtcs()
+        for r in mgr.records():
+            check_invariants(r.status)
+            assert -128 <= r.fdc <= 127 and 0 <= r.occurrence <= 255
+            assert (r.snapshot is None) == (r.occurrence == 0)
+            if r.dtc in saved:  # never-changed DTCs have no row yet
+                s = saved[r.dtc]
+                assert [getattr(s, f) for f in PERSISTED] == [getattr(r, f) for f in PERSISTED]
+            else:
+                assert r.status == 0x50 and r.occurrence == 0
+    assert mgr.persist_errors == 0
+    store.close()
