@@ -267,6 +267,36 @@ class SampleArrays:
         return cls(**out)
 
 
+def _sample_maker():
+    """A fast Sample constructor: the slot descriptors, skipping frozen ``__setattr__``.
+
+    The frozen dataclass ``__init__`` costs about twice as much, and a replay makes one Sample
+    per 20 ms of log. Falls back to the constructor if Sample ever stops using slots.
+    """
+    names = [f.name for f in fields(Sample)]
+    if names != list(_ARRAY_DTYPES)[:7] or not all(
+        type(Sample.__dict__.get(n)).__name__ == "member_descriptor" for n in names
+    ):
+        return Sample
+    s0, s1, s2, s3, s4, s5, s6 = (Sample.__dict__[n].__set__ for n in names)
+    new = object.__new__
+
+    def make(time_s, counter, map_kpa, mat_degc, speed_rpm, throttle_deg, fuel_gps):
+        o = new(Sample)
+        s0(o, time_s)
+        s1(o, counter)
+        s2(o, map_kpa)
+        s3(o, mat_degc)
+        s4(o, speed_rpm)
+        s5(o, throttle_deg)
+        s6(o, fuel_gps)
+        return o
+
+    return make
+
+
+_make_sample = _sample_maker()
+
 # --------------------------------------------------------------------------- DBC layout
 
 
@@ -290,8 +320,9 @@ class _FrameLayout:
     length: int
     data_id: int
     signals: tuple[_Signal, ...]
-    unpack: Any  # struct.Struct.unpack_from of the signals' raw values, in signals order
+    unpack: Any  # struct.Struct.unpack of the signals' raw values, in signals order
     np_dtype: np.dtype
+    conv: tuple[tuple[float, float, float, float], ...]  # (scale, offset, low, high) per signal
 
 
 def _compile_layout(
@@ -377,6 +408,7 @@ def _compile_layout(
         signals=tuple(sigs),
         unpack=st.unpack,
         np_dtype=dtype,
+        conv=tuple((s.scale, s.offset, s.low, s.high) for s in sigs),
     )
 
 
@@ -469,8 +501,12 @@ class FrameDecoder:
 
     def feed(self, msg) -> Sample | None:
         """Check one ``can.Message``; return a Sample when it completes one, else None."""
-        self._stats.frames += 1
+        stats = self._stats
+        stats.frames += 1
         try:
+            if msg.arbitration_id not in self._layouts and not msg.is_error_frame:
+                stats.ignored += 1  # the common case on a busy bus, kept short
+                return None
             return self._feed(
                 msg.arbitration_id,
                 msg.data,
@@ -553,11 +589,11 @@ class FrameDecoder:
                 f"{layout.name} E2E CRC 0x{data[0]:02X}, expected 0x{crc:02X} "
                 f"(data ID 0x{layout.data_id:02X})",
             )
-        raws = layout.unpack(data)
         values = []
-        for s, raw in zip(layout.signals, raws, strict=True):
-            v = raw * s.scale + s.offset
-            if not (s.low <= v <= s.high):
+        for (scale, offset, low, high), raw in zip(layout.conv, layout.unpack(data), strict=False):
+            v = raw * scale + offset
+            if not low <= v <= high:
+                s = layout.signals[len(values)]
                 return self._reject(
                     "range",
                     fid,
@@ -589,7 +625,7 @@ class FrameDecoder:
                 stats.accepted += 2
                 stats.samples += 1
                 m, a, sp = pend[2]
-                return Sample(t, counter, m, a, sp, values[0], values[1])
+                return _make_sample(t, counter, m, a, sp, values[0], values[1])
             self._unpaired_airpath(pend)
         return self._reject(
             "unpaired",

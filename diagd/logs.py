@@ -64,7 +64,7 @@ _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 # careful parser, which names the problem. ASCII-only classes: \d and \S would let Unicode in.
 _FAST_RE = re.compile(
     r"\(([0-9]+(?:\.[0-9]+)?)\) ([!-~]+) "
-    r"(?:([0-7][0-9A-Fa-f]{2})|([01][0-9A-Fa-f]{7}))#((?:[0-9A-Fa-f]{2}){0,8})(?: [RrTt])?"
+    r"(?:([0-7][0-9A-Fa-f]{2})|([01][0-9A-Fa-f]{7}))#((?:[0-9A-Fa-f]{2}){0,8})(?: ([RrTt]))?"
 )
 _TS_RE = re.compile(r"\(([0-9]+(?:\.[0-9]+)?)\)")
 _HEX_RE = re.compile(r"[0-9A-Fa-f]*")
@@ -443,9 +443,26 @@ def iter_log_frames(
         return
     name = _source_name(source)
     lines, close = _candump_lines(source)
+    fast = _FAST_RE.fullmatch
+    message = can.Message
+    fromhex = bytes.fromhex
+    n_lines = n_frames = n_skipped = 0
     try:
         for line_no, line in enumerate(lines, 1):
-            stats.lines += 1
+            n_lines += 1
+            m = fast(line.rstrip())
+            if m is not None:  # a classic data frame: build the Message directly
+                ts_s, ch, std_id, ext_id, hex_s, rt = m.groups()
+                n_frames += 1
+                yield message(
+                    timestamp=float(ts_s),
+                    arbitration_id=int(std_id or ext_id, 16),
+                    is_extended_id=std_id is None,
+                    channel=int(ch) if ch.isdigit() else ch,
+                    data=fromhex(hex_s),
+                    is_rx=rt is None or rt in "Rr",
+                )
+                continue
             try:
                 rec = _parse_line(line)
             except _Bad as exc:
@@ -454,11 +471,14 @@ def iter_log_frames(
                 )
                 continue
             if rec is None:
-                stats.skipped += 1
+                n_skipped += 1
                 continue
-            stats.frames += 1
+            n_frames += 1
             yield _message(rec)
     finally:
+        stats.lines += n_lines
+        stats.frames += n_frames
+        stats.skipped += n_skipped
         close()
 
 
@@ -530,7 +550,7 @@ def _candump_chunks(
             n_lines += 1
             m = fast(line.rstrip())
             if m is not None:
-                ts_s, _ch, std_id, ext_id, hex_s = m.groups()
+                ts_s, _ch, std_id, ext_id, hex_s, _rt = m.groups()
                 ts.append(float(ts_s))
                 if std_id is not None:
                     ids.append(int(std_id, 16))
