@@ -1347,7 +1347,7 @@ class FunctionalConnection(BaseConnection):
         pass
 
 
-class Tester:
+class UdsTester:
     """A udsoncan tester on a bus and notifier: ``.client`` (physical) and ``.functional``
     (functional requests, answers on the physical response ID). Context manager."""
 
@@ -1378,7 +1378,7 @@ class Tester:
         )
         self.functional = udsoncan.client.Client(self.functional_connection, config=dict(ccfg))
 
-    def open(self) -> Tester:
+    def open(self) -> UdsTester:
         self.client.open()  # starts the shared ISO-TP stack
         self.functional_connection.opened = True
         return self
@@ -1387,7 +1387,7 @@ class Tester:
         self.functional_connection.close()
         self.client.close()
 
-    def __enter__(self) -> Tester:
+    def __enter__(self) -> UdsTester:
         return self.open()
 
     def __exit__(self, *exc: object) -> None:
@@ -1423,7 +1423,7 @@ __all__ = [
     "FunctionalConnection",
     "Nrc",
     "Reply",
-    "Tester",
+    "UdsTester",
     "UdsConfig",
     "UdsHandler",
     "UdsServer",
