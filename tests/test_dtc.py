@@ -575,7 +575,7 @@ PERSISTED = ("status", "occurrence", "aging", "failed_cycles", "snapshot")
 @given(st.lists(OPS, min_size=1, max_size=30))
 def test_random_operations_keep_invariants_and_the_store_in_step(tmp_path_factory, ops):
     path = tmp_path_factory.mktemp("dtc") / "dtc.sqlite3"
-    store = DtcStore(path)
+    store = DtcStore(path, synchronous="NORMAL")  # logic under test, not fsync: keep it quick
     mgr = DtcManager(store)
     drv = Driver(mgr)
     acc = rej = 0
@@ -603,7 +603,7 @@ def test_random_operations_keep_invariants_and_the_store_in_step(tmp_path_factor
         else:  # restart: what was saved is what comes back
             before = mgr.records()
             store.close()
-            store = DtcStore(path)
+            store = DtcStore(path, synchronous="NORMAL")
             mgr = DtcManager(store)
             drv.mgr = mgr
             for a, b in zip(before, mgr.records(), strict=True):

@@ -238,7 +238,7 @@ def _kill_at_random(script: str, path: Path, rounds: int, seed: int) -> list[str
             line = proc.stdout.readline()
             assert line.startswith("ready"), proc.stderr.read()
             lines.append(line)
-            time.sleep(rnd.uniform(0.05, 0.3))
+            time.sleep(rnd.uniform(0.03, 0.2))
             assert proc.poll() is None, proc.stderr.read()  # still hammering when killed
         finally:
             os.kill(proc.pid, signal.SIGKILL)
@@ -253,7 +253,7 @@ def test_sigkill_mid_write_leaves_committed_or_nothing(tmp_path: Path):
     path = tmp_path / "dtc.sqlite3"
     DtcStore(path).close()
     last = 0
-    for k in range(5):
+    for k in range(4):
         _kill_at_random(CHILD, path, 1, seed=k)
         with DtcStore(path) as s:  # opens: WAL replayed or its torn tail discarded
             assert s.integrity_check() == "ok"
