@@ -97,7 +97,12 @@ def test_two_processes_over_udp_multicast_then_sigterm(tmp_path):
     confirmed = {
         e["code"] for e in events if e["event"] == "dtc_status" and "confirmed" in e["what"]
     }
-    assert confirmed == {"P0106"}
+    # U0100 may follow the end of the run (the ECU stopped sending before SIGTERM arrived),
+    # but never before the last sample.
+    assert confirmed - {"U0100"} == {"P0106"}
+    lost = [i for i, e in enumerate(events) if e["event"] == "communication_lost"]
+    last_dtc = max(i for i, e in enumerate(events) if e["event"] in ("isolation", "detection"))
+    assert all(i > last_dtc for i in lost)
     # SIGTERM flushed the store: the confirmed DTC is there for the next start.
     store = DtcStore(store_path)
     try:
