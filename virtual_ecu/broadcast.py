@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import can
@@ -59,14 +60,28 @@ def broadcast(
     stats = BroadcastStats()
     enc = FrameEncoder()
     period = scenario.sample_time / speed if speed is not None else 0.0
-    t0 = time.monotonic()
+    # the next loop is simulated in the background so that a loop boundary does not stall pacing
+    pool = ThreadPoolExecutor(max_workers=1) if loop else None
+    try:
+        return _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool):
     consecutive = 0
     i = 0
+    sc = scenario
+    result = simulate(sc)
+    t0 = time.monotonic()  # after the first simulation: sample 0 is due now
     while True:
-        sc = scenario.with_seed(scenario.seed + i) if i else scenario
         if on_loop is not None:
             on_loop(i, sc)
-        result = simulate(sc)
+        upcoming = None
+        if pool is not None:
+            nxt = scenario.with_seed(scenario.seed + i + 1)
+            upcoming = (nxt, pool.submit(simulate, nxt))
         for _k, ap, ac in iter_payloads(result, enc, first_sample=stats.samples):
             if speed is not None:
                 due = t0 + stats.samples * period
@@ -97,5 +112,7 @@ def broadcast(
             stats.samples += 1
         stats.loops += 1
         i += 1
-        if not loop:
+        if upcoming is None:
             return stats
+        sc, fut = upcoming
+        result = fut.result()

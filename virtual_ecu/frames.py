@@ -105,7 +105,14 @@ class FrameEncoder:
         )
 
     def _raw(self, c: _SignalCodec, value: float) -> int:
-        raw = round((value - c.offset) / c.scale) if value == value else c.raw_min
+        # compare in physical units first: inf and NaN must not reach round()
+        if not value >= c.phys_min:  # also NaN
+            self.clipped += 1
+            return c.raw_min
+        if value > c.phys_max:
+            self.clipped += 1
+            return c.raw_max
+        raw = round((value - c.offset) / c.scale)
         if raw < c.raw_min:
             self.clipped += 1
             return c.raw_min

@@ -93,14 +93,36 @@ def fault_arrays(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return kind, mag
 
 
-def simulate(scenario: Scenario, params: Params = SET_A, substeps: int = 4) -> SimResult:
-    """Simulate ``scenario``: returns the broadcast samples, the ground truth and the true engine."""
+def simulate(
+    scenario: Scenario,
+    params: Params = SET_A,
+    substeps: int = 4,
+    throttle_deg: np.ndarray | None = None,
+) -> SimResult:
+    """Simulate ``scenario``: returns the broadcast samples, the ground truth and the true engine.
+
+    ``throttle_deg`` (deg, one value per sample) replaces the throttle RAS, e.g. for step tests
+    or constant-throttle runs; everything else (fuel, noise, faults) still follows the scenario.
+    ``substeps`` RK4 steps per sample: 4 keeps the broadcast channels within 0.1 % of a
+    40-substep reference (tests/test_mvem.py); fewer are faster but not accurate.
+    """
     sc = scenario
     n_samp = sc.samples
     ts = sc.sample_time
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
     s_thr, s_fuel, s_noise = np.random.SeedSequence(sc.seed).spawn(3)
     holds = _hold_samples(sc)
     throttle = ras(np.random.default_rng(s_thr), n_samp, *sc.throttle_deg, holds)
+    if throttle_deg is not None:
+        given = np.asarray(throttle_deg, dtype=float)
+        if given.shape != (n_samp,) or not np.all(np.isfinite(given)):
+            raise ValueError(
+                f"throttle_deg must be {n_samp} finite values, got shape {given.shape}"
+            )
+        if given.min() < 0.0 or given.max() > 90.0:
+            raise ValueError("throttle_deg must lie in 0..90 deg")
+        throttle = given
     rng_fuel = np.random.default_rng(s_fuel)
     if sc.fuel == "ras":
         fuel_ras_kgps = ras(rng_fuel, n_samp, *sc.fuel_gps, holds) * 1e-3
