@@ -13,11 +13,13 @@ What is stored:
 Durability: every ``save`` is one transaction (``BEGIN IMMEDIATE`` ... ``COMMIT``), so a reader
 only ever sees all rows of a save or none of them. WAL mode makes a commit an append to the
 ``-wal`` file; a process killed with SIGKILL mid-write leaves at most an uncommitted tail that
-SQLite discards on the next open. That already holds with ``synchronous=NORMAL`` (the OS keeps
-the written pages after the process dies); we use ``synchronous=FULL`` (an fsync per commit) so
-that a committed status change survives a power loss as well, as an ECU's NVM would. Saves
-happen only on status changes (a handful per fault), so the fsync costs nothing that matters
-(``bench/``-style figure: see docs/dtcs.md).
+SQLite discards on the next open, and every commit that returned is kept, because its pages are
+in the OS page cache, which outlives the process. That is why ``synchronous=NORMAL`` (the
+default) is enough against ``kill -9``: FULL adds an fsync per commit, which only matters for an
+OS crash or power cut (with NORMAL the last commits may then roll back, still consistently), and
+that fsync sits in the diagnosis thread: measured 0.7-5 ms per status change on this shared disk
+(40 ms worst) against 0.3 ms. ``synchronous="FULL"`` is there for deployments that want it;
+`close` checkpoints the WAL into the main file, so a clean stop is durable either way.
 """
 
 from __future__ import annotations
@@ -136,7 +138,7 @@ class DtcStore:
     present but out of range are skipped by `load_dtcs` and described in `load_problems`.
     """
 
-    def __init__(self, path: str | Path | None = None, *, synchronous: str = "FULL") -> None:
+    def __init__(self, path: str | Path | None = None, *, synchronous: str = "NORMAL") -> None:
         if synchronous.upper() not in ("NORMAL", "FULL", "EXTRA"):
             raise ValueError(f"synchronous must be NORMAL, FULL or EXTRA, not {synchronous!r}")
         self.path = Path(path) if path is not None else default_store_path()

@@ -73,10 +73,10 @@ def test_round_trip_and_schema_marker(tmp_path: Path):
 
 def test_synchronous_mode_applied(tmp_path: Path):
     s = DtcStore(tmp_path / "a.sqlite3")
-    assert s._conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    assert s._conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
     s.close()
-    s = DtcStore(tmp_path / "b.sqlite3", synchronous="normal")
-    assert s._conn.execute("PRAGMA synchronous").fetchone()[0] == 1
+    s = DtcStore(tmp_path / "b.sqlite3", synchronous="full")
+    assert s._conn.execute("PRAGMA synchronous").fetchone()[0] == 2
     s.close()
     with pytest.raises(ValueError):
         DtcStore(tmp_path / "c.sqlite3", synchronous="OFF")
@@ -188,7 +188,7 @@ CHILD = textwrap.dedent(
     from diagd.store import DtcStore, StoredDtc
     sys.path.insert(0, sys.argv[2])
     from test_store import DTCS, row
-    store = DtcStore(sys.argv[1])
+    store = DtcStore(sys.argv[1], synchronous=sys.argv[3])
     n = store.load_state().get("n", 0)
     print("ready", n, flush=True)
     while True:
@@ -222,14 +222,16 @@ CHILD_MANAGER = textwrap.dedent(
 )
 
 
-def _kill_at_random(script: str, path: Path, rounds: int, seed: int) -> list[str]:
+def _kill_at_random(
+    script: str, path: Path, rounds: int, seed: int, sync: str = "NORMAL"
+) -> list[str]:
     """Run the child ``rounds`` times, SIGKILL it at a random moment, return its ready lines."""
     rnd = random.Random(seed)
     here = str(Path(__file__).resolve().parent)
     lines = []
     for _ in range(rounds):
         proc = subprocess.Popen(
-            [sys.executable, "-c", script, str(path), here],
+            [sys.executable, "-c", script, str(path), here, sync],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -249,12 +251,13 @@ def _kill_at_random(script: str, path: Path, rounds: int, seed: int) -> list[str
     return lines
 
 
-def test_sigkill_mid_write_leaves_committed_or_nothing(tmp_path: Path):
+@pytest.mark.parametrize("sync", ["NORMAL", "FULL"])
+def test_sigkill_mid_write_leaves_committed_or_nothing(tmp_path: Path, sync: str):
     path = tmp_path / "dtc.sqlite3"
     DtcStore(path).close()
     last = 0
-    for k in range(4):
-        _kill_at_random(CHILD, path, 1, seed=k)
+    for k in range(3):
+        _kill_at_random(CHILD, path, 1, seed=k, sync=sync)
         with DtcStore(path) as s:  # opens: WAL replayed or its torn tail discarded
             assert s.integrity_check() == "ok"
             rows = s.load_dtcs()
