@@ -799,6 +799,8 @@ class DtcManager:
         with self._lock:
             if isinstance(group, str):
                 group = encode_dtc(group)
+            if not isinstance(group, int) or isinstance(group, bool):
+                raise ValueError(f"DTC group {group!r} is not a 3-byte number")
             if group == GROUP_ALL:
                 targets = list(self._entries.values())
             elif group == GROUP_EMISSIONS:
@@ -806,7 +808,7 @@ class DtcManager:
             elif group in self._entries:
                 targets = [self._entries[group]]
             else:
-                raise ValueError(f"DTC group {group:#08x} is not supported")
+                raise ValueError(f"DTC group {group & 0xFFFFFFFF:#08x} is not supported")
             changes = []
             for e in targets:
                 if e.is_fresh():
@@ -836,7 +838,7 @@ class DtcManager:
                     dtc = encode_dtc(dtc)
                 except ValueError:
                     return None
-            e = self._entries.get(dtc)
+            e = self._entries.get(dtc) if isinstance(dtc, int) else None
             return e.record() if e is not None else None
 
     def by_status_mask(self, mask: int) -> list[DtcRecord]:

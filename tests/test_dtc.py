@@ -437,6 +437,10 @@ def test_clear_by_group_and_queries():
     assert mgr.record(U0100).confirmed
     with pytest.raises(ValueError, match="not supported"):
         mgr.clear(0x123456)
+    for junk in (b"\xff\xff\xff", None, -1, "P9999", 1.5):
+        with pytest.raises(ValueError):
+            mgr.clear(junk)
+    assert mgr.record(b"\x01\x06\x00") is None and mgr.record([1]) is None
     assert [c.code for c in mgr.clear("U0100")] == ["U0100"]
     assert mgr.count_by_status_mask(0xAF) == 0
     assert mgr.count_by_status_mask(TEST_NOT_COMPLETED_SINCE_LAST_CLEAR) == 7  # all fresh
