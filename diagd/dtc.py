@@ -593,7 +593,9 @@ class DtcManager:
     def frame_stats(self, time_s: float, accepted: int, rejected: int) -> list[DtcChange]:
         """U0401 test from the decoder's CUMULATIVE frame counters (accepted and rejected since
         the daemon started). The ratio rejected / (accepted + rejected) over the last
-        ``window_s`` decides; a counter that goes backwards (restart) starts a new baseline."""
+        ``window_s`` decides; a counter that goes backwards (restart) starts a new baseline.
+        Call it at least once per window (each call's increment counts until its time_s leaves
+        the window, so calls a window apart judge about one to two windows of traffic)."""
         with self._lock:
             e = self._frames
             if e is None:

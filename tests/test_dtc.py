@@ -3,6 +3,7 @@ U0401, clearing, persistence across a restart and concurrent use. Real SQLite fi
 
 from __future__ import annotations
 
+import json
 import re
 import threading
 from pathlib import Path
@@ -366,6 +367,18 @@ def test_u0100_lost_and_restored_communication():
     ch = drv.run(1)  # a sample arrives: restored
     assert [c.what for c in ch if c.code == "U0100"] == [("healed", "warning_off")]
     assert mgr.communication_lost(10.0)[0].occurrence == 2
+    event = json.loads(json.dumps(ch[0].to_dict()))
+    assert (
+        event["code"] == "U0100"
+        and event["dtc"] == "C10000"
+        and event["what"] == ["healed", "warning_off"]
+    )
+    assert event["status_bits"] == [  # 0x2E
+        "testFailedThisOperationCycle",
+        "pendingDTC",
+        "confirmedDTC",
+        "testFailedSinceLastClear",
+    ]
     assert mgr.communication_restored(10.5)[0].new_status == 0x2E
 
 
