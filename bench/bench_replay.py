@@ -1,0 +1,121 @@
+"""Replay throughput: `diagd replay` (the whole diagnosis) beside `cantools decode` and python-can's
+`LogReader` alone, on the same candump log, in the same run. Prints frames/s and ratios.
+
+    .venv/bin/python bench/bench_replay.py [--samples N] [--repeat R]
+
+Aim (issue 4): diagd replay at least 5x faster than `cantools decode`.
+Each tool is timed as a whole command (process start included) and, for the two Python ones,
+also in-process, so start-up cost is visible separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import can
+
+from diagd.dbc import default_dbc_path
+
+BIN = Path(sys.executable).parent
+
+
+def best_of(fn, repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--samples", type=int, default=30000, help="samples in the log (2 frames each)")
+    ap.add_argument("--repeat", type=int, default=3, help="best of R runs")
+    args = ap.parse_args()
+
+    from virtual_ecu.record import record
+    from virtual_ecu.scenario import load_scenario
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-replay-"))
+    log = tmp / "run.log"
+    sc = load_scenario("paper")
+    sc = dataclasses.replace(sc, samples=args.samples, faults=())
+    record(sc, log)
+    n_frames = sum(1 for _ in log.open())
+    tiny = tmp / "tiny.log"
+    tiny.write_text("".join(log.open().readlines()[:2]))
+    print(f"log: {n_frames} frames ({args.samples} samples), {log.stat().st_size / 1e6:.1f} MB")
+    dbc = str(default_dbc_path())
+
+    def cantools_decode(path: Path) -> None:
+        with path.open() as fin:
+            subprocess.run(
+                [BIN / "cantools", "decode", dbc], stdin=fin, stdout=subprocess.DEVNULL, check=True
+            )
+
+    def diagd_replay(path: Path) -> None:
+        subprocess.run(
+            [BIN / "diagd", "replay", str(path), "--trace", str(tmp / "trace.csv"), "-q"],
+            check=True,
+        )
+
+    def logreader() -> None:
+        for _ in can.LogReader(str(log)):
+            pass
+
+    def replay_inprocess() -> None:
+        from diagd.commands.replay import register  # noqa: F401  (import cost outside timing)
+        from diagd.decoder import FrameDecoder
+        from diagd.dtc import DtcManager
+        from diagd.replay import replay
+        from diagd.session import DiagSession
+        from diagd.trace import TraceWriter
+
+        s = DiagSession(decoder=FrameDecoder(), diagnoser=DIAG, dtc=DtcManager())
+        DIAG.reset()
+        tw = TraceWriter(tmp / "trace2.csv")
+        replay([log], s, trace=tw)
+        tw.close()
+
+    from diagd.pipeline import Diagnoser
+
+    global DIAG
+    DIAG = Diagnoser.from_file()
+
+    rows = []
+    t_ct = best_of(lambda: cantools_decode(log), args.repeat)
+    t_ct0 = best_of(lambda: cantools_decode(tiny), args.repeat)
+    t_dr = best_of(lambda: diagd_replay(log), args.repeat)
+    t_dr0 = best_of(lambda: diagd_replay(tiny), args.repeat)
+    t_lr = best_of(logreader, args.repeat)
+    t_ri = best_of(replay_inprocess, args.repeat)
+    rows.append(("cantools decode (command)", t_ct, t_ct - t_ct0))
+    rows.append(("python-can LogReader alone (in-process)", t_lr, t_lr))
+    rows.append(("diagd replay --trace (command)", t_dr, t_dr - t_dr0))
+    rows.append(("diagd replay, in-process (no start-up)", t_ri, t_ri))
+    print(f"\n{'what':<42} {'wall s':>8} {'frames/s':>11} {'excl. start-up':>15}")
+    for name, t, t_net in rows:
+        net = n_frames / t_net if t_net > 0 else float("nan")
+        print(f"{name:<42} {t:8.3f} {n_frames / t:11,.0f} {net:15,.0f}")
+    print(
+        f"\ndiagd replay vs cantools decode: {t_ct / t_dr:.2f}x as commands, "
+        f"{(t_ct - t_ct0) / (t_dr - t_dr0):.2f}x excluding start-up "
+        f"(start-up: cantools {t_ct0:.2f} s, diagd {t_dr0:.2f} s)"
+    )
+    print(f"diagd replay vs LogReader alone: {t_lr / t_ri:.2f}x (in-process)")
+    return 0
+
+
+DIAG = None
+
+if __name__ == "__main__":
+    sys.exit(main())
