@@ -119,6 +119,7 @@ class LogStats:
     frames: int = 0  # frames produced
     skipped: int = 0  # blank lines and comments
     bad_lines: int = 0
+    vectorized: int = 0  # lines parsed by the vectorized route (the others line by line)
     bad_by_reason: dict[str, int] = field(default_factory=dict)
 
     def count_bad(self, code: str) -> None:
@@ -323,10 +324,11 @@ def _check_file(name: str) -> None:
 def _open_text(name: str) -> TextIO:
     _check_file(name)
     try:
-        # ASCII with replacement: a stray byte becomes U+FFFD and that line is reported bad
+        # A stray byte becomes U+FFFD and its line is reported bad; lines end at "\n" only,
+        # as in the block reader, so both count lines alike.
         if name.lower().endswith(".gz"):
-            return gzip.open(name, "rt", encoding="ascii", errors="replace")
-        return open(name, encoding="ascii", errors="replace")
+            return gzip.open(name, "rt", encoding="utf-8", errors="replace", newline="\n")
+        return open(name, encoding="utf-8", errors="replace", newline="\n")
     except OSError as exc:
         raise LogFileError(f"cannot open log file {name}: {exc.strerror or exc}") from exc
 
@@ -536,66 +538,238 @@ def _frame_arrays(ts, ids, flags, lengths, hexes, line_nos, source_index) -> Fra
 
 _ZERO16 = "0" * 16
 
+# Byte classes and hex values for the vectorized parser.
+_IS_DIGIT = np.zeros(256, dtype=bool)
+_IS_DIGIT[np.frombuffer(b"0123456789", np.uint8)] = True
+_HEX_VALUE = np.full(256, -1, dtype=np.int16)
+for _k, _c in enumerate(b"0123456789abcdef"):
+    _HEX_VALUE[_c] = _k
+for _k, _c in enumerate(b"ABCDEF", 10):
+    _HEX_VALUE[_c] = _k
+_IS_RT = np.zeros(256, dtype=bool)
+_IS_RT[np.frombuffer(b"RrTt", np.uint8)] = True
+_MIN_GROUP = 16  # lines of one length below this go the per-line way
+_MAX_TEMPLATES = 4  # layouts tried per line length
+_BLOCK_BYTES = 1 << 20
+
+
+def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Parse same-length lines laid out exactly like ``template`` (a ``_FAST_RE`` match).
+
+    ``rows`` is a (k, L) uint8 array of the lines. Returns which rows follow the template
+    byte for byte (same punctuation, channel and timestamp decimal point; digits where it has
+    digits, hex where it has hex) and their fields. The rest go the per-line way, so this is
+    only ever a faster route to what ``_FAST_RE`` would accept.
+    """
+    line = template.string.encode("ascii")
+    L = len(line)
+    t0, t1 = template.span(1)
+    std = template.group(3) is not None
+    i0, i1 = template.span(3 if std else 4)
+    d0, d1 = template.span(5)
+    rt = template.start(6) if template.group(6) is not None else -1
+    variable = np.zeros(L, dtype=bool)
+    ts_cols = np.array([c for c in range(t0, t1) if line[c] != 0x2E], dtype=np.int64)
+    variable[ts_cols] = True
+    variable[i0:i1] = True
+    variable[d0:d1] = True
+    if rt >= 0:
+        variable[rt] = True
+    fixed = np.flatnonzero(~variable)
+    ok = (rows[:, fixed] == np.frombuffer(line, np.uint8)[fixed]).all(axis=1)
+    digits = rows[:, ts_cols] - np.uint8(0x30)  # bytes below '0' wrap above 9
+    ok &= digits.max(axis=1) <= 9
+    # timestamp: all digits as one integer, then / 10**decimals; both exact below 2**53, so the
+    # quotient is the correctly rounded value, the same double as float(text)
+    weights = 10 ** np.arange(len(ts_cols) - 1, -1, -1, dtype=np.int64)
+    scaled = digits.astype(np.int64) @ weights
+    ok &= scaled < 2**53
+    id_hex = np.take(_HEX_VALUE, rows[:, i0:i1])
+    ok &= id_hex.min(axis=1) >= 0
+    ok &= (rows[:, i0] <= 0x37) if std else (rows[:, i0] <= 0x31)  # '7' / '1', as _FAST_RE
+    nbytes = (d1 - d0) // 2
+    if nbytes:
+        data_hex = np.take(_HEX_VALUE, rows[:, d0:d1])
+        ok &= data_hex.min(axis=1) >= 0
+    if rt >= 0:
+        ok &= _IS_RT[rows[:, rt]]
+    k = int(np.count_nonzero(ok))
+    decimals = (t1 - 1 - line.index(b".", t0, t1)) if b"." in line[t0:t1] else 0
+    ts = scaled[ok].astype(np.float64) / 10.0**decimals
+    ids = id_hex[ok] @ (16 ** np.arange(i1 - i0 - 1, -1, -1, dtype=np.int64))
+    data = np.zeros((k, 8), dtype=np.uint8)
+    if nbytes:
+        dv = data_hex[ok].reshape(k, nbytes, 2)
+        data[:, :nbytes] = dv[:, :, 0] * 16 + dv[:, :, 1]
+    return ok, {
+        "ts": ts,
+        "ids": ids,
+        "flags": np.full(k, 0 if std else FLAG_EXTENDED, dtype=np.int64),
+        "lengths": np.full(k, nbytes, dtype=np.int64),
+        "data": data,
+    }
+
+
+def _ts_digits_ok(template: re.Match) -> bool:
+    # digits must fit an int64 (and the value 2**53, checked per row)
+    return len(template.group(1).replace(".", "")) <= 18
+
+
+def _parse_block(
+    buf: bytes,
+    line_no0: int,
+    errors: str,
+    name: str,
+    source_index: int,
+    on_bad: OnBad | None,
+    strict: bool,
+    stats: LogStats,
+) -> FrameArrays:
+    """All frames of a block of whole lines (``line_no0``: number of its first line)."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    ends = np.flatnonzero(a == 0x0A)
+    if a.shape[0] and a[-1] != 0x0A:
+        ends = np.append(ends, a.shape[0])
+    n = ends.shape[0]
+    starts = np.empty(n, dtype=np.int64)
+    if n:
+        starts[0] = 0
+        starts[1:] = ends[:-1] + 1
+    cr = np.zeros(n, dtype=bool)
+    nonempty = ends > starts
+    cr[nonempty] = a[ends[nonempty] - 1] == 0x0D
+    stops = ends - cr
+    lens = stops - starts
+    done = np.zeros(n, dtype=bool)
+    ts = np.zeros(n, dtype=np.float64)
+    ids = np.zeros(n, dtype=np.int64)
+    flags = np.zeros(n, dtype=np.int64)
+    lengths = np.zeros(n, dtype=np.int64)
+    data = np.zeros((n, 8), dtype=np.uint8)
+    fast = _FAST_RE.fullmatch
+    values, counts = np.unique(lens, return_counts=True)
+    for L in values[(counts >= _MIN_GROUP) & (values >= 10)].tolist():
+        rows_idx = np.flatnonzero(lens == L)
+        # row gather through a sliding window: one L-byte copy per line, no index matrix
+        rows = np.lib.stride_tricks.sliding_window_view(a, L)[starts[rows_idx]]
+        for _ in range(_MAX_TEMPLATES):
+            if rows_idx.shape[0] < _MIN_GROUP:
+                break
+            template = None
+            for j in range(min(8, rows_idx.shape[0])):
+                m = fast(rows[j].tobytes().decode("ascii", "replace"))
+                if m is not None and _ts_digits_ok(m):
+                    template = m
+                    break
+            if template is None:
+                break
+            ok, f = _parse_fixed(rows, template)
+            hit = rows_idx[ok]
+            stats.vectorized += hit.shape[0]
+            done[hit] = True
+            ts[hit] = f["ts"]
+            ids[hit] = f["ids"]
+            flags[hit] = f["flags"]
+            lengths[hit] = f["lengths"]
+            data[hit] = f["data"]
+            if ok.all():
+                break
+            rows_idx, rows = rows_idx[~ok], rows[~ok]
+    keep = done.copy()
+    skipped = 0
+    for i in np.flatnonzero(~done).tolist():
+        line = buf[starts[i] : stops[i]].decode("utf-8", errors)
+        try:
+            rec = _parse_line(line)
+        except _Bad as exc:
+            _report(
+                BadLine(name, line_no0 + i, _shown(line), str(exc), exc.code), on_bad, strict, stats
+            )
+            continue
+        if rec is None:
+            skipped += 1
+            continue
+        keep[i] = True
+        ts[i] = rec.timestamp
+        ids[i] = rec.frame_id
+        flags[i] = rec.flags
+        lengths[i] = len(rec.data)
+        d = rec.data[:8]
+        data[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+    stats.lines += n
+    stats.skipped += skipped
+    idx = np.flatnonzero(keep)
+    return FrameArrays(
+        frame_id=ids[idx],
+        data=data[idx],
+        length=lengths[idx],
+        flags=flags[idx],
+        time_s=ts[idx],
+        line_no=idx + line_no0,
+        source=np.full(idx.shape[0], source_index, dtype=np.int64),
+    )
+
+
+def _candump_blocks(source) -> tuple[Iterator[bytes], str, Callable[[], None]]:
+    """Blocks of whole lines (bytes) from a candump source, the decode error mode, a closer."""
+    if isinstance(source, (str, os.PathLike)) and os.fspath(source) != STDIN:
+        name = os.fspath(source)
+        _check_file(name)
+        try:
+            f = gzip.open(name, "rb") if name.lower().endswith(".gz") else open(name, "rb")  # noqa: SIM115
+        except OSError as exc:
+            raise LogFileError(f"cannot open log file {name}: {exc.strerror or exc}") from exc
+        return _byte_blocks(f.read), "replace", f.close
+    stream = sys.stdin if isinstance(source, (str, os.PathLike)) else source  # "-" or a stream
+    buffer = getattr(stream, "buffer", None)
+    if buffer is not None and hasattr(buffer, "read"):
+        return _byte_blocks(buffer.read), "replace", lambda: None
+    if isinstance(stream, io.IOBase) and not isinstance(stream, io.TextIOBase):
+        raise LogError("candump streams must be opened in text mode")
+
+    def read_text(n: int) -> bytes:
+        # text streams: keep every character through the round trip for the bad-line text
+        return stream.read(n).encode("utf-8", "surrogatepass")
+
+    return _byte_blocks(read_text), "surrogatepass", lambda: None
+
+
+def _byte_blocks(read: Callable[[int], bytes]) -> Iterator[bytes]:
+    rest = b""
+    while True:
+        chunk = read(_BLOCK_BYTES)
+        if not chunk:
+            if rest:
+                yield rest
+            return
+        chunk = rest + chunk
+        cut = chunk.rfind(b"\n") + 1
+        if cut == 0:
+            rest = chunk
+            continue
+        rest = chunk[cut:]
+        yield chunk[:cut]
+
 
 def _candump_chunks(
     source, source_index: int, chunk: int, on_bad: OnBad | None, strict: bool, stats: LogStats
 ) -> Iterator[FrameArrays]:
     name = _source_name(source)
-    lines, close = _candump_lines(source)
-    fast = _FAST_RE.fullmatch
-    ts, ids, flags, lengths, hexes, line_nos = [], [], [], [], [], []
-    n_lines = n_skipped = 0
+    blocks, errors, close = _candump_blocks(source)
+    line_no = 1
     try:
-        for line_no, line in enumerate(lines, 1):
-            n_lines += 1
-            m = fast(line.rstrip())
-            if m is not None:
-                ts_s, _ch, std_id, ext_id, hex_s, _rt = m.groups()
-                ts.append(float(ts_s))
-                if std_id is not None:
-                    ids.append(int(std_id, 16))
-                    flags.append(0)
-                else:
-                    ids.append(int(ext_id, 16))
-                    flags.append(FLAG_EXTENDED)
-                if len(hex_s) == 16:
-                    lengths.append(8)
-                    hexes.append(hex_s)
-                else:
-                    lengths.append(len(hex_s) >> 1)
-                    hexes.append((hex_s + _ZERO16)[:16])
-                line_nos.append(line_no)
-            else:
-                try:
-                    rec = _parse_line(line)
-                except _Bad as exc:
-                    _report(
-                        BadLine(name, line_no, _shown(line), str(exc), exc.code),
-                        on_bad,
-                        strict,
-                        stats,
-                    )
-                    continue
-                if rec is None:
-                    n_skipped += 1
-                    continue
-                ts.append(rec.timestamp)
-                ids.append(rec.frame_id)
-                flags.append(rec.flags)
-                lengths.append(len(rec.data))
-                hexes.append((rec.data[:8].hex() + _ZERO16)[:16])
-                line_nos.append(line_no)
-            if len(ids) >= chunk:
-                stats.frames += len(ids)
-                yield _frame_arrays(ts, ids, flags, lengths, hexes, line_nos, source_index)
-                ts, ids, flags, lengths, hexes, line_nos = [], [], [], [], [], []
+        for buf in blocks:
+            frames = _parse_block(buf, line_no, errors, name, source_index, on_bad, strict, stats)
+            line_no += buf.count(b"\n") + (0 if buf.endswith(b"\n") else 1)
+            stats.frames += len(frames)
+            for k in range(0, len(frames), chunk):
+                yield frames if len(frames) <= chunk else _slice(frames, k, k + chunk)
     finally:
-        stats.lines += n_lines
-        stats.skipped += n_skipped
         close()
-    if ids:
-        stats.frames += len(ids)
-        yield _frame_arrays(ts, ids, flags, lengths, hexes, line_nos, source_index)
+
+
+def _slice(frames: FrameArrays, a: int, b: int) -> FrameArrays:
+    return FrameArrays(*(getattr(frames, f)[a:b] for f in FrameArrays.__dataclass_fields__))
 
 
 def _message_chunks(

@@ -412,3 +412,95 @@ def test_chunked_equals_whole(tmp_path):
     assert joined.to_samples() == whole.to_samples()
     assert np.array_equal(joined.frame_index, whole.frame_index)
     assert dec.stats == st_whole.decoder
+
+
+# ----------------------------------------------------------------------------- vectorized route
+
+
+def _random_lines(rng: random.Random, n: int) -> list[str]:
+    """candump lines of many layouts, runs long enough for the vectorized route, some bad."""
+    lines = []
+    t = 9.9  # crosses 9.99 -> 10.00: the timestamp gets wider
+    while len(lines) < n:
+        layout = (
+            rng.choice(["vcan0", "can1", "0"]),
+            rng.random() < 0.3,  # extended
+            rng.randrange(9),  # data length
+            rng.choice(["", " R", " T", " r"]),
+            rng.choice([6, 3, 0]),  # decimals
+            rng.random() < 0.1,  # CRLF
+        )
+        ch, ext, nb, suffix, dec, crlf = layout
+        for _ in range(rng.randrange(1, 60)):
+            t += rng.uniform(0, 0.3)
+            fid = rng.randrange(0x20000000 if ext else 0x800)
+            fid_s = f"{fid:08X}" if ext else f"{fid:03x}"
+            data = bytes(rng.randrange(256) for _ in range(nb)).hex()
+            data = data.upper() if rng.random() < 0.5 else data
+            ts = f"{t:.{dec}f}" if dec else f"{int(t)}"
+            line = f"({ts}) {ch} {fid_s}#{data}{suffix}"
+            r = rng.random()
+            if r < 0.03:  # damage one character
+                k = rng.randrange(len(line))
+                line = line[:k] + rng.choice("xG#(). 9\u00e9\t") + line[k + 1 :]
+            elif r < 0.04:
+                line = ""
+            lines.append(line + ("\r" if crlf else ""))
+    return lines
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_vectorized_route_equals_line_by_line(tmp_path, seed):
+    rng = random.Random(seed)
+    path = tmp_path / "many.log"
+    path.write_text("\n".join(_random_lines(rng, 3000)) + "\n", newline="")
+    bad_lines: list[BadLine] = []
+    msgs = list(iter_log_frames(path, on_bad=bad_lines.append))
+    bad_arrays: list[BadLine] = []
+    frames, stats = read_frames(path, on_bad=bad_arrays.append)
+    assert stats.vectorized > 1500  # most lines took the fast route
+    assert bad_arrays == bad_lines and len(bad_lines) > 20
+    assert len(frames) == len(msgs)
+    assert frames.frame_id.tolist() == [m.arbitration_id for m in msgs]
+    assert frames.time_s.tolist() == [m.timestamp for m in msgs]  # bit-exact
+    assert frames.length.tolist() == [len(m.data) for m in msgs]
+    assert [bytes(r[:n]) for r, n in zip(frames.data, frames.length, strict=True)] == [
+        bytes(m.data) for m in msgs
+    ]
+    assert ((frames.flags & 8) != 0).tolist() == [m.is_extended_id for m in msgs]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    pos=st.integers(0, 60),
+    char=st.characters(codec="utf-8", exclude_characters="\n\r"),
+    copies=st.integers(17, 40),
+    which=st.integers(0, 39),
+    base=st.sampled_from(
+        [
+            "(1436509052.250713) vcan0 100#0011223344556677 R",
+            "(1436509052.250713) vcan0 1FFFFFFF#00112233",
+            "(12.5) can0 7FF#",
+            "(1436509052) vcan0 123#ab T",
+        ]
+    ),
+)
+def test_vectorized_route_accepts_exactly_what_the_line_parser_accepts(
+    pos, char, copies, which, base
+):
+    lines = [base] * copies
+    k = which % copies
+    p = pos % len(base)
+    lines[k] = base[:p] + char + base[p + 1 :]
+    text = "\n".join(lines) + "\n"
+    bad_a: list[BadLine] = []
+    frames, stats = read_frames(io.StringIO(text), on_bad=bad_a.append)
+    bad_b: list[BadLine] = []
+    msgs = list(iter_log_frames(io.StringIO(text), on_bad=bad_b.append))
+    assert stats.vectorized >= copies - 1
+    assert bad_a == bad_b
+    assert frames.frame_id.tolist() == [m.arbitration_id for m in msgs]
+    assert frames.time_s.tolist() == [m.timestamp for m in msgs]
+    assert [bytes(r[:n]) for r, n in zip(frames.data, frames.length, strict=True)] == [
+        bytes(m.data) for m in msgs
+    ]
