@@ -183,3 +183,28 @@ def test_throttle_override_checked():
         simulate(sc, throttle_deg=np.full(10, 95.0))
     with pytest.raises(ValueError, match="substeps"):
         simulate(sc, substeps=0)
+
+
+@pytest.mark.parametrize("throttle", [(0.0, 0.0), (90.0, 90.0), (0.0, 90.0)])
+@pytest.mark.parametrize(
+    "fuel, fuel_gps", [("ras", (0.01, 0.01)), ("ras", (6.5, 6.5)), ("feedforward", (0.5, 3.0))]
+)
+def test_extreme_settings_stay_finite_and_physical(throttle, fuel, fuel_gps):
+    sc = Scenario(
+        name="extreme",
+        samples=300,
+        throttle_deg=throttle,
+        fuel=fuel,
+        fuel_gps=fuel_gps,
+        hold_s=(0.02, 0.1),
+        faults=(
+            FaultSpec("air_leak", 50, 100, 0.9),
+            FaultSpec("injector", 100, 200, 1.0),  # no fuel at all
+            FaultSpec("speed_sensor", 200, 250, 1.0),
+        ),
+    )
+    r = simulate(sc)
+    for f in (*BROADCAST, *TRUE):
+        assert np.all(np.isfinite(getattr(r, f))), f
+    assert r.true_speed_rpm.min() >= 300.0 - 1e-9 and r.true_speed_rpm.max() <= 12_000.0
+    assert r.true_map_kpa.max() <= 101.3 + 1e-9 and r.true_map_kpa.min() > 0

@@ -206,11 +206,22 @@ def test_four_substeps_within_0_1_percent_of_fine_reference():
         assert err < 1e-3, (f, err)
     mat_err = np.max(np.abs((used.mat_degc + 273.15) / (fine.mat_degc + 273.15) - 1))
     assert mat_err < 1e-3
-    coarse = simulate(sc, substeps=1)  # a too-coarse step is visibly wrong: the check has teeth
-    assert (
-        not np.all(np.isfinite(coarse.map_kpa))
-        or np.max(np.abs(coarse.map_kpa / fine.map_kpa - 1)) > 1e-2
+    # the check has teeth: fewer steps are measurably worse
+    coarse = simulate(sc, substeps=2)
+    assert np.max(np.abs(coarse.map_kpa / fine.map_kpa - 1)) > 2 * np.max(
+        np.abs(used.map_kpa / fine.map_kpa - 1)
     )
+
+
+def test_wide_open_throttle_is_refined_stable_and_accurate():
+    # near ambient pressure the throttle flow's slope in p_i is unbounded: the simulator refines
+    sc = Scenario(name="wot", samples=400, seed=3, sensor_rel_sd=0.0, throttle_deg=(60.0, 90.0))
+    used = simulate(sc)
+    fine = simulate(sc, substeps=64)
+    assert used.refined_samples > 0
+    for f in ("map_kpa", "speed_rpm"):
+        assert np.max(np.abs(getattr(used, f) / getattr(fine, f) - 1)) < 1e-3
+    assert used.true_map_kpa.max() <= SET_A.p_a_bar * 100 * 1.001
 
 
 def test_params_are_configurable():

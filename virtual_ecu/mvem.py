@@ -52,7 +52,9 @@ Choices where the reference leaves one open (ref. section 5), each the suggested
   spikes to 0.36 with it, against about 0.8 with the flow form. (The film mass is m_ff * tau_f.)
 * eta_ilambda is evaluated with lambda clipped to [0.6, 1.6]: outside that its quadratic fits turn
   negative or absurd, which the paper's independent fuel RAS can reach (0.5 g/s at full air).
-* Below ``n_min_krpm`` the division by n is guarded (the model has no stall/cranking phase).
+* Numerical guards, not physics: the simulator keeps n in [n_min_krpm, n_max_krpm] (the model has
+  no stall or cranking phase; a dead injector would otherwise drive n through zero), and the
+  delayed air/fuel ratio fed to the lambda lag is clipped to [lam_raw_min, lam_raw_max].
 """
 
 from __future__ import annotations
@@ -135,7 +137,10 @@ class Params:
     # numerical guards (documented choices, not physics)
     lam_eta_min: float = 0.6
     lam_eta_max: float = 1.6
-    n_min_krpm: float = 0.3
+    n_min_krpm: float = 0.3  # floor of the speed state: the model has no stall or cranking
+    n_max_krpm: float = 12.0  # ceiling of the speed state (the DBC ends at 10000 rpm)
+    lam_raw_min: float = 0.2  # lambda input to its lag clipped here: no fuel means lambda = inf
+    lam_raw_max: float = 5.0
 
     @property
     def inertia_scaled(self) -> float:
@@ -225,6 +230,8 @@ def make_rhs(params: Params) -> Callable[..., tuple[float, ...]]:
     lam_lo, lam_hi = params.lam_eta_min, params.lam_eta_max
     n_min = params.n_min_krpm
     inv_pa = 1.0 / p_a
+    lam_raw_min, lam_raw_max = params.lam_raw_min, params.lam_raw_max
+    lam_raw_inv_max = 1.0 / lam_raw_max
 
     def rhs(p, T, n, M, lam, thr, m_fi, mf_del, map_del, leak):
         # throttle: beta2 of the pressure ratio
@@ -257,7 +264,14 @@ def make_rhs(params: Params) -> Callable[..., tuple[float, ...]]:
         dM = (x_f * m_fi - M) / tau_f  # M is the film's evaporation flow (Hendricks' state)
         m_f = (1.0 - x_f) * m_fi + M
         # lambda: delayed air over delayed fuel, first-order lag
-        lam_raw = map_del * inv_lth / mf_del if mf_del > 1e-9 else lam_hi
+        # (clipped: without fuel lambda is infinite; a wide-band sensor saturates too)
+        lam_raw = (
+            map_del * inv_lth / mf_del
+            if mf_del > map_del * inv_lth * lam_raw_inv_max
+            else lam_raw_max
+        )
+        if lam_raw < lam_raw_min:
+            lam_raw = lam_raw_min
         dlam = (lam_raw - lam) * inv_tau_lam
         # indicated efficiency eta_in * eta_ip * eta_ilambda (eta_itheta = 1)
         ne = n if n > n_min else n_min

@@ -81,6 +81,11 @@ class Scenario:
     description: str = ""
 
     def __post_init__(self) -> None:
+        # lists are welcome from callers (replace(sc, faults=[...])); store tuples (hashable)
+        for name in ("throttle_deg", "hold_s", "fuel_gps", "faults"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
         _validate(self)
 
     @property

@@ -7,9 +7,16 @@ sensor fault leaves the true engine alone). A run starts at the steady state of 
 throttle value with the first sample's fuel.
 
 Integration: classical RK4 with ``substeps`` equal steps per sample (default 4, i.e. 5 ms at
-20 ms samples: about a third of the fastest pressure time constant, 11 ms at 5.4 krpm); the delayed
-cylinder fuel and port air flows are read once per step from a history on the step grid, by
-linear interpolation. The MAT sensor lag is integrated on the same grid.
+20 ms samples, against pressure time constants of 11 to 20 ms from the port flow alone, about
+5 ms with the throttle's slope at 60 deg). A sample whose estimated fastest manifold pole p makes
+``h * |p|`` exceed ``STEP_POLE_LIMIT`` (2.0; RK4 is stable to 2.79) is split into up to 16x finer
+steps: near wide-open throttle the throttle flow's slope in p_i grows without bound as p_i nears
+ambient. The paper's 20..60 deg never needs it. The delayed cylinder fuel and port air flows are
+read at each step's midpoint from a history on the base grid, by linear interpolation. The MAT
+sensor lag is integrated on the same steps (exact exponential, trapezoidal input).
+
+Guards (the model has no stall, cranking or throttle backflow): n is kept in
+[n_min_krpm, n_max_krpm] and p_i at or below ambient.
 
 Sensors: speed (rpm), MAP (kPa absolute) and MAT (kelvin, after the sensor lag) are multiplied by
 (1 + m) during their sensor fault and by (1 + sd * N(0, 1)) noise (seeded). Throttle angle and
@@ -31,6 +38,9 @@ from virtual_ecu.mvem import SET_A, Params, delay_s, make_rhs, steady_state
 from virtual_ecu.scenario import Scenario
 
 KELVIN = 273.15
+STEP_POLE_LIMIT = 2.0  # refine a sample's steps while h * |fastest pole| exceeds this (RK4: 2.79)
+MAX_REFINE = 16  # at most 16x the base steps (64 per 20 ms sample by default)
+_DBETA_CAP = 50.0  # |d beta2/d p_r| used for the estimate at and above ambient pressure
 
 
 @dataclass(frozen=True)
@@ -42,7 +52,8 @@ class SimResult:
     ``fuel_gps`` (the commanded fuel). Ground truth: ``fault`` (kind or "none"), ``magnitude``.
     True engine (noise- and fault-free sensors): ``true_map_kpa``, ``true_mat_degc`` (manifold air,
     no sensor lag), ``true_speed_rpm``, ``true_lambda``, ``true_fuel_gps`` (what the injectors
-    deliver), ``true_air_throttle_gps``, ``true_air_port_gps``.
+    deliver), ``true_air_throttle_gps``, ``true_air_port_gps``. ``refined_samples`` counts samples
+    that needed finer integration steps.
     """
 
     scenario: Scenario
@@ -61,6 +72,7 @@ class SimResult:
     true_fuel_gps: np.ndarray
     true_air_throttle_gps: np.ndarray
     true_air_port_gps: np.ndarray
+    refined_samples: int = 0  # samples integrated with finer steps (stiff, near wide-open throttle)
 
     def __len__(self) -> int:
         return len(self.time_s)
@@ -144,7 +156,12 @@ def simulate(
     )
 
     first_fuel_gps = None if fuel_ras_kgps is None else float(fuel_ras_kgps[0]) * 1e3
-    x0 = steady_state(float(throttle[0]), params, fuel_gps=first_fuel_gps)
+    try:
+        x0 = steady_state(float(throttle[0]), params, fuel_gps=first_fuel_gps)
+    except ValueError:
+        # this much fuel cannot hold any speed at this throttle (e.g. 0.01 g/s at 90 deg): start
+        # at the stoichiometric equilibrium instead and let the engine go where the fuel takes it
+        x0 = steady_state(float(throttle[0]), params)
     if fuel_ras_kgps is None and trim[0] != 0.0:
         # start at the equilibrium of the first sample's trimmed fuel, so a run opens quietly
         m_ap0 = _port(x0, params)
@@ -164,7 +181,10 @@ def simulate(
         inj_gain.tolist(),
         leak.tolist(),
     )
-    p_bar, t_k, n_krpm, lam, t_sens, fuel_cmd, fuel_eng, m_at, m_ap = (np.asarray(v) for v in out)
+    *arrays, refined = out
+    p_bar, t_k, n_krpm, lam, t_sens, fuel_cmd, fuel_eng, m_at, m_ap = (
+        np.asarray(v) for v in arrays
+    )
 
     z = np.random.default_rng(s_noise).standard_normal((3, n_samp)) * sc.sensor_rel_sd
     speed_rpm = n_krpm * 1000.0 * speed_gain * (1.0 + z[0])
@@ -187,6 +207,7 @@ def simulate(
         true_fuel_gps=fuel_eng * 1e3,
         true_air_throttle_gps=m_at * 1e3,
         true_air_port_gps=m_ap * 1e3,
+        refined_samples=refined,
     )
 
 
@@ -196,12 +217,16 @@ def _port(x, params: Params) -> float:
 
 
 def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l, leak_l):
-    """The hot loop: scalar math only, everything local. Returns per-sample lists."""
+    """The hot loop: scalar math only, everything local. Returns per-sample lists.
+
+    Each sample takes ``substeps`` RK4 steps, or ``substeps * r`` when an estimate of the fastest
+    manifold pole says the step would be too long for RK4 (h * |pole| <= STEP_POLE_LIMIT): this
+    happens only near wide-open throttle, where the throttle flow's slope in p_i grows without
+    bound as p_i nears ambient. The delay history stays on the base grid (``ts / substeps``).
+    """
     rhs = make_rhs(params)
-    h = ts / substeps
-    hh = 0.5 * h
-    h6 = h / 6.0
-    a_sens = 1.0 - math.exp(-h / mat_lag_s) if mat_lag_s > 0 else 1.0
+    h0 = ts / substeps
+    a_sens0 = 1.0 - math.exp(-h0 / mat_lag_s) if mat_lag_s > 0 else 1.0
     inv_lth = 1.0 / params.l_th
     c_ap = params.v_d_m3 * 1e8 / (120.0 * params.r_j_per_kg_k)
     s_i, y_i = params.s_i, params.y_i_bar
@@ -213,6 +238,13 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
         1.0 / params.p_a_bar,
     )
     n_min = params.n_min_krpm
+    n_max = params.n_max_krpm
+    t_a = params.t_a_k
+    p_a = params.p_a_bar
+    kappa = params.kappa
+    k_dp = kappa * params.r_j_per_kg_k / params.v_i_m3 * 1e-5
+    k_dt = params.r_j_per_kg_k / (params.v_i_m3 * 1e5)
+    limit = STEP_POLE_LIMIT
 
     p, T, n, M, lam = (float(v) for v in x0)  # numpy scalars would make the loop 2x slower
     t_s = T
@@ -220,8 +252,8 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
     mf0 = m_ap0 * inv_lth if fuel_l is None else fuel_l[0]
     if fuel_l is None:
         mf0 *= 1.0 + trim_l[0]
-    # delay histories on the step grid, as ring buffers (sized for the slowest allowed speed)
-    size = int(math.ceil(delay_s(n_min) / h)) + 3
+    # delay histories on the base grid, as ring buffers (sized for the slowest allowed speed)
+    size = int(math.ceil(delay_s(n_min) / h0)) + 3
     hist_f = [mf0] * size
     hist_a = [m_ap0] * size
     w = 0  # next write index
@@ -236,7 +268,7 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
     o_eng = [0.0] * N
     o_at = [0.0] * N
     o_ap = [0.0] * N
-    rng = range(substeps)
+    refined = 0
     for k in range(N):
         thr = thr_l[k]
         m_ap = c_ap * (s_i * p - y_i) * n / T
@@ -249,13 +281,22 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
         m_fi = cmd * inj_l[k]
         leak = leak_l[k]
         pr = p * inv_pa
+        dbeta = 0.0  # |d beta2 / d p_r|, for the step-size estimate
         if pr < pc:
             m_at = thr
         elif pr >= 1.0:
             m_at = 0.0
+            dbeta = _DBETA_CAP
         else:
             d = pr**p1 - pr**p2
-            m_at = thr * math.sqrt(d) * inv_pn if d > 0.0 else 0.0
+            sq = math.sqrt(d) if d > 0.0 else 0.0
+            m_at = thr * sq * inv_pn
+            if sq > 1e-3:
+                dbeta = abs(p1 * pr ** (p1 - 1.0) - p2 * pr ** (p2 - 1.0)) * 0.5 * inv_pn / sq
+                if dbeta > _DBETA_CAP:
+                    dbeta = _DBETA_CAP
+            else:
+                dbeta = _DBETA_CAP
         o_p[k] = p
         o_t[k] = T
         o_n[k] = n
@@ -265,14 +306,31 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
         o_eng[k] = m_fi
         o_at[k] = m_at
         o_ap[k] = m_ap
-        for _ in rng:
-            # delayed flows one crank revolution before the step's midpoint (second order in h),
-            # at least one step back (only pushed history), linear interpolation
-            s = 0.06 / (n if n > n_min else n_min) / h - 0.5
-            if s < 1.0:
-                s = 1.0
-            j = int(s)
-            fr = s - j
+        # fastest manifold poles: pressure (throttle slope + port flow), temperature (filling)
+        m_out = m_ap + leak * m_at
+        pole = k_dp * (t_a * thr * dbeta * inv_pa + c_ap * s_i * n) + k_dt * T / (
+            p if p > 0.05 else 0.05
+        ) * kappa * (m_at + m_out)
+        r = 1
+        if pole * h0 > limit:
+            r = min(int(pole * h0 / limit) + 1, MAX_REFINE)
+            refined += 1
+        h = h0 / r
+        hh = 0.5 * h
+        h6 = h / 6.0
+        a_sens = a_sens0 if r == 1 else 1.0 - math.exp(-h / mat_lag_s) if mat_lag_s > 0 else 1.0
+        for i in range(substeps * r):
+            q = i % r  # step within the base interval
+            # delayed flows one crank revolution before this step's midpoint (second order in
+            # h), read from the base-grid history by linear interpolation; `pos` counts base
+            # steps back from the next write slot, at least one (only pushed history)
+            pos = (0.06 / (n if n > n_min else n_min) - (q + 0.5) * h) / h0
+            if q:
+                pos += 1.0  # this interval's start is already pushed
+            if pos < 1.0:
+                pos = 1.0
+            j = int(pos)
+            fr = pos - j
             i1 = (w - j) % size
             i2 = (i1 - 1) % size
             f1 = hist_f[i1]
@@ -283,11 +341,12 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
             dp1, dT1, dn1, dM1, dl1, ap_now, mf_now = rhs(
                 p, T, n, M, lam, thr, m_fi, mf_del, map_del, leak
             )
-            hist_f[w] = mf_now
-            hist_a[w] = ap_now
-            w += 1
-            if w == size:
-                w = 0
+            if not q:  # on the base grid: record the flows for the delay
+                hist_f[w] = mf_now
+                hist_a[w] = ap_now
+                w += 1
+                if w == size:
+                    w = 0
             dp2, dT2, dn2, dM2, dl2, _, _ = rhs(
                 p + hh * dp1,
                 T + hh * dT1,
@@ -325,10 +384,16 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
                 leak,
             )
             p += h6 * (dp1 + 2.0 * (dp2 + dp3) + dp4)
+            if p > p_a:  # beta2 has no backflow branch: an overshoot past ambient equalises
+                p = p_a
             t_old = T
             T += h6 * (dT1 + 2.0 * (dT2 + dT3) + dT4)
             n += h6 * (dn1 + 2.0 * (dn2 + dn3) + dn4)
+            if n < n_min:  # no stall model: a starved engine idles at the floor
+                n = n_min
+            elif n > n_max:
+                n = n_max
             M += h6 * (dM1 + 2.0 * (dM2 + dM3) + dM4)
             lam += h6 * (dl1 + 2.0 * (dl2 + dl3) + dl4)
             t_s += a_sens * (0.5 * (t_old + T) - t_s)  # sensor lag, trapezoidal input
-    return o_p, o_t, o_n, o_l, o_s, o_cmd, o_eng, o_at, o_ap
+    return o_p, o_t, o_n, o_l, o_s, o_cmd, o_eng, o_at, o_ap, refined
