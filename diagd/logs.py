@@ -674,7 +674,10 @@ def _parse_block(
             data[hit] = f["data"]
             if ok.all():
                 break
-            rows_idx, rows = rows_idx[~ok], rows[~ok]
+            rest = ~ok
+            rest[: j + 1] = False  # rows up to the template: failed _FAST_RE, or the template
+            # row itself, parsed or left to the per-line parser (so each round makes progress)
+            rows_idx, rows = rows_idx[rest], rows[rest]
     keep = done.copy()
     skipped = 0
     for i in np.flatnonzero(~done).tolist():
