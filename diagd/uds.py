@@ -121,6 +121,9 @@ EXTENDED_SESSION = 0x03
 SESSION_NAMES = {DEFAULT_SESSION: "default", EXTENDED_SESSION: "extended"}
 
 ISOTP_MAX_PAYLOAD = 4095  # classic ISO-TP: a larger response is NRC 0x14
+# ISO-TP threads block on their queues and wake at once for a frame; this only sets how often
+# an idle server wakes up (and how long stop() can take).
+IDLE_POLL_S = 0.2
 
 
 class Nrc(Exception):
@@ -1063,6 +1066,37 @@ def isotp_params(config: UdsConfig) -> dict[str, Any]:
     return params
 
 
+class _IdFilteredStack(isotp.NotifierBasedCanStack):
+    """NotifierBasedCanStack that queues only the frames of its own receive ID.
+
+    The stock listener queues every frame on the bus for its relay thread, which the ISO-TP
+    layer then discards; on the daemon's bus that is 100 sensor frames a second per stack.
+    """
+
+    def __init__(self, bus: can.BusABC, notifier: can.Notifier, rxid: int, **kwargs: Any):
+        super().__init__(bus, notifier, **kwargs)
+        self._rxid = rxid
+
+    def _on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self._rxid and not msg.is_extended_id:
+            super()._on_message_received(msg)
+
+    def wake_reader(self) -> None:
+        """Return a blocked ``recv`` at once (with None), so stopping takes no IDLE_POLL_S."""
+        self.rx_queue.put(None)
+
+    def stop(self) -> None:
+        # The relay thread blocks in BufferedReader.get_message(IDLE_POLL_S): hand it a frame
+        # that is not ours so it sees the stop request now (ISO-TP discards the frame).
+        self.events.stop_requested.set()
+        reader = self.buffered_reader
+        if reader is not None:
+            reader.on_message_received(
+                can.Message(arbitration_id=self._rxid ^ 1, data=b"", is_extended_id=False)
+            )
+        super().stop()
+
+
 class UdsServer:
     """The diagnostic server on a bus shared with the daemon (its ``can.Notifier``).
 
@@ -1086,8 +1120,8 @@ class UdsServer:
         self.config = config or (handler.config if handler is not None else UdsConfig())
         self.handler = handler or UdsHandler(dtc, config=self.config, **handler_kwargs)
         self.stats = ServerStats()
-        self._physical: isotp.NotifierBasedCanStack | None = None
-        self._functional: isotp.NotifierBasedCanStack | None = None
+        self._physical: _IdFilteredStack | None = None
+        self._functional: _IdFilteredStack | None = None
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._serve_lock = threading.Lock()
@@ -1101,24 +1135,28 @@ class UdsServer:
             raise RuntimeError("UdsServer already started")
         cfg = self.config
         params = isotp_params(cfg)
-        self._physical = isotp.NotifierBasedCanStack(
+        self._physical = _IdFilteredStack(
             self.bus,
             self.notifier,
+            cfg.physical_rxid,
             address=isotp.Address(
                 isotp.AddressingMode.Normal_11bits, txid=cfg.physical_txid, rxid=cfg.physical_rxid
             ),
             params=params,
             error_handler=self._isotp_error,
+            read_timeout=IDLE_POLL_S,
         )
         # Functional requests are single frames (ISO 15765-2); answers go out physically.
-        self._functional = isotp.NotifierBasedCanStack(
+        self._functional = _IdFilteredStack(
             self.bus,
             self.notifier,
+            cfg.functional_rxid,
             address=isotp.Address(
                 isotp.AddressingMode.Normal_11bits, txid=cfg.physical_txid, rxid=cfg.functional_rxid
             ),
             params=params,
             error_handler=self._isotp_error,
+            read_timeout=IDLE_POLL_S,
         )
         self._stop.clear()
         self._physical.start()
@@ -1146,6 +1184,9 @@ class UdsServer:
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
+        for stack in (self._physical, self._functional):
+            if stack is not None:
+                stack.wake_reader()
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
@@ -1179,7 +1220,7 @@ class UdsServer:
     def _serve_loop(self, stack: isotp.NotifierBasedCanStack, functional: bool) -> None:
         while not self._stop.is_set():
             try:
-                payload = stack.recv(block=True, timeout=0.1)
+                payload = stack.recv(block=True, timeout=IDLE_POLL_S)
             except Exception as exc:
                 self._isotp_error(exc)
                 continue
@@ -1362,9 +1403,10 @@ class UdsTester:
         **client_overrides: Any,
     ) -> None:
         cfg = config or UdsConfig()
-        self.stack = isotp.NotifierBasedCanStack(
+        self.stack = _IdFilteredStack(
             bus,
             notifier,
+            cfg.physical_txid,
             address=isotp.Address(
                 isotp.AddressingMode.Normal_11bits, txid=cfg.physical_rxid, rxid=cfg.physical_txid
             ),
