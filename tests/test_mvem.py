@@ -171,11 +171,14 @@ def test_constant_throttle_stays_at_steady_state():
 def test_throttle_step_up_pressure_within_50ms_speed_settles_in_1_to_3_s():
     r = _step_run(30, 40)
     p0, p_end = r.true_map_kpa[49], r.true_map_kpa[-1]
-    p_peak_region = r.true_map_kpa[50:54]
     assert p_end > p0
-    # 3 samples = 60 ms after the step (50 ms ~ 3 tau_p): at least 90 % of the final rise
-    assert (r.true_map_kpa[52] - p0) / (p_end - p0) > 0.9
-    assert p_peak_region.max() > p0 + 0.9 * (p_end - p0)
+    # the fast (filling) mode heads for the pressure balance at the speed of the step; the slow
+    # speed rise then pulls the pressure back down towards the new steady state
+    n0 = r.true_speed_rpm[49] / 1000
+    p_fast = 100 * mvem._steady_pressure(throttle_area_factor(40), SET_A.t_a_k, n0, SET_A)
+    assert p_fast > p_end
+    assert (r.true_map_kpa[51] - p0) / (p_fast - p0) > 0.6  # 20 ms after the step
+    assert (r.true_map_kpa[52] - p0) / (p_fast - p0) > 0.9  # 40 ms (50 ms ~ 3 tau_p)
     n0, n_end = r.true_speed_rpm[49], r.true_speed_rpm[-1]
     assert n_end > n0
     frac = (r.true_speed_rpm[50:] - n0) / (n_end - n0)
