@@ -1130,6 +1130,25 @@ class UdsServer:
         self._deadline = 0.0
         self._pending_sent = False
 
+    @classmethod
+    def for_daemon(
+        cls,
+        daemon: Any,
+        *,
+        model_version: str = "",
+        model_hash: str = "",
+        config: UdsConfig | None = None,
+        **handler_kwargs: Any,
+    ) -> UdsServer:
+        """The server for a `diagd.daemon.Daemon`: its bus and notifier, its session's DTC
+        manager (also where settings persist) and live data from the session. Not started."""
+        session = daemon.session
+        handler_kwargs.setdefault(
+            "live_data",
+            session_live_data(session, model_version=model_version, model_hash=model_hash),
+        )
+        return cls(daemon.bus, daemon.notifier, session.dtc, config=config, **handler_kwargs)
+
     def start(self) -> UdsServer:
         if self._threads:
             raise RuntimeError("UdsServer already started")

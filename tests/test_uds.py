@@ -597,3 +597,70 @@ def test_live_data_failure_is_conditions_not_correct():
     assert h.handle(b"\x22\xfd\x01") == b"\x7f\x22\x22"
     assert h.handle(b"\x22\xf1\x95")[:3] == b"\x62\xf1\x95"  # server DIDs need no live data
     assert "session lock poisoned" in h.stats.last_error
+
+
+# -- through the real daemon: paper scenario from the virtual ECU -------------------------------------
+@pytest.mark.slow  # about 5 s: 6000 samples through the whole diagnosis
+def test_paper_scenario_through_the_daemon(tmp_path):
+    """Virtual ECU frames -> Daemon (decoder, diagnoser, DtcManager on SQLite) -> UDS, as the
+    live daemon runs it; the tester reads what the daemon's DTC memory holds."""
+    from diagd.daemon import Daemon
+    from diagd.decoder import FrameDecoder
+    from diagd.pipeline import Diagnoser
+    from diagd.session import DiagSession
+    from virtual_ecu.frames import messages
+    from virtual_ecu.scenario import load_scenario
+    from virtual_ecu.simulate import simulate
+
+    result = simulate(load_scenario("paper"))
+    n = result.scenario.samples
+    channel = f"uds-daemon-{time.monotonic_ns()}"
+    bus_d = can.Bus(interface="virtual", channel=channel)
+    bus_e = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    bus_t = can.Bus(interface="virtual", channel=channel)
+    store = DtcStore(tmp_path / "dtc.sqlite3", synchronous="NORMAL")
+    dtc = DtcManager(store)
+    dtc.start_operation_cycle(time.time())
+    session = DiagSession(decoder=FrameDecoder(), diagnoser=Diagnoser.from_file(), dtc=dtc)
+    daemon = Daemon(bus_d, session)
+    server = UdsServer.for_daemon(daemon, model_version="default", model_hash="5a" * 32).start()
+    notifier_t = can.Notifier(bus_t, [], timeout=0.05)
+    try:
+        # Faster than real time, stamped from now on so UDS frames never look like a gap.
+        for i, msg in enumerate(messages(result, start_time=time.time())):
+            bus_e.send(msg)
+            if i % 400 == 0:
+                time.sleep(0.001)
+        deadline = time.monotonic() + 30
+        while session.stats.samples < n and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert session.stats.samples == n
+        with UdsTester(bus_t, notifier_t) as t:
+            confirmed = t.client.get_dtc_by_status_mask(0x08).service_data.dtcs
+            got = {d.id: d.status.get_byte_as_int() for d in confirmed}
+            assert got == {r.dtc: r.status for r in dtc.by_status_mask(0x08)}
+            codes = {r.code for r in dtc.by_status_mask(0x08)}
+            assert codes == {"P0336", "P0106", "P0111", "P026C", "P2279"}
+            for code in codes:
+                rec = dtc.record(code)
+                snap = t.client.get_dtc_snapshot_by_dtc_number(rec.dtc, 1).service_data
+                data = {s.did: s.data for s in snap.dtcs[0].snapshots}
+                assert data[0xFD50] == pytest.approx(rec.snapshot["map_kpa"], abs=0.005)
+                assert data[0xFD61] == rec.snapshot["sample"]
+            vals = t.client.read_data_by_identifier(
+                [0xFD20, 0xFD21, 0xFD22, 0xFD13, 0xFD30, 0xFD31]
+            ).service_data.values
+            assert vals[0xFD20] == session.decoder.stats.accepted == 2 * n
+            assert (vals[0xFD21], vals[0xFD22], vals[0xFD13]) == (0, n, "running")
+            assert (vals[0xFD30], vals[0xFD31]) == ("default", "5a" * 32)
+            assert t.obd(b"\x03")[1] == 5
+            t.client.clear_dtc(0xFFFFFF)
+            assert t.client.get_dtc_by_status_mask(0x2F).service_data.dtcs == []
+            assert all(s.status & 0x2F == 0 for s in store.load_dtcs().values())
+    finally:
+        server.stop()
+        daemon.stop()
+        notifier_t.stop()
+        for b in (bus_d, bus_e, bus_t):
+            b.shutdown()
+        store.close()
