@@ -3,6 +3,8 @@
 import dataclasses
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from diagd.schema import FAULTS
 from virtual_ecu.scenario import (
@@ -11,7 +13,13 @@ from virtual_ecu.scenario import (
     Scenario,
     ScenarioError,
     load_scenario,
+    scenario_from_dict,
 )
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 
 ISSUE_EXAMPLE = """\
 name = "paper"
@@ -169,3 +177,25 @@ def test_file_problems(tmp_path):
     with pytest.raises(ScenarioError, match="not valid TOML") as exc:
         load_scenario(bad)
     assert str(bad) in str(exc.value)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    name=st.text(min_size=1, max_size=20),
+    description=st.text(max_size=40),
+    seed=st.integers(0, 2**40),
+    sd=st.floats(0, 0.2),
+    lo=st.floats(0, 90),
+    mag=st.floats(0.001, 0.9),
+)
+def test_to_toml_round_trip_any_values(name, description, seed, sd, lo, mag):
+    sc = Scenario(
+        name=name,
+        description=description,
+        samples=500,
+        seed=seed,
+        sensor_rel_sd=sd,
+        throttle_deg=(lo, 90.0),
+        faults=(FaultSpec("air_leak", 10, 20, mag), FaultSpec("mat_sensor", 20, 30, -mag / 2)),
+    )
+    assert scenario_from_dict(tomllib.loads(sc.to_toml())) == sc
