@@ -6,6 +6,11 @@ isolated when its filtered output reaches the isolation threshold (0.5 in the pa
 
 Inputs can be normalised per channel (``input_scale``, e.g. the detector thresholds) so the
 Gaussians see channels of comparable size; the paper feeds the scaled residuals as they are.
+With ``inputs="direction"`` the classifier sees only the direction of the normalised residual
+vector, s / |s|, s = e / input_scale: a sensor or component fault moves the residuals along its
+own direction whatever its size, so this generalises across magnitudes; it is then trained on
+the faulty samples whose |s| >= ``min_norm`` (those the detector would flag), since the
+direction of a residual that is mostly noise says nothing.
 """
 
 from __future__ import annotations
@@ -40,8 +45,13 @@ class FaultClassifier:
         bias: bool = False,
         input_scale: tuple[float, float, float] | None = None,
         threshold: float = 0.5,
+        inputs: str = "residuals",
+        min_norm: float = 1.0,
+        min_width: float = 0.0,
         seed: int = 0,
     ):
+        if inputs not in ("residuals", "direction"):
+            raise ValueError(f"inputs must be 'residuals' or 'direction', got {inputs!r}")
         self.n_centres = n_centres
         self.p = p
         self.width_scale = width_scale
@@ -52,16 +62,33 @@ class FaultClassifier:
         self.bias = bias
         self.input_scale = input_scale
         self.threshold = threshold
+        self.inputs = inputs
+        self.min_norm = min_norm
+        self.min_width = min_width
         self.seed = seed
 
-    def _inputs(self, e: np.ndarray) -> np.ndarray:
+    def _normalised(self, e: np.ndarray) -> np.ndarray:
         e = np.atleast_2d(np.asarray(e, dtype=float))
         if self.input_scale is not None:
-            e = e / np.asarray(self.input_scale)
+            # multiply by the reciprocal, as the per-sample path does, for identical rounding
+            e = e * (1.0 / np.asarray(self.input_scale))
         return e
+
+    def _inputs(self, e: np.ndarray) -> np.ndarray:
+        s = self._normalised(e)
+        if self.inputs == "direction":
+            s = s / np.maximum(np.sqrt((s * s).sum(1)), 1e-12)[:, None]
+        return s
 
     def fit(self, e: np.ndarray, labels) -> FaultClassifier:
         """e: filtered residuals (N, 3); labels: per-sample fault names (N,)."""
+        labels = np.asarray(labels, dtype=object)
+        if self.inputs == "direction":
+            s = self._normalised(e)
+            keep = (labels != NO_FAULT) & (np.sqrt((s * s).sum(1)) >= self.min_norm)
+            if not keep.any():
+                raise ValueError("no faulty sample with a residual above min_norm to train on")
+            e, labels = np.asarray(e)[keep], labels[keep]
         T = target_matrix(labels)
         self.net_ = RBFNetwork(
             n_centres=self.n_centres,
@@ -74,6 +101,7 @@ class FaultClassifier:
             delta=self.delta,
             w0=self.w0,
             seed=self.seed,
+            min_width=self.min_width,
         ).fit(self._inputs(e), T)
         self._compile()
         return self
@@ -82,7 +110,10 @@ class FaultClassifier:
         net = self.net_
         inv = 1.0 / net.widths_**2
         c = net.centres_
-        sc = np.ones(c.shape[1]) if self.input_scale is None else np.asarray(self.input_scale)
+        # Residual inputs: fold the per-channel normalisation into M. Direction inputs are
+        # normalised before M (predict_raw / the Diagnoser's step).
+        plain = self.input_scale is None or self.inputs == "direction"
+        sc = np.ones(c.shape[1]) if plain else np.asarray(self.input_scale)
         # Minus the Gaussian distance, expanded and with the input normalisation folded in:
         # -d2 = M [e*e, e, 1].
         m = np.empty((len(c), 2 * c.shape[1] + 1))
@@ -97,6 +128,8 @@ class FaultClassifier:
     def predict_raw(self, e: np.ndarray) -> np.ndarray:
         """Unfiltered outputs (N, 5) for filtered residuals e (N, 3)."""
         e = np.atleast_2d(np.asarray(e, dtype=float))
+        if self.inputs == "direction":
+            e = self._inputs(e)
         w = np.hstack((e * e, e, np.ones((len(e), 1))))
         return np.exp(w @ self._M.T) @ self._Gt.T + self._b
 
@@ -119,6 +152,9 @@ class FaultClassifier:
             "bias": self.bias,
             "input_scale": None if self.input_scale is None else list(self.input_scale),
             "threshold": self.threshold,
+            "inputs": self.inputs,
+            "min_norm": self.min_norm,
+            "min_width": self.min_width,
             "seed": self.seed,
         }
 

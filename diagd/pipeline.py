@@ -114,6 +114,9 @@ class Diagnoser:
         if classifier is not None:
             self._cM, self._cGt, self._cb = classifier._M, classifier._Gt, classifier._b
             self._cw = np.ones(7)
+            self._cdir = classifier.inputs == "direction"
+            sc = classifier.input_scale or (1.0, 1.0, 1.0)
+            self._cinv = tuple(1.0 / v for v in sc)
         self.reset()
 
     # -- files ----------------------------------------------------------------------------------
@@ -167,7 +170,13 @@ class Diagnoser:
         detected = alarm and not warming
         if self.classifier is not None:
             w = self._cw
-            w[0], w[1], w[2], w[3], w[4], w[5] = e0 * e0, e1 * e1, e2 * e2, e0, e1, e2
+            if self._cdir:
+                s0, s1, s2 = e0 * self._cinv[0], e1 * self._cinv[1], e2 * self._cinv[2]
+                nrm = max(math.sqrt(s0 * s0 + s1 * s1 + s2 * s2), 1e-12)
+                x0, x1, x2 = s0 / nrm, s1 / nrm, s2 / nrm
+            else:
+                x0, x1, x2 = e0, e1, e2
+            w[0], w[1], w[2], w[3], w[4], w[5] = x0 * x0, x1 * x1, x2 * x2, x0, x1, x2
             raw = self._cGt @ np.exp(self._cM @ w) + self._cb
             x = self.class_filter_x
             co = self._co = (1.0 - x) * raw + x * self._co

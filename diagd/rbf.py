@@ -82,6 +82,7 @@ class RBFNetwork:
     mu, delta, w0 : RLS forgetting factor, P(0) = delta I, w(0) = w0 * ones.
     seed : k-means++ seed.
     max_kmeans_samples : k-means runs on at most this many (evenly spaced) rows; None = all.
+    min_width : floor on the widths (tight clusters would otherwise get needle-thin Gaussians).
     """
 
     def __init__(
@@ -97,6 +98,7 @@ class RBFNetwork:
         w0: float = 1e-6,
         seed: int = 0,
         max_kmeans_samples: int | None = 6000,
+        min_width: float = 0.0,
     ):
         if solver not in ("rls", "batch"):
             raise ValueError(f"solver must be 'rls' or 'batch', got {solver!r}")
@@ -111,6 +113,7 @@ class RBFNetwork:
         self.w0 = w0
         self.seed = seed
         self.max_kmeans_samples = max_kmeans_samples
+        self.min_width = min_width
 
     # -- features -------------------------------------------------------------------------------
     def features(self, X: np.ndarray) -> np.ndarray:
@@ -136,7 +139,9 @@ class RBFNetwork:
             step = -(-len(X) // self.max_kmeans_samples)
             X = X[::step]
         self.centres_ = kmeans(X, k, seed=self.seed)
-        self.widths_ = pnn_widths(self.centres_, self.p) * self.width_scale
+        self.widths_ = np.maximum(
+            pnn_widths(self.centres_, self.p) * self.width_scale, self.min_width
+        )
         return self
 
     def fit(self, X: np.ndarray, Y: np.ndarray) -> RBFNetwork:

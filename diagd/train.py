@@ -64,10 +64,13 @@ class DefaultSettings:
     filter_x: float = 0.9
     class_filter_x: float = 0.9
     quantile: float = 0.9999
-    margin: float = 1.5
+    margin: float = 1.75
     warmup_samples: int = 50
     classifier_centres: int = 50
     classifier_delta: float = 1e5
+    classifier_inputs: str = "direction"
+    classifier_min_norm: float = 1.0
+    classifier_min_width: float = 0.3
 
 
 @dataclass
@@ -158,6 +161,9 @@ def train_diagnoser(
                 delta=s.classifier_delta,
                 solver="batch",
                 input_scale=scale,
+                inputs=s.classifier_inputs,
+                min_norm=s.classifier_min_norm,
+                min_width=s.classifier_min_width,
             )
         clf.fit(np.vstack(E), np.concatenate(L))
     else:

@@ -1,0 +1,214 @@
+"""Generalisation of a model on scenarios it never trained or tuned on: `python bench/generalisation.py`.
+
+* 24 fault scenarios, seeds 1000-1023 (training uses 100-305, the paper scenario seed 1), each
+  6000 samples with all five faults in shuffled order, random windows of 200-400 samples and
+  magnitudes from 0.05 to 0.20 (each fault meets each magnitude 4 times);
+* one fault-free run of 20 minutes (60000 samples), seed 2000, for the false alarm rate.
+
+Prints per-sample TDR and isolation accuracy for magnitudes >= 0.10 and below, FAR, detection
+delays, per-fault x magnitude detection and the smallest magnitude each fault is detected at.
+`--json` prints the numbers as JSON; `--model PATH` scores another model file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+
+from diagd.metrics import score
+from diagd.pipeline import Diagnoser
+from diagd.schema import FAULTS, NO_FAULT
+
+SCENARIO_SEEDS = tuple(range(1000, 1024))
+FAR_SEED = 2000
+# The same generator with other seeds: the validation set the default settings were chosen on
+# (`--validation`); the test seeds above are only scored, never tuned on.
+VALIDATION_SEEDS = tuple(range(400, 424))
+VALIDATION_FAR_SEED = 500
+FAR_SAMPLES = 60000
+MAGNITUDES = (0.05, 0.075, 0.10, 0.125, 0.15, 0.20)
+TARGETS = {"tdr": 0.95, "isolation": 0.90, "far": 0.001, "median_delay_s": 0.5}
+
+
+def scenarios(seeds=SCENARIO_SEEDS):
+    """The generalisation scenarios (virtual_ecu Scenarios), one per seed."""
+    from virtual_ecu.scenario import FaultSpec, load_scenario
+
+    base = load_scenario("paper")
+    out = []
+    for n, seed in enumerate(seeds):
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(len(FAULTS))
+        start = 1000 + int(rng.integers(0, 200))
+        faults = []
+        for w, i in enumerate(order):
+            length = int(rng.integers(200, 401))
+            mag = MAGNITUDES[(n + 2 * i + w * 0) % len(MAGNITUDES)]
+            faults.append(FaultSpec(FAULTS[i], start, start + length, mag))
+            start += length + int(rng.integers(400, 600))
+        out.append(dataclasses.replace(base, name=f"gen-{seed}", seed=seed, faults=tuple(faults)))
+    return out
+
+
+def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED) -> dict:
+    from virtual_ecu.scenario import load_scenario
+    from virtual_ecu.simulate import simulate
+
+    events, det_f, cor_f, iso_f = [], {True: 0, False: 0}, {True: 0, False: 0}, {True: 0, False: 0}
+    n_f = {True: 0, False: 0}
+    sim_s = diag_s = 0.0
+    for sc in scenarios(seeds):
+        t0 = time.perf_counter()
+        r = simulate(sc)
+        t1 = time.perf_counter()
+        v = diag.run(r)
+        diag_s += time.perf_counter() - t1
+        sim_s += t1 - t0
+        s = score(v, r.fault, r.magnitude)
+        for ev in s["events"]:
+            ev["seed"] = sc.seed
+            events.append(ev)
+        valid = ~v.warming_up
+        faulty = (r.fault != NO_FAULT) & valid
+        for big in (True, False):
+            sel = faulty & ((r.magnitude >= 0.1 - 1e-9) == big)
+            n_f[big] += int(sel.sum())
+            det_f[big] += int((sel & v.detected).sum())
+            iso_f[big] += int((sel & v.detected).sum())
+            cor_f[big] += int((sel & v.detected & (v.fault == r.fault)).sum())
+    h = load_scenario("healthy")
+    t0 = time.perf_counter()
+    r = simulate(dataclasses.replace(h, seed=far_seed, samples=FAR_SAMPLES))
+    t1 = time.perf_counter()
+    v = diag.run(r)
+    far_run_s = time.perf_counter() - t1
+    valid = ~v.warming_up
+    far = float(v.detected[valid].mean())
+    delays = [e["delay_s"] for e in events if e["delay_s"] is not None]
+    big_delays = [
+        e["delay_s"] for e in events if e["delay_s"] is not None and e["magnitude"] >= 0.1 - 1e-9
+    ]
+    table = {}
+    for f in FAULTS:
+        table[f] = {}
+        for m in MAGNITUDES:
+            evs = [e for e in events if e["fault"] == f and abs(e["magnitude"] - m) < 1e-9]
+            if not evs:
+                continue
+            table[f][f"{m:.3f}"] = {
+                "events": len(evs),
+                "detected": sum(e["detected"] for e in evs),
+                "tdr": float(np.mean([e["tdr"] for e in evs])),
+                "isolation": float(np.mean([e["isolation"] or 0.0 for e in evs])),
+                "median_delay_s": float(
+                    np.median([e["delay_s"] for e in evs if e["delay_s"] is not None])
+                )
+                if any(e["detected"] for e in evs)
+                else None,
+            }
+    smallest = {}
+    for f in FAULTS:
+        ok = [
+            float(m)
+            for m, row in table[f].items()
+            if row["detected"] == row["events"] and row["tdr"] >= 0.5
+        ]
+        smallest[f] = min(ok) if ok else None
+    return {
+        "scenarios": len(seeds),
+        "seeds": [min(seeds), max(seeds)],
+        "far_seed": far_seed,
+        "events": len(events),
+        "tdr_ge_0.10": det_f[True] / n_f[True],
+        "isolation_ge_0.10": cor_f[True] / max(iso_f[True], 1),
+        "tdr_lt_0.10": det_f[False] / n_f[False],
+        "isolation_lt_0.10": cor_f[False] / max(iso_f[False], 1),
+        "far_20min": far,
+        "far_false_alarms": int(v.detected[valid].sum()),
+        "far_samples": int(valid.sum()),
+        "median_delay_s": float(np.median(delays)) if delays else None,
+        "median_delay_ge_0.10_s": float(np.median(big_delays)) if big_delays else None,
+        "missed_events": [
+            {k: e[k] for k in ("seed", "fault", "magnitude", "start")}
+            for e in events
+            if not e["detected"]
+        ],
+        "per_fault_magnitude": table,
+        "smallest_detected_magnitude": smallest,
+        "timing_s": {"simulate": sim_s, "diagnose": diag_s, "far_run_diagnose": far_run_s},
+    }
+
+
+def format_table(res: dict) -> str:
+    def ok(v, target, lower_is_better=False):
+        good = v <= target if lower_is_better else v >= target
+        return "met" if good else "MISSED"
+
+    t = TARGETS
+    lines = [
+        f"generalisation: {res['scenarios']} scenarios, {res['events']} fault events "
+        f"(seeds {res['seeds'][0]}-{res['seeds'][1]}), fault-free run {res['far_samples']} samples "
+        f"(seed {res['far_seed']})",
+        "| metric | target | measured | |",
+        "|---|---|---|---|",
+        f"| per-sample TDR, m >= 0.10 | >= {t['tdr']} | {res['tdr_ge_0.10']:.4f} | {ok(res['tdr_ge_0.10'], t['tdr'])} |",
+        f"| isolation accuracy, m >= 0.10 | >= {t['isolation']} | {res['isolation_ge_0.10']:.4f} | {ok(res['isolation_ge_0.10'], t['isolation'])} |",
+        f"| FAR, 20 min fault-free | <= {t['far']} | {res['far_20min']:.5f} ({res['far_false_alarms']} samples) | {ok(res['far_20min'], t['far'], True)} |",
+        f"| median detection delay (all events) | <= {t['median_delay_s']} s | {res['median_delay_s']:.2f} s | {ok(res['median_delay_s'], t['median_delay_s'], True)} |",
+        f"| per-sample TDR, m < 0.10 | (report) | {res['tdr_lt_0.10']:.4f} | |",
+        f"| isolation accuracy, m < 0.10 | (report) | {res['isolation_lt_0.10']:.4f} | |",
+        "",
+        "per fault and magnitude: events detected/total, mean per-sample TDR, mean isolation, median delay",
+        "| fault | " + " | ".join(f"m={m:.3f}" for m in MAGNITUDES) + " | smallest detected |",
+        "|---|" + "---|" * len(MAGNITUDES) + "---|",
+    ]
+    for f, row in res["per_fault_magnitude"].items():
+        cells = []
+        for m in MAGNITUDES:
+            c = row.get(f"{m:.3f}")
+            if c is None:
+                cells.append("-")
+                continue
+            d = "-" if c["median_delay_s"] is None else f"{c['median_delay_s']:.2f}s"
+            cells.append(f"{c['detected']}/{c['events']} {c['tdr']:.2f} {c['isolation']:.2f} {d}")
+        sm = res["smallest_detected_magnitude"][f]
+        lines.append(
+            f"| {f} | " + " | ".join(cells) + f" | {'none' if sm is None else f'{sm:.3f}'} |"
+        )
+    if res["missed_events"]:
+        lines.append(
+            "missed events: "
+            + ", ".join(
+                f"{e['fault']} m={e['magnitude']:.3f} (seed {e['seed']})"
+                for e in res["missed_events"]
+            )
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="generalisation of a diagd model on unseen scenarios")
+    ap.add_argument("--model", help="model file (default: the shipped model)")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--validation",
+        action="store_true",
+        help="score the validation seeds (400-423, 500) instead",
+    )
+    args = ap.parse_args(argv)
+    diag = Diagnoser.from_file(args.model)
+    if args.validation:
+        res = evaluate(diag, VALIDATION_SEEDS, VALIDATION_FAR_SEED)
+    else:
+        res = evaluate(diag)
+    print(json.dumps(res, indent=2) if args.json else format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
