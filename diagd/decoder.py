@@ -43,6 +43,9 @@ from diagd.schema import SIGNAL_OF_FIELD, Sample
 DROP_REASONS: tuple[str, ...] = ("kind", "length", "crc", "range", "decode", "unpaired")
 COUNTER_JUMP = "counter_jump"
 REASONS: tuple[str, ...] = (*DROP_REASONS, COUNTER_JUMP)
+# What became of a frame (decode_arrays ``outcome``): part of a sample, ignored, a pending
+# ECM_AirPath at the end of the batch, or dropped for a DROP_REASONS reason.
+OUTCOMES: tuple[str, ...] = ("sample", "ignored", "pending", *DROP_REASONS)
 
 # Plausibility limits (field -> (low, high), physical units in the names), intersected with the
 # DBC min/max. Wider than any operating point of the engine, tighter than the raw encoding.
@@ -676,6 +679,7 @@ class FrameDecoder:
         lengths=None,
         flags=None,
         first_index: int | None = None,
+        outcome: np.ndarray | None = None,
     ) -> tuple[SampleArrays, DecoderStats]:
         """Check and pair a batch of frames with numpy; same result as :meth:`feed` one by one.
 
@@ -688,6 +692,10 @@ class FrameDecoder:
         flags: int array (n,) of FLAG_REMOTE | FLAG_ERROR | FLAG_FD | FLAG_EXTENDED (default 0).
         first_index: frame index of the batch's first frame (default: frames fed so far), used
             for ``SampleArrays.frame_index``.
+        outcome: optional int8 array (n,) filled with what became of each frame, an index into
+            :data:`OUTCOMES` (``sample``, ``ignored``, ``pending``, then the DROP_REASONS), so a
+            caller can place the counters in time (e.g. cumulative rejections per second). A
+            frame ``pending`` at the end of a batch is resolved in the next one.
 
         Updates the decoder's counters and pairing state like :meth:`feed` (a trailing
         ECM_AirPath stays pending for the next batch) and returns the batch's samples and a
@@ -836,6 +844,23 @@ class FrameDecoder:
         samples = SampleArrays(**out)
         stats.samples += n_s
         stats.accepted += 2 * n_s
+        if outcome is not None:
+            code = {name: k for k, name in enumerate(OUTCOMES)}
+            oc = np.full(n, code["ignored"], dtype=np.int8)
+            for reason, mask in (
+                ("kind", bad_kind),
+                ("length", bad_len),
+                ("crc", bad_crc),
+                ("range", bad_range),
+            ):
+                oc[mask] = code[reason]
+            oc[act_rows] = code["sample"]
+            oc[ap_rows[~from_pending]] = code["sample"]
+            own = np.arange(m) >= off  # valid-sequence positions that are rows of this batch
+            oc[v_idx[np.flatnonzero((unpaired_ap | unpaired_act) & own) - off]] = code["unpaired"]
+            if trailing_pending and not (off and m == 1):
+                oc[v_idx[m - 1 - off]] = code["pending"]
+            outcome[...] = oc
 
         # ---- last rejection, in the order feed() would have recorded them
         counted = dict(reasons)  # the helpers below count; the batch counted already
@@ -919,6 +944,7 @@ __all__ = [
     "FLAG_EXTENDED",
     "FLAG_FD",
     "FLAG_REMOTE",
+    "OUTCOMES",
     "REASONS",
     "DecoderStats",
     "FrameDecoder",

@@ -31,10 +31,10 @@ import io
 import os
 import re
 import sys
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import can
 import numpy as np
@@ -321,36 +321,11 @@ def _check_file(name: str) -> None:
         raise LogFileError(f"log path is a directory, not a file: {name}")
 
 
-def _open_text(name: str) -> TextIO:
-    _check_file(name)
-    try:
-        # A stray byte becomes U+FFFD and its line is reported bad; lines end at "\n" only,
-        # as in the block reader, so both count lines alike.
-        if name.lower().endswith(".gz"):
-            return gzip.open(name, "rt", encoding="utf-8", errors="replace", newline="\n")
-        return open(name, encoding="utf-8", errors="replace", newline="\n")
-    except OSError as exc:
-        raise LogFileError(f"cannot open log file {name}: {exc.strerror or exc}") from exc
-
-
 def _source_name(source) -> str:
     if isinstance(source, (str, os.PathLike)):
         name = os.fspath(source)
         return "<stdin>" if name == STDIN else name
     return str(getattr(source, "name", "<stream>"))
-
-
-def _candump_lines(source) -> tuple[Iterable[str], Callable[[], None]]:
-    """Lines of a candump source (path, '-', or open text stream) and how to close it."""
-    if isinstance(source, (str, os.PathLike)):
-        name = os.fspath(source)
-        if name == STDIN:
-            return sys.stdin, lambda: None
-        f = _open_text(name)
-        return f, f.close
-    if isinstance(source, io.IOBase) and not isinstance(source, io.TextIOBase):
-        raise LogError("candump streams must be opened in text mode")
-    return source, lambda: None
 
 
 def _python_can_reader(name: str, ext: str):
@@ -443,45 +418,8 @@ def iter_log_frames(
     if not _is_candump(source):
         yield from _python_can_messages(source, on_bad, strict, stats)
         return
-    name = _source_name(source)
-    lines, close = _candump_lines(source)
-    fast = _FAST_RE.fullmatch
-    message = can.Message
-    fromhex = bytes.fromhex
-    n_lines = n_frames = n_skipped = 0
-    try:
-        for line_no, line in enumerate(lines, 1):
-            n_lines += 1
-            m = fast(line.rstrip())
-            if m is not None:  # a classic data frame: build the Message directly
-                ts_s, ch, std_id, ext_id, hex_s, rt = m.groups()
-                n_frames += 1
-                yield message(
-                    timestamp=float(ts_s),
-                    arbitration_id=int(std_id or ext_id, 16),
-                    is_extended_id=std_id is None,
-                    channel=int(ch) if ch.isdigit() else ch,
-                    data=fromhex(hex_s),
-                    is_rx=rt is None or rt in "Rr",
-                )
-                continue
-            try:
-                rec = _parse_line(line)
-            except _Bad as exc:
-                _report(
-                    BadLine(name, line_no, _shown(line), str(exc), exc.code), on_bad, strict, stats
-                )
-                continue
-            if rec is None:
-                n_skipped += 1
-                continue
-            n_frames += 1
-            yield _message(rec)
-    finally:
-        stats.lines += n_lines
-        stats.frames += n_frames
-        stats.skipped += n_skipped
-        close()
+    for block in _candump_parsed(source, 0, stats):
+        yield from _block_messages(block, on_bad, strict, stats)
 
 
 def _shown(line: str) -> str:
@@ -602,6 +540,7 @@ def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict
         dv = data_hex[ok].reshape(k, nbytes, 2)
         data[:, :nbytes] = dv[:, :, 0] * 16 + dv[:, :, 1]
     return ok, {
+        "rx": (rows[ok, rt] | 0x20) == 0x72 if rt >= 0 else np.ones(k, dtype=bool),  # r/R
         "ts": ts,
         "ids": ids,
         "flags": np.full(k, 0 if std else FLAG_EXTENDED, dtype=np.int64),
@@ -615,17 +554,24 @@ def _ts_digits_ok(template: re.Match) -> bool:
     return len(template.group(1).replace(".", "")) <= 18
 
 
-def _parse_block(
-    buf: bytes,
-    line_no0: int,
-    errors: str,
-    name: str,
-    source_index: int,
-    on_bad: OnBad | None,
-    strict: bool,
-    stats: LogStats,
-) -> FrameArrays:
-    """All frames of a block of whole lines (``line_no0``: number of its first line)."""
+@dataclass(slots=True)
+class _Block:
+    """What one block of lines holds, in line order."""
+
+    frames: FrameArrays
+    bad: list[BadLine]  # in line order
+    # for the can.Message view: per frame, the careful parser's record (None where the
+    # vectorized route parsed it), and for those the channel and the R/T suffix
+    records: list[_Record | None]
+    channels: list[str]
+    rx: list[bool]
+    lines: int = 0
+    skipped: int = 0
+    vectorized: int = 0
+
+
+def _parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index: int) -> _Block:
+    """All frames and bad lines of a block of whole lines (``line_no0``: its first line)."""
     a = np.frombuffer(buf, dtype=np.uint8)
     ends = np.flatnonzero(a == 0x0A)
     if a.shape[0] and a[-1] != 0x0A:
@@ -646,6 +592,9 @@ def _parse_block(
     flags = np.zeros(n, dtype=np.int64)
     lengths = np.zeros(n, dtype=np.int64)
     data = np.zeros((n, 8), dtype=np.uint8)
+    channel_of: dict[int, str] = {}  # row -> channel, vectorized rows
+    rx = np.ones(n, dtype=bool)
+    vectorized = 0
     fast = _FAST_RE.fullmatch
     values, counts = np.unique(lens, return_counts=True)
     for L in values[(counts >= _MIN_GROUP) & (values >= 10)].tolist():
@@ -665,8 +614,11 @@ def _parse_block(
                 break
             ok, f = _parse_fixed(rows, template)
             hit = rows_idx[ok]
-            stats.vectorized += hit.shape[0]
+            vectorized += hit.shape[0]
             done[hit] = True
+            channel_of.update(dict.fromkeys(hit.tolist(), template.group(2)))
+            if template.group(6) is not None:
+                rx[hit] = f["rx"]
             ts[hit] = f["ts"]
             ids[hit] = f["ids"]
             flags[hit] = f["flags"]
@@ -680,29 +632,29 @@ def _parse_block(
             rows_idx, rows = rows_idx[rest], rows[rest]
     keep = done.copy()
     skipped = 0
+    bad: list[BadLine] = []
+    recs: dict[int, _Record] = {}
     for i in np.flatnonzero(~done).tolist():
         line = buf[starts[i] : stops[i]].decode("utf-8", errors)
         try:
             rec = _parse_line(line)
         except _Bad as exc:
-            _report(
-                BadLine(name, line_no0 + i, _shown(line), str(exc), exc.code), on_bad, strict, stats
-            )
+            bad.append(BadLine(name, line_no0 + i, _shown(line), str(exc), exc.code))
             continue
         if rec is None:
             skipped += 1
             continue
         keep[i] = True
+        recs[i] = rec
         ts[i] = rec.timestamp
         ids[i] = rec.frame_id
         flags[i] = rec.flags
         lengths[i] = len(rec.data)
         d = rec.data[:8]
         data[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
-    stats.lines += n
-    stats.skipped += skipped
     idx = np.flatnonzero(keep)
-    return FrameArrays(
+    rows = idx.tolist()
+    frames = FrameArrays(
         frame_id=ids[idx],
         data=data[idx],
         length=lengths[idx],
@@ -711,6 +663,15 @@ def _parse_block(
         line_no=idx + line_no0,
         source=np.full(idx.shape[0], source_index, dtype=np.int64),
     )
+    block = _Block(
+        frames=frames,
+        bad=bad,
+        records=[recs.get(i) for i in rows],
+        channels=[channel_of.get(i, "") for i in rows],
+        rx=rx[idx].tolist(),
+    )
+    block.lines, block.skipped, block.vectorized = n, skipped, vectorized
+    return block
 
 
 def _candump_blocks(source) -> tuple[Iterator[bytes], str, Callable[[], None]]:
@@ -726,7 +687,8 @@ def _candump_blocks(source) -> tuple[Iterator[bytes], str, Callable[[], None]]:
     stream = sys.stdin if isinstance(source, (str, os.PathLike)) else source  # "-" or a stream
     buffer = getattr(stream, "buffer", None)
     if buffer is not None and hasattr(buffer, "read"):
-        return _byte_blocks(buffer.read), "replace", lambda: None
+        # read1: what the pipe has now, so `candump -L | diagd replay -` is not held back
+        return _byte_blocks(getattr(buffer, "read1", buffer.read)), "replace", lambda: None
     if isinstance(stream, io.IOBase) and not isinstance(stream, io.TextIOBase):
         raise LogError("candump streams must be opened in text mode")
 
@@ -754,21 +716,83 @@ def _byte_blocks(read: Callable[[int], bytes]) -> Iterator[bytes]:
         yield chunk[:cut]
 
 
-def _candump_chunks(
-    source, source_index: int, chunk: int, on_bad: OnBad | None, strict: bool, stats: LogStats
-) -> Iterator[FrameArrays]:
+def _candump_parsed(source, source_index: int, stats: LogStats) -> Iterator[_Block]:
     name = _source_name(source)
     blocks, errors, close = _candump_blocks(source)
     line_no = 1
     try:
         for buf in blocks:
-            frames = _parse_block(buf, line_no, errors, name, source_index, on_bad, strict, stats)
-            line_no += buf.count(b"\n") + (0 if buf.endswith(b"\n") else 1)
-            stats.frames += len(frames)
-            for k in range(0, len(frames), chunk):
-                yield frames if len(frames) <= chunk else _slice(frames, k, k + chunk)
+            block = _parse_block(buf, line_no, errors, name, source_index)
+            line_no += block.lines
+            stats.lines += block.lines
+            stats.skipped += block.skipped
+            stats.vectorized += block.vectorized
+            yield block
     finally:
         close()
+
+
+def _candump_chunks(
+    source, source_index: int, chunk: int, on_bad: OnBad | None, strict: bool, stats: LogStats
+) -> Iterator[FrameArrays]:
+    for block in _candump_parsed(source, source_index, stats):
+        frames = block.frames
+        if block.bad:
+            if strict:  # frames before the bad line first, as line by line
+                first = block.bad[0].line_no
+                before = int(np.searchsorted(frames.line_no, first))
+                if before:
+                    stats.frames += before
+                    yield _slice(frames, 0, before)
+            for bad in block.bad:
+                _report(bad, on_bad, strict, stats)
+        stats.frames += len(frames)
+        for k in range(0, len(frames), chunk):
+            yield frames if len(frames) <= chunk else _slice(frames, k, k + chunk)
+
+
+def _block_messages(
+    block: _Block, on_bad: OnBad | None, strict: bool, stats: LogStats
+) -> Iterator[can.Message]:
+    """The block's frames as can.Message objects, bad lines reported in line order."""
+    f = block.frames
+    message = can.Message
+    bad = block.bad
+    next_bad = bad[0].line_no if bad else None
+    k_bad = 0
+    blob = f.data.tobytes()  # slicing bytes is much cheaper than slicing numpy rows
+    chan = {c: (int(c) if c.isdigit() else c) for c in set(block.channels)}
+    for i, (ts, fid, fl, n, line_no, rec, ch, rx) in enumerate(
+        zip(
+            f.time_s.tolist(),
+            f.frame_id.tolist(),
+            f.flags.tolist(),
+            f.length.tolist(),
+            f.line_no.tolist(),
+            block.records,
+            block.channels,
+            block.rx,
+            strict=True,
+        )
+    ):
+        while next_bad is not None and next_bad < line_no:
+            _report(bad[k_bad], on_bad, strict, stats)
+            k_bad += 1
+            next_bad = bad[k_bad].line_no if k_bad < len(bad) else None
+        stats.frames += 1
+        if rec is not None:
+            yield _message(rec)
+        else:
+            yield message(
+                timestamp=ts,
+                arbitration_id=fid,
+                is_extended_id=fl == FLAG_EXTENDED,
+                channel=chan[ch],
+                data=blob[8 * i : 8 * i + n],
+                is_rx=rx,
+            )
+    for b in bad[k_bad:]:
+        _report(b, on_bad, strict, stats)
 
 
 def _slice(frames: FrameArrays, a: int, b: int) -> FrameArrays:

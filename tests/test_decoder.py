@@ -551,3 +551,31 @@ def test_typical_values_pass_default_limits():
     for f, v in TYPICAL.items():
         lo, hi = DEFAULT_LIMITS[f]
         assert lo <= v <= hi
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_batch_outcome_per_frame_agrees_with_counters(seed):
+    from diagd.decoder import OUTCOMES
+
+    msgs = messy_stream(300, seed) + [airpath(3, 99.0)]  # ends with a pending AirPath
+    ids, data, ts, lengths, flags = _arrays(msgs)
+    oc = np.empty(len(msgs), dtype=np.int8)
+    dec = FrameDecoder()
+    arr, st_ = dec.decode_arrays(ids, data, ts, lengths=lengths, flags=flags, outcome=oc)
+    counts = {name: int(np.count_nonzero(oc == k)) for k, name in enumerate(OUTCOMES)}
+    assert counts["sample"] == st_.accepted == 2 * len(arr)
+    assert counts["ignored"] == st_.ignored
+    assert counts["pending"] == st_.pending == 1 and oc[-1] == OUTCOMES.index("pending")
+    for r in DROP_REASONS:
+        assert counts[r] == st_.rejected_by_reason[r], r
+    # each sample's last frame is marked as part of a sample
+    assert (oc[arr.frame_index] == 0).all()
+    # the frame-by-frame decoder rejects exactly the frames marked with a check reason
+    one = FrameDecoder()
+    for m, code in zip(msgs, oc.tolist(), strict=True):
+        before = one.stats.rejected_by_reason
+        one.feed(m)
+        after = one.stats.rejected_by_reason
+        reason = OUTCOMES[code]
+        if reason in ("kind", "length", "crc", "range"):
+            assert after[reason] == before[reason] + 1
