@@ -14,6 +14,7 @@ sample's time in seconds since the start of the run (its ECM_AirPath frame is st
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,13 +47,14 @@ class RecordSummary:
     clipped: int  # values clipped into their DBC range while encoding
 
 
-def candump_lines(
+def iter_candump_lines(
     result: SimResult,
     start_time: float = DEFAULT_START_TIME,
     channel: str = DEFAULT_CHANNEL,
     encoder: FrameEncoder | None = None,
-) -> list[str]:
-    """The run as candump -L lines (with newlines)."""
+    chunk: int = 2048,
+) -> Iterator[str]:
+    """The run as candump -L text, in chunks of ``chunk`` samples (two lines each)."""
     ts = result.scenario.sample_time
     ap_prefix = f") {channel} {AIRPATH_ID:03X}#"
     ac_prefix = f") {channel} {ACTUATION_ID:03X}#"
@@ -62,31 +64,47 @@ def candump_lines(
         t = start_time + k * ts
         append(f"({t:.6f}{ap_prefix}{ap.hex().upper()}\n")
         append(f"({t + ACTUATION_OFFSET_S:.6f}{ac_prefix}{ac.hex().upper()}\n")
-    return lines
+        if len(lines) >= 2 * chunk:
+            yield "".join(lines)
+            lines.clear()
+    if lines:
+        yield "".join(lines)
 
 
-def truth_lines(result: SimResult) -> list[str]:
+def candump_lines(
+    result: SimResult,
+    start_time: float = DEFAULT_START_TIME,
+    channel: str = DEFAULT_CHANNEL,
+    encoder: FrameEncoder | None = None,
+) -> list[str]:
+    """The run as candump -L lines (with newlines)."""
+    text = "".join(iter_candump_lines(result, start_time, channel, encoder))
+    return text.splitlines(keepends=True)
+
+
+def truth_lines(result: SimResult) -> Iterator[str]:
     """The truth CSV (header and one row per sample, with newlines)."""
-    lines = [",".join(TRUTH_COLUMNS) + "\n"]
+    yield ",".join(TRUTH_COLUMNS) + "\n"
     for k, (t, f, m) in enumerate(
         zip(result.time_s.tolist(), result.fault.tolist(), result.magnitude.tolist(), strict=True)
     ):
-        lines.append(f"{k},{t:.6f},{f},{m:.6g}\n")
-    return lines
+        yield f"{k},{t:.6f},{f},{m:.6g}\n"
 
 
-def _write_atomically(path: Path, lines: list[str]) -> None:
+def _write_atomically(path: Path, lines: Iterable[str]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "w", encoding="ascii", newline="\n") as fh:
             fh.writelines(lines)
         os.replace(tmp, path)
-    except OSError as exc:
+    except BaseException as exc:
         try:
             tmp.unlink()
         except OSError:
             pass
-        raise RecordError(f"cannot write {path}: {exc.strerror or exc}") from None
+        if isinstance(exc, OSError):
+            raise RecordError(f"cannot write {path}: {exc.strerror or exc}") from None
+        raise
 
 
 def record(
@@ -103,7 +121,7 @@ def record(
     res = result if result is not None else simulate(scenario)
     enc = FrameEncoder()
     if out.suffix.lower() == ".log":
-        _write_atomically(out, candump_lines(res, start_time, channel, enc))
+        _write_atomically(out, iter_candump_lines(res, start_time, channel, enc))
     else:
         try:
             logger = can.Logger(str(out))

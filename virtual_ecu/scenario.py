@@ -25,6 +25,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 FUEL_MODES = ("feedforward", "ras")
+MAX_SAMPLES = 1_000_000  # 5.6 h at 20 ms; a run is held in memory (about 300 MB at the limit)
 SENSOR_FAULTS = ("speed_sensor", "map_sensor", "mat_sensor")
 
 # Allowed magnitudes per kind, (low, high) inclusive, 0 excluded: a sensor may over- or
@@ -161,8 +162,11 @@ def _validate(sc: Scenario) -> None:
         raise ScenarioError("key 'name': must be a non-empty string")
     if not isinstance(sc.description, str):
         raise ScenarioError("key 'description': must be a string")
-    if not _is_int(sc.samples) or not 1 <= sc.samples <= 10_000_000:
-        raise ScenarioError(f"key 'samples': must be an integer 1..10000000, got {sc.samples!r}")
+    if not _is_int(sc.samples) or not 1 <= sc.samples <= MAX_SAMPLES:
+        raise ScenarioError(
+            f"key 'samples': must be an integer 1..{MAX_SAMPLES}, got {sc.samples!r} "
+            "(for longer runs, loop or vary the seed)"
+        )
     if not _is_num(sc.sample_time) or not 0.001 <= sc.sample_time <= 1.0:
         raise ScenarioError(
             f"key 'sample_time': must be a number of seconds in 0.001..1, got {sc.sample_time!r}"
