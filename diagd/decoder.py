@@ -326,6 +326,7 @@ class _FrameLayout:
     unpack: Any  # struct.Struct.unpack of the signals' raw values, in signals order
     np_dtype: np.dtype
     conv: tuple[tuple[float, float, float, float], ...]  # (scale, offset, low, high) per signal
+    values: Any  # data -> physical values tuple, or None when one is implausible (hot path)
 
 
 def _compile_layout(
@@ -412,7 +413,45 @@ def _compile_layout(
         unpack=st.unpack,
         np_dtype=dtype,
         conv=tuple((s.scale, s.offset, s.low, s.high) for s in sigs),
+        values=_values_function(st.unpack, tuple((s.scale, s.offset, s.low, s.high) for s in sigs)),
     )
+
+
+def _values_function(unpack, conv):
+    """data -> scaled values, or None if any is outside its range; unrolled for 2 and 3 signals."""
+    if len(conv) == 3:
+        (a0, b0, lo0, hi0), (a1, b1, lo1, hi1), (a2, b2, lo2, hi2) = conv
+
+        def values3(data):
+            r0, r1, r2 = unpack(data)
+            v0, v1, v2 = r0 * a0 + b0, r1 * a1 + b1, r2 * a2 + b2
+            if lo0 <= v0 <= hi0 and lo1 <= v1 <= hi1 and lo2 <= v2 <= hi2:
+                return v0, v1, v2
+            return None
+
+        return values3
+    if len(conv) == 2:
+        (a0, b0, lo0, hi0), (a1, b1, lo1, hi1) = conv
+
+        def values2(data):
+            r0, r1 = unpack(data)
+            v0, v1 = r0 * a0 + b0, r1 * a1 + b1
+            if lo0 <= v0 <= hi0 and lo1 <= v1 <= hi1:
+                return v0, v1
+            return None
+
+        return values2
+
+    def values_n(data):
+        out = []
+        for (a, b, lo, hi), r in zip(conv, unpack(data), strict=True):
+            v = r * a + b
+            if not lo <= v <= hi:
+                return None
+            out.append(v)
+        return tuple(out)
+
+    return values_n
 
 
 def _fmt(x: float) -> str:
@@ -462,6 +501,8 @@ class FrameDecoder:
         for fid, name in ((AIRPATH_ID, "ECM_AirPath"), (ACTUATION_ID, "ECM_Actuation")):
             if fid not in profiles:
                 raise DbcError(f"message {name} (0x{fid:03X}) has no E2E profile P02 in the DBC")
+            if not 0 <= profiles[fid].data_id <= 0xFF:
+                raise DbcError(f"E2E_DataID of {name} must be 0..255 for profile 2")
             layouts[fid] = _compile_layout(self.db, name, profiles[fid].data_id, merged)
             if layouts[fid].frame_id != fid:
                 raise DbcError(f"message {name} has ID 0x{layouts[fid].frame_id:X}, not 0x{fid:X}")
@@ -507,9 +548,23 @@ class FrameDecoder:
         stats = self._stats
         stats.frames += 1
         try:
-            if msg.arbitration_id not in self._layouts and not msg.is_error_frame:
-                stats.ignored += 1  # the common case on a busy bus, kept short
-                return None
+            layout = self._layouts.get(msg.arbitration_id)
+            if layout is None:
+                if not msg.is_error_frame:
+                    stats.ignored += 1  # the common case on a busy bus, kept short
+                    return None
+            elif not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd):
+                data = msg.data
+                if msg.dlc == 8 == len(data) == layout.length:
+                    # hot path: a well-formed frame of ours; any failure is re-checked by
+                    # _feed, which records why
+                    w1, w2, w3, b7 = _WORDS_1_TO_7.unpack(data)
+                    t16 = _CRC8_TABLE16
+                    crc = t16[(t16[(t16[0xFF00 ^ w1] << 8) ^ w2] << 8) ^ w3]
+                    if t16[((crc ^ b7) << 8) | layout.data_id] ^ 0xFF == data[0]:
+                        values = layout.values(data)
+                        if values is not None:
+                            return self._pair(layout, data[1] & 0x0F, values, float(msg.timestamp))
             return self._feed(
                 msg.arbitration_id,
                 msg.data,
@@ -605,18 +660,20 @@ class FrameDecoder:
                     f"{_fmt(s.low)}..{_fmt(s.high)}",
                 )
             values.append(v)
-        counter = data[1] & 0x0F
-        t = float(t)
-        index = stats.frames - 1
+        return self._pair(layout, data[1] & 0x0F, tuple(values), float(t))
+
+    def _pair(self, layout: _FrameLayout, counter: int, values: tuple, t: float) -> Sample | None:
+        """Pairing and counter continuity of a frame that passed every check."""
+        stats = self._stats
         if layout is self._airpath:
             if self._pending is not None:
                 self._unpaired_airpath(self._pending)
             last = self._last_counter
             jumped = last is not None and counter != (last + 1) & 0x0F
             if jumped:
-                self._counter_jump(fid, t, last, counter)
+                self._counter_jump(layout.frame_id, t, last, counter)
             self._last_counter = counter
-            self._pending = (t, counter, tuple(values), index, jumped)
+            self._pending = (t, counter, values, stats.frames - 1, jumped)
             stats.pending = 1
             return None
         # ECM_Actuation
@@ -632,7 +689,7 @@ class FrameDecoder:
             self._unpaired_airpath(pend)
         return self._reject(
             "unpaired",
-            fid,
+            layout.frame_id,
             t,
             f"ECM_Actuation (counter {counter}) without a preceding ECM_AirPath with the same "
             f"counter within {_fmt(self.max_pair_gap_s)} s",
