@@ -131,3 +131,18 @@ def test_cli_run_on_virtual_bus(tmp_path, capsys):
     check_stream(msgs, 50)
     err = capsys.readouterr().err
     assert "sent 100 frames (50 samples)" in err
+
+
+@pytest.mark.socketcan
+def test_socketcan_vcan0_round_trip():
+    """On a machine with vcan0 (the VM lane): the same checks over real SocketCAN."""
+    sc = Scenario(name="vcan", samples=100, seed=3)
+    with (
+        can.Bus(interface="socketcan", channel="vcan0") as rx,
+        can.Bus(interface="socketcan", channel="vcan0") as tx,
+    ):
+        stats = broadcast(tx, sc, speed=5.0)
+        msgs = [m for m in receive(rx, 200) if m.arbitration_id in (AIRPATH_ID, ACTUATION_ID)]
+    assert stats.send_errors == 0
+    check_stream(msgs, 100)
+    assert [bytes(m.data) for m in msgs] == [bytes(m.data) for m in messages(simulate(sc))]

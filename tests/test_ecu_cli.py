@@ -50,6 +50,13 @@ def test_record_writes_log_and_truth(tmp_path, capsys):
     assert len(out.read_text().splitlines()) == 200
     assert truth.read_text().splitlines()[0] == "sample,time_s,fault,magnitude"
     assert "wrote 200 frames" in capsys.readouterr().err
+    assert out.read_text().startswith("(1700000000.000000) vcan0 100#")
+    stamped = tmp_path / "stamped.log"
+    assert (
+        main(["record", "--scenario", str(toml), "--out", str(stamped), "--start-time", "12.5"])
+        == 0
+    )
+    assert stamped.read_text().startswith("(12.500000) vcan0 100#")
     other = tmp_path / "other.log"
     assert main(["record", "--scenario", str(toml), "--seed", "4", "--out", str(other)]) == 0
     assert other.read_bytes() != out.read_bytes()
@@ -90,6 +97,7 @@ def test_scenario_key_typo_is_one_line_exit_2(tmp_path, capsys):
         ["run", "--speed", "fast"],
         ["run", "--speed", "0"],
         ["run", "--seed", "-3"],
+        ["record", "--scenario", "paper", "--out", "x.log", "--start-time", "yesterday"],
         ["record", "--scenario", "paper"],  # --out missing
         ["bogus"],
     ],

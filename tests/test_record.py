@@ -1,6 +1,10 @@
 """record(): candump -L logs read back by python-can, other formats, truth CSV, determinism."""
 
 import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import can
 import pytest
@@ -94,3 +98,21 @@ def test_paper_recording_matches_the_builtin(tmp_path):
     out = tmp_path / "paper.log"
     s = record(load_scenario("paper"), out)
     assert s.frames == 12000 and len(out.read_text().splitlines()) == 12000
+
+
+@pytest.mark.slow
+def test_console_script_record_is_identical_across_processes(tmp_path):
+    script = Path(sys.executable).with_name("virtual-ecu")
+    outs = []
+    for i, hashseed in enumerate(("1", "2")):
+        out = tmp_path / f"p{i}.log"
+        subprocess.run(
+            [str(script), "record", "--scenario", "paper", "--out", str(out)],
+            check=True,
+            capture_output=True,
+            env={**os.environ, "PYTHONHASHSEED": hashseed},
+            timeout=120,
+        )
+        outs.append(out.read_bytes())
+    record(load_scenario("paper"), tmp_path / "lib.log")
+    assert outs[0] == outs[1] == (tmp_path / "lib.log").read_bytes()

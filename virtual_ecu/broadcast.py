@@ -30,6 +30,7 @@ class BroadcastStats:
     send_errors: int = 0
     loops: int = 0
     late_samples: int = 0  # samples sent more than one sample time after their deadline
+    clipped: int = 0  # values clipped into their DBC range while encoding
     stopped: bool = False  # stopped by the stop event (not by the end of the scenario)
     last_error: str = field(default="", repr=False)
 
@@ -65,6 +66,7 @@ def broadcast(
     try:
         return _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool)
     finally:
+        stats.clipped = enc.clipped
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
 

@@ -13,6 +13,7 @@ import threading
 import time
 
 from diagd.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
+from virtual_ecu.frames import DEFAULT_START_TIME
 from virtual_ecu.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 
 PROG = "virtual-ecu"
@@ -70,6 +71,20 @@ def _speed(text: str) -> float | None:
     if not k > 0 or k != k or k == float("inf"):
         raise argparse.ArgumentTypeError(f"invalid speed {text!r}: the factor must be > 0")
     return k
+
+
+def _start_time(text: str) -> float:
+    if text.strip().lower() == "now":
+        return round(time.time(), 6)
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"invalid start time {text!r}: seconds since the epoch, or now"
+        ) from None
+    if not 0 <= v < 1e11:
+        raise argparse.ArgumentTypeError(f"invalid start time {text!r}: use 0 <= S < 1e11")
+    return v
 
 
 def _seed(text: str) -> int:
@@ -141,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--truth", "-t", help="ground-truth CSV file")
     rec.add_argument("--channel", default="vcan0", help="channel name written in the log (vcan0)")
+    rec.add_argument(
+        "--start-time",
+        type=_start_time,
+        default=DEFAULT_START_TIME,
+        metavar="S",
+        help="timestamp of the first frame, s since the epoch, or 'now' (default 1700000000)",
+    )
     rec.set_defaults(func=cmd_record)
 
     sc = sub.add_parser(
@@ -185,7 +207,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     sc = _load(args)
     t = time.perf_counter()
     try:
-        summary = record(sc, args.out, args.truth, channel=args.channel)
+        summary = record(sc, args.out, args.truth, channel=args.channel, start_time=args.start_time)
     except RecordError as exc:
         _err(str(exc))
         return 1
@@ -249,6 +271,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 f"{time.monotonic() - t:.1f} s"
                 + (f", {stats.send_errors} send errors" if stats.send_errors else "")
                 + (f", {stats.late_samples} late samples" if stats.late_samples else "")
+                + (f", {stats.clipped} values clipped to the DBC range" if stats.clipped else "")
                 + (", stopped" if stats.stopped else ""),
                 file=sys.stderr,
             )

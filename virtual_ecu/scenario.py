@@ -25,7 +25,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 FUEL_MODES = ("feedforward", "ras")
-MAX_SAMPLES = 1_000_000  # 5.6 h at 20 ms; a run is held in memory (about 300 MB at the limit)
+MAX_SAMPLES = 1_000_000  # 5.6 h at 20 ms; a run is held in memory (several hundred MB at the limit)
 SENSOR_FAULTS = ("speed_sensor", "map_sensor", "mat_sensor")
 
 # Allowed magnitudes per kind, (low, high) inclusive, 0 excluded: a sensor may over- or
