@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import resource
 import shutil
 import subprocess
 import sys
@@ -82,13 +83,22 @@ def write_log(path: Path, n_samples: int, seed: int = 1) -> int:
     return lines
 
 
-def best(fn, repeat: int) -> float:
-    times = []
+def best(fn, repeat: int) -> tuple[float, float]:
+    """Best (wall s, CPU s) of ``repeat`` runs; CPU includes child processes (cantools CLI).
+
+    CPU time is the steadier figure on a shared machine; wall time is what a user waits.
+    """
+    walls, cpus = [], []
     for _ in range(repeat):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        walls.append(time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        child = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+        cpus.append(time.process_time() - c0 + child)
+    return min(walls), min(cpus)
 
 
 def main(argv=None) -> int:
@@ -142,10 +152,15 @@ def main(argv=None) -> int:
         results["diagd read_samples (batch)"] = best(batch, args.repeat)
 
         ref = results.get("cantools decode (CLI)")
-        print(f"{'what':34s} {'s':>8s} {'lines/s':>12s} {'vs cantools':>12s}")
-        for name, secs in results.items():
-            ratio = f"{ref / secs:10.2f}x" if ref else "n/a"
-            print(f"{name:34s} {secs:8.3f} {lines / secs:12,.0f} {ratio:>12s}")
+        print(
+            f"{'what':30s} {'wall s':>7s} {'CPU s':>7s} {'lines/s (CPU)':>14s} "
+            f"{'vs cantools: wall':>18s} {'CPU':>7s}"
+        )
+        for name, (wall, cpu) in results.items():
+            rw = f"{ref[0] / wall:.2f}x" if ref else "n/a"
+            rc = f"{ref[1] / cpu:.2f}x" if ref else "n/a"
+            print(f"{name:30s} {wall:7.3f} {cpu:7.3f} {lines / cpu:14,.0f} {rw:>18s} {rc:>7s}")
+        print(f"(load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
 
         # per-call costs
         db = load_database()
@@ -170,8 +185,8 @@ def main(argv=None) -> int:
         )
         msgs = list(iter_log_frames(log))[: 3 * 10000]
         dec = FrameDecoder()
-        t_feed = best(lambda: [dec.feed(m) for m in msgs], args.repeat)
-        print(f"FrameDecoder.feed: {t_feed / len(msgs) * 1e6:.2f} us per frame (mixed frames)")
+        _, t_feed = best(lambda: [dec.feed(m) for m in msgs], args.repeat)
+        print(f"FrameDecoder.feed: {t_feed / len(msgs) * 1e6:.2f} us CPU per frame (mixed frames)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
