@@ -368,13 +368,68 @@ class FreeRunner:
         return out
 
     def run_scaled(self, us: np.ndarray, ys0: np.ndarray) -> np.ndarray:
-        """Free-run over scaled inputs us (N, 2) from scaled start outputs ys0 (3,)."""
+        """Free-run over scaled inputs us (N, 2) from scaled start outputs ys0 (3,).
+
+        Same recursion as ``start`` + ``step``, faster: the inputs are known in advance, so
+        their share of q = M w is computed for all samples in one matrix product and the loop
+        only handles the fed-back outputs (equal to stepping up to round-off, ~1e-15). Leaves
+        the runner unstarted.
+        """
+        us = np.asarray(us, dtype=float)
         n = len(us)
-        out = np.empty((n, len(CHANNELS)))
+        n_c = len(CHANNELS)
+        out = np.empty((n, n_c))
         if n == 0:
             return out
-        out[0] = self.start(us[0], ys0)
-        step = self.step
+        m = self.model
+        terms = m.terms_
+        d = self._D
+        u_idx = [i for i, t in enumerate(terms) if t[0] == "u"]
+        y_idx = [i for i, t in enumerate(terms) if t[0] == "y"]
+        # Input terms u_j(k - l) for every k, with the start's history (u(0)) before sample 0.
+        Zu = np.empty((n, len(u_idx)))
+        for c, i in enumerate(u_idx):
+            _, j, lag = terms[i]
+            col = us[:, j]
+            Zu[:, c] = (
+                np.concatenate((np.full(min(lag, n), col[0]), col[: n - lag]))[:n] if lag else col
+            )
+        M = self._M
+        cols_u = np.array(u_idx + [d + i for i in u_idx] + [2 * d])
+        cols_y = np.array(y_idx + [d + i for i in y_idx])
+        Qu = np.hstack((Zu * Zu, Zu, np.ones((n, 1)))) @ M[:, cols_u].T
+        My = np.ascontiguousarray(M[:, cols_y])
+        # y terms of z(k) gathered from [y(k-1) (3), zy(k-1)].
+        pos = {t: c for c, t in enumerate(terms[i] for i in y_idx)}
+        gy = np.array(
+            [
+                j if lag == 1 else n_c + pos[("y", j, lag - 1)]
+                for _, j, lag in (terms[i] for i in y_idx)
+            ]
+        )
+        ny = len(y_idx)
+        src = np.empty(n_c + ny)
+        src[:n_c] = ys0
+        src[n_c:] = [ys0[j] for _, j, _ in (terms[i] for i in y_idx)]
+        out[0] = ys0
+        wy = np.empty(2 * ny)
+        k_rbf = self._K
+        Gt = self._Gt
+        incr = self._incr
+        lo, hi = self._lo, self._hi
+        exp, minimum, maximum, multiply = np.exp, np.minimum, np.maximum, np.multiply
         for k in range(1, n):
-            out[k] = step(us[k])
+            zy = src[gy]
+            multiply(zy, zy, out=wy[:ny])
+            wy[ny:] = zy
+            q = My @ wy
+            q += Qu[k]
+            y = Gt @ exp(q[:k_rbf]) + q[k_rbf:]
+            if incr:
+                y += src[:n_c]
+            minimum(maximum(y, lo, out=y), hi, out=y)
+            out[k] = y
+            src[:n_c] = y
+            src[n_c:] = zy
+        self.started = False  # the batch path does not keep the per-sample state
         return out
