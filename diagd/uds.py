@@ -518,7 +518,10 @@ class UdsConfig:
     physical_txid: int = 0x7E9  # diagd -> tester, every response
     functional_rxid: int = 0x7DF  # OBD-II / UDS functional requests (single frames)
     tx_padding: int | None = 0xAA  # pad every frame to 8 bytes (ISO 15765-4 wants full frames)
-    p2_ms: int = 50  # advertised P2server_max: first answer (or 0x78) within this
+    # Advertised P2server_max. udsoncan applies it to the WHOLE (multi-frame) answer and we
+    # share the daemon's notifier thread, so it has to cover thread hand-offs under load too:
+    # bench/bench_uds.py measured outliers of 75-100 ms on a loaded 2-core machine.
+    p2_ms: int = 150
     p2_star_ms: int = 5000  # advertised P2*server_max: after a 0x78
     pending_after_ms: float = 25.0  # send 0x78 when the answer is not ready by then
     s3_ms: int = 5000  # S3server: a non-default session without requests falls back

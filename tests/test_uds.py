@@ -357,17 +357,24 @@ def test_functional_tester_present_is_silent_and_functional_nrcs_suppressed(rig)
     assert rig.tester.obd(b"\x3e\x00\x00") == b"\x7f\x3e\x13"  # 0x13 is not suppressed
     stats = rig.server.handler.stats
     assert stats.negative[0x11] == 1 and stats.negative[0x13] == 1
+    # udsoncan's Client itself on the functional address (answer from the physical ID)
+    f = rig.tester.functional
+    assert f.tester_present().positive
+    got = {d.id for d in f.get_dtc_by_status_mask(0x08).service_data.dtcs}
+    assert got == {r.dtc for r in rig.dtc.by_status_mask(0x08)}
 
 
 def test_slow_answer_sends_response_pending_first(tmp_path):
-    slow_s = 0.12  # longer than the advertised P2 (50 ms)
+    slow_s = 0.12  # longer than the advertised P2 (50 ms here)
 
     def slow_live():
         time.sleep(slow_s)
         return {"samples": 42}
 
-    with Rig(tmp_path, live_data=slow_live) as r:
+    cfg = UdsConfig(p2_ms=50, pending_after_ms=20, security=SecurityConfig(secret=SECRET))
+    with Rig(tmp_path, live_data=slow_live, config=cfg) as r:
         r.client.change_session(0x01)  # the client now uses our P2 = 50 ms
+        assert r.client.get_session_timing().p2_server_max == pytest.approx(0.050)
         t0 = time.perf_counter()
         vals = r.client.read_data_by_identifier(0xFD22).service_data.values
         took = time.perf_counter() - t0
