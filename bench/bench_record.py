@@ -5,11 +5,13 @@ Prints, for the paper scenario (6000 samples = 120 s of engine time):
   record() to .log      simulate + encode + E2E + write candump -L (the figure for the README)
   encode only           the struct encoder, and its peer in the same run: cantools encode + E2E
   CLI cold start        `virtual-ecu record` as a fresh process (imports included), once
+  pacing (--pacing S)   S seconds of `broadcast` at real time on a virtual bus: period and
+                        lateness against the absolute schedule, from the receiver's timestamps
 
 Best of N repetitions (the machine is shared; the best is the least disturbed). Target: record
 >= 200x real time.
 
-    .venv/bin/python bench/bench_record.py [--repeat 5]
+    .venv/bin/python bench/bench_record.py [--repeat 5] [--pacing 10]
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ def main() -> None:
     )
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--scenario", default="paper")
+    ap.add_argument(
+        "--pacing", type=float, default=0.0, metavar="S", help="also measure pacing for S s"
+    )
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
     engine_s = sc.duration_s
@@ -122,6 +127,36 @@ def main() -> None:
     )
     print(
         f"CLI record, cold    {t_cli:7.3f} s  {engine_s / t_cli:7.0f}x real time (imports included)"
+    )
+    if args.pacing > 0:
+        pacing(sc, args.pacing)
+
+
+def pacing(sc, seconds: float) -> None:
+    import dataclasses
+
+    import can
+    import numpy as np
+
+    from virtual_ecu.broadcast import broadcast
+
+    n = max(2, int(seconds / sc.sample_time))
+    short = dataclasses.replace(sc, samples=n, faults=())
+    with can.Bus(interface="virtual", channel="bench-pacing") as rx:
+        with can.Bus(interface="virtual", channel="bench-pacing") as tx:
+            stats = broadcast(tx, short, speed=1.0)
+        stamps = []
+        while (m := rx.recv(0.5)) is not None:
+            if m.arbitration_id == AIRPATH_ID:
+                stamps.append(m.timestamp)
+    t = np.array(stamps)
+    period_ms = np.diff(t) * 1e3
+    lateness_ms = ((t - t[0]) - np.arange(len(t)) * sc.sample_time) * 1e3
+    print(
+        f"pacing, {len(t)} samples at real time: period {period_ms.mean():.3f} ms mean, "
+        f"{period_ms.std():.3f} sd, {period_ms.min():.2f}..{period_ms.max():.2f} ms; "
+        f"lateness vs schedule {np.median(lateness_ms):.2f} ms median, {lateness_ms.max():.2f} max, "
+        f"end drift {lateness_ms[-1]:.2f} ms; late samples {stats.late_samples}"
     )
 
 

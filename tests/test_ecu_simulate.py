@@ -208,3 +208,25 @@ def test_extreme_settings_stay_finite_and_physical(throttle, fuel, fuel_gps):
         assert np.all(np.isfinite(getattr(r, f))), f
     assert r.true_speed_rpm.min() >= 300.0 - 1e-9 and r.true_speed_rpm.max() <= 12_000.0
     assert r.true_map_kpa.max() <= 101.3 + 1e-9 and r.true_map_kpa.min() > 0
+
+
+@pytest.mark.parametrize("ts", [0.005, 0.05, 0.5])
+def test_other_sample_times_keep_the_step_and_the_physics(ts):
+    n = int(10 / ts)
+    sc = Scenario(
+        name="ts", samples=n, sample_time=ts, seed=3, sensor_rel_sd=0.0, hold_s=(0.5, 2.0)
+    )
+    r = simulate(sc)
+    ref = simulate(
+        Scenario(
+            name="ts", samples=n, sample_time=ts, seed=3, sensor_rel_sd=0.0, hold_s=(0.5, 2.0)
+        ),
+        substeps=max(1, int(ts / 0.0005)),
+    )
+    assert np.all(np.isfinite(r.map_kpa)) and np.allclose(np.diff(r.time_s), ts)
+    assert np.max(np.abs(r.map_kpa / ref.map_kpa - 1)) < 2e-3
+
+
+def test_mat_without_lag_reads_the_manifold():
+    r = simulate(Scenario(name="lag0", samples=200, mat_lag_s=0.0, sensor_rel_sd=0.0, seed=2))
+    assert np.allclose(r.mat_degc, r.true_mat_degc, atol=1e-9)

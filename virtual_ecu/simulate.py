@@ -6,8 +6,8 @@ the state at ``t_k``; its throttle angle and fuel command are what the ECU appli
 sensor fault leaves the true engine alone). A run starts at the steady state of its first
 throttle value with the first sample's fuel.
 
-Integration: classical RK4 with ``substeps`` equal steps per sample (default 4, i.e. 5 ms at
-20 ms samples, against pressure time constants of 11 to 20 ms from the port flow alone, about
+Integration: classical RK4 with ``substeps`` equal steps per sample (default: steps of at most
+5 ms, i.e. 4 per 20 ms sample, against pressure time constants of 11 to 20 ms from the port flow alone, about
 5 ms with the throttle's slope at 60 deg). A sample whose estimated fastest manifold pole p makes
 ``h * |p|`` exceed ``STEP_POLE_LIMIT`` (2.0; RK4 is stable to 2.79) is split into up to 16x finer
 steps: near wide-open throttle the throttle flow's slope in p_i grows without bound as p_i nears
@@ -38,6 +38,7 @@ from virtual_ecu.mvem import SET_A, Params, delay_s, make_rhs, steady_state
 from virtual_ecu.scenario import Scenario
 
 KELVIN = 273.15
+BASE_STEP_S = 0.005  # default RK4 step: 4 per 20 ms sample
 STEP_POLE_LIMIT = 2.0  # refine a sample's steps while h * |fastest pole| exceeds this (RK4: 2.79)
 MAX_REFINE = 16  # at most 16x the base steps (64 per 20 ms sample by default)
 _DBETA_CAP = 50.0  # |d beta2/d p_r| used for the estimate at and above ambient pressure
@@ -108,19 +109,22 @@ def fault_arrays(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
 def simulate(
     scenario: Scenario,
     params: Params = SET_A,
-    substeps: int = 4,
+    substeps: int | None = None,
     throttle_deg: np.ndarray | None = None,
 ) -> SimResult:
     """Simulate ``scenario``: returns the broadcast samples, the ground truth and the true engine.
 
     ``throttle_deg`` (deg, one value per sample) replaces the throttle RAS, e.g. for step tests
     or constant-throttle runs; everything else (fuel, noise, faults) still follows the scenario.
-    ``substeps`` RK4 steps per sample: 4 keeps the broadcast channels within 0.1 % of a
-    40-substep reference (tests/test_mvem.py); fewer are faster but not accurate.
+    ``substeps`` RK4 steps per sample; by default as many as make steps of at most
+    ``BASE_STEP_S`` (5 ms: 4 per 20 ms sample), which keeps the broadcast channels within 0.1 %
+    of a 40-substep reference (tests/test_mvem.py). Fewer are faster but not accurate.
     """
     sc = scenario
     n_samp = sc.samples
     ts = sc.sample_time
+    if substeps is None:
+        substeps = max(1, math.ceil(ts / BASE_STEP_S - 1e-9))
     if not isinstance(substeps, int) or substeps < 1:
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
     s_thr, s_fuel, s_noise = np.random.SeedSequence(sc.seed).spawn(3)
@@ -227,6 +231,8 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
     rhs = make_rhs(params)
     h0 = ts / substeps
     a_sens0 = 1.0 - math.exp(-h0 / mat_lag_s) if mat_lag_s > 0 else 1.0
+    # sensor input over a step: the mean of its end points, or the end point without a lag
+    b_sens = 0.5 if mat_lag_s > 0 else 1.0
     inv_lth = 1.0 / params.l_th
     c_ap = params.v_d_m3 * 1e8 / (120.0 * params.r_j_per_kg_k)
     s_i, y_i = params.s_i, params.y_i_bar
@@ -395,5 +401,5 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
                 n = n_max
             M += h6 * (dM1 + 2.0 * (dM2 + dM3) + dM4)
             lam += h6 * (dl1 + 2.0 * (dl2 + dl3) + dl4)
-            t_s += a_sens * (0.5 * (t_old + T) - t_s)  # sensor lag, trapezoidal input
+            t_s += a_sens * (b_sens * T + (1.0 - b_sens) * t_old - t_s)  # exact lag, trapezoid
     return o_p, o_t, o_n, o_l, o_s, o_cmd, o_eng, o_at, o_ap, refined
