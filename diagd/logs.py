@@ -411,9 +411,24 @@ def iter_log_frames(
 
     ``.log`` files, stdin and streams are candump ``-L`` text, checked line by line; other
     extensions go through python-can's readers. Bad lines go to ``on_bad`` (or raise
-    LogLineError with ``strict=True``) and are counted in ``stats`` if given.
+    LogLineError with ``strict=True``, after the frames before it) and are counted in ``stats``
+    if given. An unknown extension (LogFormatError) or a missing file (LogFileError) raises
+    here, at the call, not at the first ``next()``.
     """
+    _check_source(source)
     stats = stats if stats is not None else LogStats()
+    return _iter_log_frames(source, on_bad, strict, stats)
+
+
+def _check_source(source) -> None:
+    if isinstance(source, (str, os.PathLike)):
+        name = os.fspath(source)
+        log_format(name)
+        if name != STDIN:
+            _check_file(name)
+
+
+def _iter_log_frames(source, on_bad, strict, stats) -> Iterator[can.Message]:
     stats.files += 1
     if not _is_candump(source):
         yield from _python_can_messages(source, on_bad, strict, stats)
@@ -855,12 +870,12 @@ def iter_frame_arrays(
     """
     sources = _as_list(paths)
     for s in sources:
-        if isinstance(s, (str, os.PathLike)):
-            name = os.fspath(s)
-            log_format(name)
-            if name != STDIN:
-                _check_file(name)
+        _check_source(s)
     stats = stats if stats is not None else LogStats()
+    return _iter_frame_arrays(sources, on_bad, strict, stats, chunk_frames)
+
+
+def _iter_frame_arrays(sources, on_bad, strict, stats, chunk_frames) -> Iterator[FrameArrays]:
     for k, s in enumerate(sources):
         stats.files += 1
         if _is_candump(s):

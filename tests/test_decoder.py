@@ -579,3 +579,58 @@ def test_batch_outcome_per_frame_agrees_with_counters(seed):
         reason = OUTCOMES[code]
         if reason in ("kind", "length", "crc", "range"):
             assert after[reason] == before[reason] + 1
+
+
+_frame_st = st.one_of(
+    # valid ECM frames with any counter and values, sometimes implausible
+    st.tuples(
+        st.sampled_from([AIRPATH_ID, ACTUATION_ID]),
+        st.integers(0, 15),
+        st.binary(min_size=8, max_size=8),
+        st.just("protect"),
+    ),
+    # anything at all
+    st.tuples(
+        st.sampled_from([AIRPATH_ID, ACTUATION_ID, 0x6F1, 0x7E9]),
+        st.integers(0, 15),
+        st.binary(max_size=10),
+        st.sampled_from(["raw", "remote", "fd", "ext", "error"]),
+    ),
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    frames=st.lists(st.tuples(_frame_st, st.floats(-0.01, 0.2)), max_size=60),
+    cut=st.integers(0, 60),
+)
+def test_batch_equals_feed_on_random_frame_sequences(frames, cut):
+    msgs, t = [], 0.0
+    for (fid, counter, payload, how), dt in frames:
+        t += dt
+        kw = {"arbitration_id": fid, "timestamp": t, "is_extended_id": False, "check": False}
+        if how == "protect":
+            msgs.append(can.Message(data=PROF[fid].protect(payload, counter), **kw))
+        elif how == "raw":
+            msgs.append(can.Message(data=payload, **kw))
+        elif how == "remote":
+            msgs.append(can.Message(is_remote_frame=True, **kw))
+        elif how == "fd":
+            msgs.append(can.Message(is_fd=True, data=payload, **kw))
+        elif how == "ext":
+            kw["is_extended_id"] = True
+            msgs.append(can.Message(data=payload, **kw))
+        else:
+            msgs.append(can.Message(is_error_frame=True, data=payload, **kw))
+    one = FrameDecoder()
+    want = feed_all(one, msgs)
+    ids, data, ts, lengths, flags = _arrays(msgs)
+    two = FrameDecoder()
+    k = min(cut, len(msgs))
+    a, _ = two.decode_arrays(ids[:k], data[:k], ts[:k], lengths=lengths[:k], flags=flags[:k])
+    b, st_ = two.decode_arrays(ids[k:], data[k:], ts[k:], lengths=lengths[k:], flags=flags[k:])
+    assert a.to_samples() + b.to_samples() == want
+    assert st_ == one.stats
+    assert two.last_rejection == one.last_rejection
+    assert two.last_counter_jump == one.last_counter_jump
+    check_invariant(st_)

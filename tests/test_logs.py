@@ -353,7 +353,7 @@ def test_missing_file_names_the_path(tmp_path):
     with pytest.raises(LogFileError, match="nope.log"):
         read_samples(path)
     with pytest.raises(LogFileError, match="nope.asc"):
-        list(iter_log_frames(tmp_path / "nope.asc"))
+        iter_log_frames(tmp_path / "nope.asc")  # at the call, before any iteration
     # a second missing file is found before the first is read
     good = tmp_path / "good.log"
     write_log(good, good_stream(2))
