@@ -67,6 +67,7 @@ _FAST_RE = re.compile(
     r"(?:([0-7][0-9A-Fa-f]{2})|([01][0-9A-Fa-f]{7}))#((?:[0-9A-Fa-f]{2}){0,8})(?: ([RrTt]))?"
 )
 _TS_RE = re.compile(r"\(([0-9]+(?:\.[0-9]+)?)\)")
+_NUMBER_RE = re.compile(r"[0-9]+(?:\.[0-9]*)?")
 _HEX_RE = re.compile(r"[0-9A-Fa-f]*")
 
 
@@ -190,10 +191,12 @@ def _parse_line(line: str) -> _Record | None:
         raise _Bad(f"bad character {bad!r}", "characters")
     parts = text.split()
     if not parts[0].startswith("("):
-        raise _Bad(
-            "timestamp not in parentheses (expected '(seconds.micros) channel id#data')",
-            "parentheses",
-        )
+        if len(parts) >= 3 and _NUMBER_RE.fullmatch(parts[0]) and "#" in parts[2]:
+            raise _Bad(
+                "timestamp not in parentheses (expected '(seconds.micros) channel id#data')",
+                "parentheses",
+            )
+        raise _Bad("not a candump -L line (expected '(seconds.micros) channel id#data')", "garbage")
     if len(parts) not in (3, 4):
         raise _Bad(
             f"expected 3 or 4 fields '(time) channel id#data [R|T]', got {len(parts)}", "fields"

@@ -162,7 +162,8 @@ def test_crlf_line_endings(tmp_path):
 GOOD = "(1436509052.250713) vcan0 100#0011223344556677"
 
 BAD_LINES = [
-    ("garbage", "this is not a frame", "parentheses"),
+    ("garbage", "this is not a frame", "garbage"),
+    ("garbage shaped like a frame", "hello vcan0 100#0011", "garbage"),
     ("odd hex", "(1436509052.250713) vcan0 100#ABC", "odd_hex"),
     ("missing parentheses", "1436509052.250713 vcan0 100#0011223344556677", "parentheses"),
     ("missing closing parenthesis", "(1436509052.250713 vcan0 100#00112233", "parentheses"),
