@@ -3,6 +3,12 @@
 Sample k of the whole session (across loops) is due at ``t0 + k * sample_time / speed`` on the
 monotonic clock, so pacing never drifts: a late sample is sent at once and the next one is due at
 its own deadline again. ``speed=None`` sends as fast as the bus takes frames.
+
+With ``loop`` the next loop is simulated in a background thread while the current one is sent
+(0.15 to 0.3 s of CPU per 6000 samples). Under the GIL's default 5 ms switch interval that made
+samples up to ~10 ms late while it ran; ``virtual-ecu run`` lowers the interval to 0.5 ms
+(measured: within ~2.5 ms). Library callers wanting the same can call
+``sys.setswitchinterval(0.0005)``.
 """
 
 from __future__ import annotations

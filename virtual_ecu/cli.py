@@ -251,6 +251,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     t = time.monotonic()
     stats = None
     rc = 0
+    # --loop simulates the next loop in a background thread; a short GIL switch interval keeps
+    # the pacing thread within ~2 ms of its deadlines meanwhile (5 ms default: ~10 ms late)
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
     try:
         stats = broadcast(bus, sc, speed=args.speed, loop=args.loop, stop=stop)
     except KeyboardInterrupt:
@@ -259,6 +263,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         _err(str(exc))
         rc = 1
     finally:
+        sys.setswitchinterval(old_switch)
         bus.shutdown()
         for signum, handler in (old or {}).items():
             signal.signal(signum, handler)
