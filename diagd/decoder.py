@@ -494,6 +494,9 @@ class FrameDecoder:
                     f"known: {sorted(DEFAULT_LIMITS)}"
                 )
             merged.update(limits)
+        for fname, lim in merged.items():
+            if lim is not None and not (len(lim) == 2 and float(lim[0]) <= float(lim[1])):
+                raise ValueError(f"plausibility limit of {fname} must be (low, high), got {lim!r}")
         self.limits = merged
         self.max_pair_gap_s = float(max_pair_gap_s)
         profiles = e2e_profiles(self.db)
@@ -518,7 +521,12 @@ class FrameDecoder:
     # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
-        """Forget the pairing and counter-continuity state (counters are kept)."""
+        """Forget the pairing and counter-continuity state (counters are kept).
+
+        A pending ECM_AirPath is dropped and counted as ``unpaired``.
+        """
+        if getattr(self, "_pending", None) is not None:
+            self._unpaired_airpath(self._pending)
         # pending ECM_AirPath: (time_s, counter, values, frame_index, counter jumped) or None
         self._pending: tuple[float, int, tuple[float, ...], int, bool] | None = None
         self._last_counter: int | None = None

@@ -19,6 +19,12 @@ Accepted candump ``-L`` lines (``candump -L``, ``candump -L -x`` and python-can'
 
 Blank lines and lines starting with ``#`` are skipped silently.
 
+Speed: candump text is read in blocks of whole lines; runs of lines with one layout (same
+length, punctuation, channel, decimal point) are parsed with numpy, byte class by byte class,
+accepting exactly what the one-line regular expression accepts (proven equal to the line-by-line
+parser in the tests); every other line goes through the careful per-line parser, which names
+what is wrong.
+
 Two ways out: :func:`iter_log_frames` yields ``can.Message`` objects (any format), and
 :func:`read_frames` / :func:`read_samples` build numpy arrays in chunks and decode them with
 :meth:`diagd.decoder.FrameDecoder.decode_arrays` (the fast path for replay and training).
@@ -102,7 +108,8 @@ class BadLine:
 
 
 class LogLineError(LogError):
-    """Raised with ``strict=True`` at the first bad line; ``.bad`` is the :class:`BadLine`."""
+    """Raised with ``strict=True`` at the first bad line (after ``on_bad`` saw it); ``.bad`` is
+    the :class:`BadLine`, ``.path`` and ``.line_no`` say where."""
 
     def __init__(self, bad: BadLine) -> None:
         super().__init__(str(bad))
@@ -133,10 +140,10 @@ OnBad = Callable[[BadLine], Any]
 
 def _report(bad: BadLine, on_bad: OnBad | None, strict: bool, stats: LogStats) -> None:
     stats.count_bad(bad.code)
-    if strict:
-        raise LogLineError(bad)
     if on_bad is not None:
         on_bad(bad)
+    if strict:
+        raise LogLineError(bad)
 
 
 # --------------------------------------------------------------------------- one line

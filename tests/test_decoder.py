@@ -634,3 +634,20 @@ def test_batch_equals_feed_on_random_frame_sequences(frames, cut):
     assert two.last_rejection == one.last_rejection
     assert two.last_counter_jump == one.last_counter_jump
     check_invariant(st_)
+
+
+def test_reset_drops_pending_airpath_as_unpaired_and_restarts_continuity():
+    dec = FrameDecoder()
+    feed_all(dec, good_stream(2) + [airpath(2, 0.04)])
+    assert dec.stats.pending == 1
+    dec.reset()
+    st_ = dec.stats
+    assert st_.pending == 0 and st_.rejected_by_reason["unpaired"] == 1
+    check_invariant(st_)
+    feed_all(dec, good_stream(2, t0=5.0, c0=9))  # no jump counted after a reset
+    assert dec.stats.rejected_by_reason["counter_jump"] == 0 and dec.stats.samples == 4
+
+
+def test_bad_limits_refused():
+    with pytest.raises(ValueError, match="speed_rpm"):
+        FrameDecoder(limits={"speed_rpm": (9000.0, 300.0)})
