@@ -131,3 +131,16 @@ def test_sample_messages_single_sample():
     assert ap.arbitration_id == AIRPATH_ID and ac.arbitration_id == ACTUATION_ID
     assert ap.data[1] & 0x0F == 1 and ac.timestamp == pytest.approx(5.0003)
     assert (bytes(ap.data), bytes(ac.data)) == reference_encode(17, 50.0, 25.0, 3000.0, 30.0, 1.2)
+
+
+def test_cantools_fallback_path_gives_the_same_bytes():
+    slow = FrameEncoder()
+    slow.fast = False  # the path a DBC with another signal layout would take
+    for vals in [
+        (50.0, 25.0, 3000.0, 30.0, 1.2),
+        (0.0, -50.0, 0.0, 0.0, 0.0),
+        (250.0, 200.0, 10_000.0, 90.0, 6.5),
+    ]:
+        assert slow.encode(7, *vals) == ENC.encode(7, *vals) == reference_encode(7, *vals)
+    clipped = slow.encode(7, 300.0, math.nan, -1.0, 95.0, 7.0)
+    assert clipped == reference_encode(7, 250.0, -50.0, 0.0, 90.0, 6.5) and slow.clipped == 5

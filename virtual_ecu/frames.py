@@ -1,8 +1,8 @@
 """Samples to CAN frames per dbc/engine.dbc: ECM_AirPath then ECM_Actuation, E2E profile 2.
 
 The layout (byte-aligned little-endian unsigned 16-bit signals, scale, offset, range) is read from
-the DBC with cantools and then encoded with ``struct``: about 20x faster than
-``cantools.Message.encode`` and byte-identical to it plus
+the DBC with cantools and then encoded with ``struct``: 8 to 10x faster than
+``cantools.Message.encode`` with the E2E CRC (bench/bench_record.py) and byte-identical to it plus
 ``cantools.autosar.end_to_end.compute_profile2_crc`` (tests/test_ecu_frames.py proves it). A DBC
 whose signals are not byte-aligned little-endian 16-bit falls back to cantools encoding.
 
@@ -148,7 +148,7 @@ class FrameEncoder:
             ac = bytearray(
                 struct.pack("<BBHHH", 0, ctr, self._raw(a, throttle_deg), self._raw(f, fuel_gps), 0)
             )
-        else:  # pragma: no cover - only with a DBC of another layout
+        else:  # a DBC of another layout: cantools encodes (tested by forcing this path)
             ap = bytearray(
                 self._encode_cantools(
                     self.airpath, self._ap_values(ctr, map_kpa, mat_degc, speed_rpm)
@@ -170,7 +170,7 @@ class FrameEncoder:
             self.clipped += 1
         return min(max(v, s.minimum), s.maximum)
 
-    def _ap_values(self, ctr, map_kpa, mat_degc, speed_rpm):  # pragma: no cover
+    def _ap_values(self, ctr, map_kpa, mat_degc, speed_rpm):
         m = self.airpath
         return {
             "CRC": 0,
@@ -180,7 +180,7 @@ class FrameEncoder:
             "EngineSpeed": self._clip_phys(m, "EngineSpeed", speed_rpm),
         }
 
-    def _ac_values(self, ctr, throttle_deg, fuel_gps):  # pragma: no cover
+    def _ac_values(self, ctr, throttle_deg, fuel_gps):
         m = self.actuation
         return {
             "CRC": 0,
@@ -190,7 +190,7 @@ class FrameEncoder:
         }
 
     @staticmethod
-    def _encode_cantools(msg, values):  # pragma: no cover
+    def _encode_cantools(msg, values):
         return msg.encode(values, strict=False, padding=False)
 
 

@@ -169,9 +169,12 @@ def simulate(
     if fuel_ras_kgps is None and trim[0] != 0.0:
         # start at the equilibrium of the first sample's trimmed fuel, so a run opens quietly
         m_ap0 = _port(x0, params)
-        x0 = steady_state(
-            float(throttle[0]), params, fuel_gps=m_ap0 / params.l_th * (1 + trim[0]) * 1e3
-        )
+        try:
+            x0 = steady_state(
+                float(throttle[0]), params, fuel_gps=m_ap0 / params.l_th * (1 + trim[0]) * 1e3
+            )
+        except ValueError:
+            pass  # keep the stoichiometric start
 
     out = _integrate(
         x0,
