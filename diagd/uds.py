@@ -19,6 +19,7 @@ udsoncan clients for decoding.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import struct
@@ -1150,6 +1151,11 @@ class UdsServer:
             "live_data",
             session_live_data(session, model_version=model_version, model_hash=model_hash),
         )
+        config = config or UdsConfig()
+        if not config.setting_defaults:
+            config = dataclasses.replace(
+                config, setting_defaults=diagnoser_setting_defaults(session.diagnoser)
+            )
         return cls(daemon.bus, daemon.notifier, session.dtc, config=config, **handler_kwargs)
 
     def start(self) -> UdsServer:
@@ -1291,6 +1297,23 @@ class UdsServer:
 
 
 # -- live data from the daemon's session ----------------------------------------------------------
+def diagnoser_setting_defaults(diagnoser: Any) -> dict[str, float]:
+    """What the writable DIDs read before any write: the running model's own values
+    (``diagd.pipeline.Diagnoser``: detector filter_x and combined threshold, classifier
+    threshold; the threshold scale is 1). Missing attributes are left out."""
+    out: dict[str, float] = {"detection.threshold_scale": 1.0}
+    det = getattr(diagnoser, "detector", None)
+    for key, obj, attr in (
+        ("detection.filter_x", det, "filter_x"),
+        ("detection.combined_threshold", det, "combined"),
+        ("isolation.threshold", getattr(diagnoser, "classifier", None), "threshold"),
+    ):
+        v = getattr(obj, attr, None)
+        if isinstance(v, (int, float)) and math.isfinite(v):
+            out[key] = float(v)
+    return out
+
+
 def session_live_data(
     session: Any, *, model_version: str = "", model_hash: str = ""
 ) -> Callable[[], dict[str, Any]]:
@@ -1476,6 +1499,41 @@ class UdsTester:
 def default_settings_keys() -> tuple[str, ...]:
     """Setting keys the WriteDataByIdentifier DIDs persist (the daemon applies them)."""
     return tuple(SETTING_DIDS)
+
+
+def _codec_text(c: DidCodec) -> str:
+    if isinstance(c, ScaledCodec):
+        kind = {"B": "uint8", "H": "uint16", "h": "sint16", "I": "uint32", "Q": "uint64"}[c.fmt[-1]]
+        res = "" if c.integer else f" x {c.scale:g}"
+        return f"{kind}{res}" + (f" {c.unit}" if c.unit else "")
+    if isinstance(c, VectorCodec):
+        return f"{len(c.codecs)} x " + _codec_text(c.codecs[0])
+    if isinstance(c, TextCodec):
+        return f"ASCII[{c.length}]"
+    if isinstance(c, HexCodec):
+        return f"bytes[{c.length}]"
+    if isinstance(c, EnumCodec):
+        return "uint8 enum"
+    return type(c).__name__
+
+
+def did_table_markdown() -> str:
+    """The DID table as Markdown (the generated part of docs/uds.md)."""
+    lines = [
+        "| DID | name | bytes | encoding | access | meaning |",
+        "|---|---|---|---|---|---|",
+    ]
+    for d in DIDS:
+        access = "read" if not d.writable else f"read, write `{d.source}` ({d.lo:g}..{d.hi:g})"
+        lines.append(
+            f"| `0x{d.did:04X}` | {d.name} | {len(d.codec)} | {_codec_text(d.codec)} | "
+            f"{access} | {d.doc} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # python -m diagd.uds: print the generated DID table
+    print(did_table_markdown(), end="")
 
 
 __all__ = [
