@@ -13,7 +13,7 @@ Integration: classical RK4 with ``substeps`` equal steps per sample (default: st
 steps: near wide-open throttle the throttle flow's slope in p_i grows without bound as p_i nears
 ambient. The paper's 20..60 deg never needs it. The delayed cylinder fuel and port air flows are
 read at each step's midpoint from a history on the base grid, by linear interpolation. The MAT
-sensor lag is integrated on the same steps (exact exponential, trapezoidal input).
+sensor lag is integrated on the same steps (exact exponential for the step's mean temperature).
 
 Guards (the model has no stall, cranking or throttle backflow): n is kept in
 [n_min_krpm, n_max_krpm] and p_i at or below ambient.
@@ -404,5 +404,5 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
                 n = n_max
             M += h6 * (dM1 + 2.0 * (dM2 + dM3) + dM4)
             lam += h6 * (dl1 + 2.0 * (dl2 + dl3) + dl4)
-            t_s += a_sens * (b_sens * T + (1.0 - b_sens) * t_old - t_s)  # exact lag, trapezoid
+            t_s += a_sens * (b_sens * T + (1.0 - b_sens) * t_old - t_s)  # exact lag, mean input
     return o_p, o_t, o_n, o_l, o_s, o_cmd, o_eng, o_at, o_ap, refined
