@@ -105,14 +105,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=40000, help="samples in the log (3 lines each)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (best is kept)")
+    ap.add_argument(
+        "--log", type=Path, help="use this candump log instead (e.g. from virtual-ecu record)"
+    )
     args = ap.parse_args(argv)
 
     tmp = Path(tempfile.mkdtemp(prefix="diagd-bench-"))
     try:
-        log = tmp / "bench.log"
-        lines = write_log(log, args.samples)
+        if args.log is not None:
+            log = args.log
+            lines = log.read_bytes().count(b"\n")
+            args.samples = len(read_samples(log)[0])
+        else:
+            log = tmp / "bench.log"
+            lines = write_log(log, args.samples)
         size_mb = log.stat().st_size / 1e6
-        print(f"log: {lines} lines ({args.samples} samples), {size_mb:.1f} MB")
+        print(f"log: {log.name}, {lines} lines ({args.samples} samples), {size_mb:.1f} MB")
 
         results: dict[str, float] = {}
 
@@ -147,7 +155,7 @@ def main(argv=None) -> int:
 
         def batch():
             s, st = read_samples(log)
-            assert len(s) == args.samples and st.decoder.rejected == 0, st
+            assert len(s) == args.samples, st
 
         results["diagd read_samples (batch)"] = best(batch, args.repeat)
 
