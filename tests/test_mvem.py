@@ -21,7 +21,7 @@ from virtual_ecu.mvem import (
     throttle_air_flow,
     throttle_area_factor,
 )
-from virtual_ecu.scenario import Scenario
+from virtual_ecu.scenario import FaultSpec, Scenario
 from virtual_ecu.simulate import simulate
 
 # mvem-parameters.md section 6: alpha (deg) -> p_i (bar), N (rpm), m_at (g/s)
@@ -242,3 +242,25 @@ def test_params_are_configurable():
 def test_state_tuple_fields():
     x = steady_state(30)
     assert isinstance(x, State) and all(isinstance(v, float) for v in x)
+
+
+def test_injection_to_torque_delay_is_one_revolution():
+    # 1 ms samples resolve the delay: an injector fault at t = 0.5 s reaches lambda and the
+    # torque (speed slope) one crank revolution, 60/N s, later - not before
+    sc = Scenario(
+        name="delay",
+        samples=560,
+        sample_time=0.001,
+        sensor_rel_sd=0.0,
+        fuel_trim=0.0,
+        throttle_deg=(30.0, 30.0),
+        faults=(FaultSpec("injector", 500, 560, 0.2),),
+    )
+    r = simulate(sc)
+    delay_ms = 60.0 / r.true_speed_rpm[499] * 1000  # 15.4 ms at 3890 rpm
+    first_lam = np.argmax(np.abs(r.true_lambda - r.true_lambda[499]) > 1e-6) - 500
+    slope = np.diff(r.true_speed_rpm)
+    first_torque = np.argmax(np.abs(slope - slope[495]) > 1e-4) + 1 - 500
+    assert delay_ms - 1.5 <= first_lam <= delay_ms + 1.5
+    assert delay_ms - 1.5 <= first_torque <= delay_ms + 1.5
+    assert r.true_lambda[530] > r.true_lambda[499] + 0.05  # lean, as it should be
