@@ -187,3 +187,22 @@ def test_missing_matplotlib_is_one_line(run_dir, tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip() == "diagd report needs matplotlib: pip install 'diagd[plot]'"
+
+
+def test_rerun_with_another_model_is_flagged(run_dir, tmp_path):
+    from dataclasses import replace
+
+    from diagd.commands.report import rerun
+    from diagd.pipeline import Diagnoser
+
+    trace = read_trace(run_dir / "trace.csv")
+    same = Diagnoser.from_file()
+    v, mismatch = rerun(trace, [run_dir / "bus.log"], same)
+    assert mismatch == ""
+    assert v.class_outputs.shape == (len(trace), 5)
+    # The same engine model with tighter thresholds: residuals agree, detections do not.
+    other = Diagnoser.from_file()
+    other.detector = replace(other.detector, combined=other.detector.combined / 3)
+    path = other.save(tmp_path / "tight")
+    _, mismatch = rerun(trace, [run_dir / "bus.log"], Diagnoser.from_file(path))
+    assert "detection differs" in mismatch and "combined residual" not in mismatch

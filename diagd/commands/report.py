@@ -168,8 +168,12 @@ def truth_for_trace(trace: Trace, truth_path: str | Path) -> tuple[np.ndarray, s
 
 
 def rerun(trace: Trace, log_paths, diagnoser, dbc=None):
-    """Re-run the diagnoser on the trace's log: VerdictArrays, and the largest |difference| of
-    the combined residual to the trace (a check that it is the same run and model)."""
+    """Re-run the diagnoser on the trace's log.
+
+    Returns (VerdictArrays, mismatch): mismatch is "" when the re-run reproduces the trace (the
+    same run through the same model: residuals to the trace's printed precision, and the same
+    detections and isolations), else a short description of what differs.
+    """
     from diagd.commands.evaluate import gap_restarts, load_log
     from diagd.dbc import DbcError
     from diagd.logs import LogError
@@ -185,8 +189,18 @@ def rerun(trace: Trace, log_paths, diagnoser, dbc=None):
             "rows; is it the log of this trace?"
         )
     v = diagnoser.run(arrays, restarts=gap_restarts(arrays.time_s))
-    diff = float(np.max(np.abs(v.combined - trace.combined))) if len(trace) else 0.0
-    return v, diff
+    diffs = []
+    # The trace prints 6 significant digits: more than that is another engine model or run.
+    d_re = float(np.max(np.abs(v.combined - trace.combined)))
+    if d_re > 1e-4 * max(1.0, float(np.max(trace.combined))):
+        diffs.append(f"combined residual differs by up to {d_re:.3g}")
+    n_det = int((v.detected != trace.detected).sum())
+    if n_det:
+        diffs.append(f"detection differs on {n_det} samples")
+    n_iso = int((v.fault != trace.fault).sum())
+    if n_iso:
+        diffs.append(f"isolated fault differs on {n_iso} samples")
+    return v, "; ".join(diffs)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -237,9 +251,9 @@ def run(args: argparse.Namespace) -> int:
         if args.truth is not None:
             labels, how = truth_for_trace(trace, args.truth)
         diag = Diagnoser.from_file(args.model, dbc_path=args.dbc)
-        verdicts, diff = (None, 0.0)
+        verdicts, mismatch = (None, "")
         if args.log:
-            verdicts, diff = rerun(trace, args.log, diag, args.dbc)
+            verdicts, mismatch = rerun(trace, args.log, diag, args.dbc)
     except ReportInputError as exc:
         return _err(str(exc))
     except ModelFileError as exc:
@@ -253,13 +267,11 @@ def run(args: argparse.Namespace) -> int:
     notes: list[str] = []
     if how:
         notes.append(f"truth matched {how}")
-    # Residuals are printed to 6 significant digits in the trace: anything above that is another
-    # model or another run, and the re-run figures would not describe this trace.
-    if verdicts is not None and diff > 1e-4 * max(1.0, float(np.max(trace.combined))):
+    if mismatch:
         print(
             f"diagd report: warning: re-running {model_name} on the log does not reproduce the "
-            f"trace (combined residual differs by up to {diff:.3g}); the unfiltered-residual and "
-            "classifier figures show the re-run, not the trace",
+            f"trace ({mismatch}): was the trace made with another model? The unfiltered-residual "
+            "and classifier figures show the re-run; the thresholds drawn are this model's",
             file=sys.stderr,
         )
         notes.append("re-run differs from trace")
