@@ -607,75 +607,115 @@ def test_live_data_failure_is_conditions_not_correct():
 
 
 # -- through the real daemon: paper scenario from the virtual ECU -------------------------------------
-@pytest.mark.slow  # about 5 s: 6000 samples through the whole diagnosis
-def test_paper_scenario_through_the_daemon(tmp_path):
-    """Virtual ECU frames -> Daemon (decoder, diagnoser, DtcManager on SQLite) -> UDS, as the
-    live daemon runs it; the tester reads what the daemon's DTC memory holds."""
-    from diagd.daemon import Daemon
-    from diagd.decoder import FrameDecoder
-    from diagd.pipeline import Diagnoser
-    from diagd.session import DiagSession
-    from virtual_ecu.frames import messages
-    from virtual_ecu.scenario import load_scenario
-    from virtual_ecu.simulate import simulate
+class DaemonRig:
+    """Virtual ECU frames -> Daemon (decoder, shipped model, DtcManager on SQLite) with its
+    UdsServer (for_daemon) -> a UdsTester on a third bus object, as the live daemon runs it."""
 
-    result = simulate(load_scenario("paper"))
-    n = result.scenario.samples
-    channel = f"uds-daemon-{time.monotonic_ns()}"
-    bus_d = can.Bus(interface="virtual", channel=channel)
-    bus_e = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
-    bus_t = can.Bus(interface="virtual", channel=channel)
-    store = DtcStore(tmp_path / "dtc.sqlite3", synchronous="NORMAL")
-    dtc = DtcManager(store)
-    dtc.start_operation_cycle(time.time())
-    session = DiagSession(decoder=FrameDecoder(), diagnoser=Diagnoser.from_file(), dtc=dtc)
-    daemon = Daemon(bus_d, session)
-    server = UdsServer.for_daemon(daemon, model_version="default", model_hash="5a" * 32).start()
-    notifier_t = can.Notifier(bus_t, [], timeout=0.05)
-    try:
-        # Faster than real time, stamped from now on so UDS frames never look like a gap.
+    def __init__(self, tmp_path) -> None:
+        from diagd.daemon import Daemon
+        from diagd.decoder import FrameDecoder
+        from diagd.pipeline import Diagnoser
+        from diagd.session import DiagSession
+
+        channel = f"uds-daemon-{time.monotonic_ns()}"
+        self.bus_d = can.Bus(interface="virtual", channel=channel)
+        self.bus_e = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        self.bus_t = can.Bus(interface="virtual", channel=channel)
+        self.store = DtcStore(tmp_path / "dtc.sqlite3", synchronous="NORMAL")
+        self.dtc = DtcManager(self.store)
+        self.dtc.start_operation_cycle(time.time())
+        self.session = DiagSession(
+            decoder=FrameDecoder(), diagnoser=Diagnoser.from_file(), dtc=self.dtc
+        )
+        self.daemon = Daemon(self.bus_d, self.session)
+        self.server = UdsServer.for_daemon(
+            self.daemon, model_version="default", model_hash="5a" * 32
+        ).start()
+        self.notifier_t = can.Notifier(self.bus_t, [], timeout=0.05)
+        self.tester = UdsTester(self.bus_t, self.notifier_t).open()
+
+    def run(self, scenario: str, samples: int | None = None):
+        """Send the scenario's frames faster than real time, stamped from now on (so the UDS
+        frames never look like a gap), and wait until the daemon has diagnosed them."""
+        from virtual_ecu.frames import messages
+        from virtual_ecu.scenario import load_scenario
+        from virtual_ecu.simulate import simulate
+
+        result = simulate(load_scenario(scenario))
+        n = result.scenario.samples if samples is None else samples
         for i, msg in enumerate(messages(result, start_time=time.time())):
-            bus_e.send(msg)
+            if i >= 2 * n:
+                break
+            self.bus_e.send(msg)
             if i % 400 == 0:
                 time.sleep(0.001)
         deadline = time.monotonic() + 30
-        while session.stats.samples < n and time.monotonic() < deadline:
+        while self.session.stats.samples < n and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert session.stats.samples == n
-        with UdsTester(bus_t, notifier_t) as t:
-            confirmed = t.client.get_dtc_by_status_mask(0x08).service_data.dtcs
-            got = {d.id: d.status.get_byte_as_int() for d in confirmed}
-            assert got == {r.dtc: r.status for r in dtc.by_status_mask(0x08)}
-            codes = {r.code for r in dtc.by_status_mask(0x08)}
-            assert codes == {"P0336", "P0106", "P0111", "P026C", "P2279"}
-            for code in codes:
-                rec = dtc.record(code)
-                snap = t.client.get_dtc_snapshot_by_dtc_number(rec.dtc, 1).service_data
-                data = {s.did: s.data for s in snap.dtcs[0].snapshots}
-                assert data[0xFD50] == pytest.approx(rec.snapshot["map_kpa"], abs=0.005)
-                assert data[0xFD61] == rec.snapshot["sample"]
-            vals = t.client.read_data_by_identifier(
-                [0xFD20, 0xFD21, 0xFD22, 0xFD13, 0xFD30, 0xFD31]
-            ).service_data.values
-            assert vals[0xFD20] == session.decoder.stats.accepted == 2 * n
-            assert (vals[0xFD21], vals[0xFD22], vals[0xFD13]) == (0, n, "running")
-            assert (vals[0xFD30], vals[0xFD31]) == ("default", "5a" * 32)
-            vals = t.client.read_data_by_identifier([0xFD80, 0xFD81, 0xFD82]).service_data.values
-            det = session.diagnoser.detector
-            assert vals[0xFD80] == 1.0
-            assert vals[0xFD81] == pytest.approx(det.combined, abs=5e-5)
-            assert vals[0xFD82] == pytest.approx(det.filter_x, abs=5e-5)
-            assert t.obd(b"\x03")[1] == 5
-            t.client.clear_dtc(0xFFFFFF)
-            assert t.client.get_dtc_by_status_mask(0x2F).service_data.dtcs == []
-            assert all(s.status & 0x2F == 0 for s in store.load_dtcs().values())
-    finally:
-        server.stop()
-        daemon.stop()
-        notifier_t.stop()
-        for b in (bus_d, bus_e, bus_t):
+        assert self.session.stats.samples == n
+        return result, n
+
+    def close(self) -> None:
+        self.tester.close()
+        self.server.stop()
+        self.daemon.stop()
+        self.notifier_t.stop()
+        for b in (self.bus_d, self.bus_e, self.bus_t):
             b.shutdown()
-        store.close()
+        self.store.close()
+
+
+def test_live_data_from_the_daemon_session(tmp_path):
+    rig = DaemonRig(tmp_path)
+    try:
+        result, n = rig.run("paper", samples=300)  # the healthy start of the scenario
+        c = rig.tester.client
+        vals = c.read_data_by_identifier(
+            [0xFD20, 0xFD21, 0xFD22, 0xFD13, 0xFD10, 0xFD12, 0xFD50, 0xFD61]
+        ).service_data.values
+        assert vals[0xFD20] == rig.session.decoder.stats.accepted == 2 * n
+        assert (vals[0xFD21], vals[0xFD22], vals[0xFD13]) == (0, n, "running")
+        assert (vals[0xFD10], vals[0xFD12]) == ("none", 0)
+        assert vals[0xFD50] == pytest.approx(rig.session.last_sample.map_kpa, abs=0.005)
+        assert vals[0xFD61] == rig.session.last_verdict.sample == n - 1
+        res = c.read_data_by_identifier(0xFD00).service_data.values[0xFD00]
+        v = rig.session.last_verdict
+        assert res == pytest.approx((*v.residuals, v.combined), abs=5e-5)
+        assert c.read_data_by_identifier(0xFD31).service_data.values[0xFD31] == "5a" * 32
+    finally:
+        rig.close()
+
+
+@pytest.mark.slow  # about 5 s: 6000 samples through the whole diagnosis
+def test_paper_scenario_through_the_daemon(tmp_path):
+    rig = DaemonRig(tmp_path)
+    try:
+        rig.run("paper")
+        dtc, t = rig.dtc, rig.tester
+        confirmed = t.client.get_dtc_by_status_mask(0x08).service_data.dtcs
+        got = {d.id: d.status.get_byte_as_int() for d in confirmed}
+        assert got == {r.dtc: r.status for r in dtc.by_status_mask(0x08)}
+        codes = {r.code for r in dtc.by_status_mask(0x08)}
+        assert codes == {"P0336", "P0106", "P0111", "P026C", "P2279"}
+        for code in codes:
+            rec = dtc.record(code)
+            snap = t.client.get_dtc_snapshot_by_dtc_number(rec.dtc, 1).service_data
+            data = {s.did: s.data for s in snap.dtcs[0].snapshots}
+            assert data[0xFD50] == pytest.approx(rec.snapshot["map_kpa"], abs=0.005)
+            assert data[0xFD61] == rec.snapshot["sample"]
+            ext = t.client.get_dtc_extended_data_by_dtc_number(rec.dtc, 0x01).service_data
+            assert ext.dtcs[0].extended_data[0].raw_data[0] == rec.occurrence >= 1
+        vals = t.client.read_data_by_identifier([0xFD80, 0xFD81, 0xFD82]).service_data.values
+        det = rig.session.diagnoser.detector
+        assert vals[0xFD80] == 1.0
+        assert vals[0xFD81] == pytest.approx(det.combined, abs=5e-5)
+        assert vals[0xFD82] == pytest.approx(det.filter_x, abs=5e-5)
+        assert t.obd(b"\x03")[1] == 5
+        t.client.clear_dtc(0xFFFFFF)
+        assert t.client.get_dtc_by_status_mask(0x2F).service_data.dtcs == []
+        assert all(s.status & 0x2F == 0 for s in rig.store.load_dtcs().values())
+    finally:
+        rig.close()
 
 
 def test_docs_hold_the_current_did_table():
