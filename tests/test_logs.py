@@ -505,3 +505,25 @@ def test_vectorized_route_accepts_exactly_what_the_line_parser_accepts(
     assert [bytes(r[:n]) for r, n in zip(frames.data, frames.length, strict=True)] == [
         bytes(m.data) for m in msgs
     ]
+
+
+def test_stdin_pipe_frames_arrive_before_the_writer_closes(monkeypatch):
+    """`candump -L vcan0 | diagd replay -`: a frame comes out as soon as its line is in."""
+    import os
+    import threading
+
+    r, w = os.pipe()
+    reader = io.TextIOWrapper(os.fdopen(r, "rb"), encoding="utf-8")
+    monkeypatch.setattr(sys, "stdin", reader)
+    got: list[can.Message] = []
+    it = iter_log_frames("-")
+    t = threading.Thread(target=lambda: got.append(next(it)), daemon=True)
+    os.write(w, (GOOD + "\n").encode())
+    t.start()
+    t.join(timeout=5.0)
+    try:
+        assert got and got[0].arbitration_id == 0x100  # while the pipe is still open
+    finally:
+        os.close(w)
+        t.join(timeout=5.0)
+        reader.close()
