@@ -116,3 +116,25 @@ def test_console_script_record_is_identical_across_processes(tmp_path):
         outs.append(out.read_bytes())
     record(load_scenario("paper"), tmp_path / "lib.log")
     assert outs[0] == outs[1] == (tmp_path / "lib.log").read_bytes()
+
+
+def test_log_gz_is_candump_and_reproducible(tmp_path):
+    import gzip
+
+    a, b, plain = tmp_path / "a.log.gz", tmp_path / "b.log.gz", tmp_path / "p.log"
+    record(SC, a)
+    record(SC, b)
+    record(SC, plain)
+    assert a.read_bytes() == b.read_bytes()
+    assert gzip.decompress(a.read_bytes()) == plain.read_bytes()
+    assert len(list(can.LogReader(str(a)))) == 400
+
+
+def test_directory_and_missing_writer_are_record_errors(tmp_path):
+    with pytest.raises(RecordError, match="directory"):
+        record(SC, tmp_path)
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        with pytest.raises(RecordError, match=r"run\.mf4"):
+            record(SC, tmp_path / "run.mf4")

@@ -47,7 +47,8 @@ Ctrl-C or SIGTERM stops cleanly (the bus is shut down, a summary is printed).
 EPILOG_RECORD = """\
 The log gets the timestamps the frames would have had (ECM_AirPath of sample k at
 1700000000 + 0.02 k s, ECM_Actuation 300 us later). The same scenario and seed give the same bytes.
-The suffix picks the format: .log candump -L, else any python-can format (.asc .blf .csv .trc).
+The suffix picks the format: .log candump -L (.log.gz compressed), else any python-can format
+(.asc .blf .csv .trc .db).
 
 examples:
   virtual-ecu record --scenario paper --out paper.log --truth paper-truth.csv

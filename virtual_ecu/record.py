@@ -1,7 +1,8 @@
 """Record a scenario to a CAN log file (and its ground truth to CSV) without any bus.
 
 ``.log`` is written directly in candump ``-L`` format, one frame a line,
-``(1700000000.000000) vcan0 100#0011223344556677``: fast and byte-for-byte reproducible.
+``(1700000000.000000) vcan0 100#0011223344556677``: fast and byte-for-byte reproducible;
+``.log.gz`` is the same, gzip-compressed with a fixed header (still reproducible).
 Any other suffix python-can knows (``.asc``, ``.blf``, ``.csv``, ``.trc``, ``.db``, ``.mf4``, ...)
 goes through ``can.Logger``; those writers may stamp headers with the wall clock, so only ``.log``
 (and python-can's ``.csv``) are guaranteed to be identical for the same scenario and seed.
@@ -13,6 +14,7 @@ sample's time in seconds since the start of the run (its ECM_AirPath frame is st
 
 from __future__ import annotations
 
+import gzip
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -91,11 +93,19 @@ def truth_lines(result: SimResult) -> Iterator[str]:
         yield f"{k},{t:.6f},{f},{m:.6g}\n"
 
 
-def _write_atomically(path: Path, lines: Iterable[str]) -> None:
+def _write_atomically(path: Path, lines: Iterable[str], gz: bool = False) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "w", encoding="ascii", newline="\n") as fh:
-            fh.writelines(lines)
+        if gz:  # mtime=0 and no file name in the header: the same bytes on every run
+            with (
+                open(tmp, "wb") as raw,
+                gzip.GzipFile(fileobj=raw, mode="wb", filename="", mtime=0) as zf,
+            ):
+                for chunk in lines:
+                    zf.write(chunk.encode("ascii"))
+        else:
+            with open(tmp, "w", encoding="ascii", newline="\n") as fh:
+                fh.writelines(lines)
         os.replace(tmp, path)
     except BaseException as exc:
         try:
@@ -118,10 +128,14 @@ def record(
 ) -> RecordSummary:
     """Simulate ``scenario`` (unless ``result`` is given) and write its frames and ground truth."""
     out = Path(out_path)
+    if out.is_dir():
+        raise RecordError(f"cannot write {out}: it is a directory (give a file name, e.g. run.log)")
     res = result if result is not None else simulate(scenario)
     enc = FrameEncoder()
-    if out.suffix.lower() == ".log":
-        _write_atomically(out, iter_candump_lines(res, start_time, channel, enc))
+    name = out.name.lower()
+    if name.endswith(".log") or name.endswith(".log.gz"):
+        lines = iter_candump_lines(res, start_time, channel, enc)
+        _write_atomically(out, lines, gz=name.endswith(".gz"))
     else:
         try:
             logger = can.Logger(str(out))
@@ -131,6 +145,8 @@ def record(
             ) from None
         except OSError as exc:
             raise RecordError(f"cannot write {out}: {exc.strerror or exc}") from None
+        except (ImportError, NotImplementedError) as exc:  # e.g. .mf4 without asammdf
+            raise RecordError(f"cannot write {out}: {exc}") from None
         try:
             for msg in messages(res, start_time, channel, enc):
                 logger.on_message_received(msg)
