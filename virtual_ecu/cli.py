@@ -102,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
         description=(
-            "A virtual engine ECU: a Hendricks mean value engine model (random throttle, "
-            "feed-forward fuel, optional faults) whose sensor readings are broadcast as CAN "
+            "A virtual engine ECU: a Hendricks mean value engine model (random throttle,\n"
+            "feed-forward fuel, optional faults) whose sensor readings are broadcast as CAN\n"
             "frames per dbc/engine.dbc, live on any python-can bus or recorded to a log file."
         ),
         epilog=EPILOG_MAIN,
@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec = sub.add_parser(
         "record",
         help="write a scenario's frames to a log file (no bus needed)",
-        description="Simulate a scenario and write its frames to a log file and its ground truth "
+        description="Simulate a scenario and write its frames to a log file and its ground truth\n"
         "to CSV (columns sample,time_s,fault,magnitude).",
         epilog=EPILOG_RECORD,
         formatter_class=argparse.RawDescriptionHelpFormatter,
