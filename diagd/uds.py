@@ -570,6 +570,7 @@ class HandlerStats:
     internal_errors: int = 0  # a bug answered with NRC 0x10; see last_error
     settings_written: int = 0
     last_error: str = ""
+    last_negative: str = ""  # e.g. "22 12 34 -> NRC 0x31 requestOutOfRange", for event logs
 
 
 class _SettingsAdapter:
@@ -688,6 +689,11 @@ class UdsHandler:
             if response[0] == NEGATIVE_RESPONSE:
                 nrc = response[2]
                 self.stats.negative[nrc] += 1
+                shown = payload[:8].hex(" ") + (" ..." if len(payload) > 8 else "")
+                self.stats.last_negative = (
+                    f"{shown} -> NRC 0x{nrc:02X} {NRC_NAMES.get(nrc, '')}"
+                    + (" (functional)" if functional else "")
+                )
                 suppressed = functional and nrc in FUNCTIONAL_SUPPRESSED_NRCS
             else:
                 self.stats.positive += 1
@@ -1357,14 +1363,16 @@ def session_live_data(
 
 
 # -- the tester side (udsoncan), for tests, the bench and scripts ---------------------------------
-def client_config(secret: bytes | None = None, **overrides: Any) -> dict[str, Any]:
+def client_config(
+    secret: bytes | None = None, *, key_len: int = SecurityConfig().key_len, **overrides: Any
+) -> dict[str, Any]:
     """A udsoncan client configuration that decodes every diagd DID, the snapshot and the
-    extended data, and unlocks SecurityAccess with ``secret``."""
+    extended data, and unlocks SecurityAccess with ``secret`` (keys of ``key_len`` bytes)."""
     cfg: dict[str, Any] = dict(udsoncan.configs.default_client_config)
     cfg["data_identifiers"] = {d.did: d.codec for d in DIDS}
     cfg["extended_data_size"] = EXTENDED_DATA_SIZE
     cfg["security_algo"] = udsoncan_security_algo
-    cfg["security_algo_params"] = {"secret": secret or b"", "key_len": SecurityConfig().key_len}
+    cfg["security_algo_params"] = {"secret": secret or b"", "key_len": key_len}
     cfg.update(overrides)
     return cfg
 
@@ -1457,7 +1465,12 @@ class UdsTester:
             ),
             params=isotp_params(cfg),
         )
-        ccfg = client_config(secret, request_timeout=request_timeout, **client_overrides)
+        ccfg = client_config(
+            secret,
+            key_len=cfg.security.key_len,
+            request_timeout=request_timeout,
+            **client_overrides,
+        )
         self.connection = PythonIsoTpConnection(self.stack)
         self.client = udsoncan.client.Client(self.connection, config=ccfg)
         self.functional_connection = FunctionalConnection(

@@ -357,6 +357,10 @@ def test_functional_tester_present_is_silent_and_functional_nrcs_suppressed(rig)
     assert rig.tester.obd(b"\x3e\x00\x00") == b"\x7f\x3e\x13"  # 0x13 is not suppressed
     stats = rig.server.handler.stats
     assert stats.negative[0x11] == 1 and stats.negative[0x13] == 1
+    assert (
+        stats.last_negative
+        == "3e 00 00 -> NRC 0x13 incorrectMessageLengthOrInvalidFormat (functional)"
+    )
     # udsoncan's Client itself on the functional address (answer from the physical ID)
     f = rig.tester.functional
     assert f.tester_present().positive
@@ -453,9 +457,11 @@ def test_wrong_keys_lock_out_until_the_delay_expires(rig):
 
 def test_on_setting_callback_sees_the_write(tmp_path):
     seen = []
-    with Rig(tmp_path, on_setting=lambda k, v: seen.append((k, v))) as r:
+    cfg = UdsConfig(security=SecurityConfig(secret=SECRET, seed_len=8, key_len=8))
+    with Rig(tmp_path, config=cfg, on_setting=lambda k, v: seen.append((k, v))) as r:
         r.client.change_session(0x03)
-        r.client.unlock_security_access(1)
+        assert len(r.client.request_seed(1).service_data.seed) == 8
+        r.client.unlock_security_access(1)  # an 8-byte key this time
         r.client.write_data_by_identifier(0xFD81, 0.18)
     assert seen == [("detection.combined_threshold", 0.18)]
 
