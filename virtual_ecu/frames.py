@@ -1,7 +1,7 @@
 """Samples to CAN frames per dbc/engine.dbc: ECM_AirPath then ECM_Actuation, E2E profile 2.
 
 The layout (byte-aligned little-endian unsigned 16-bit signals, scale, offset, range) is read from
-the DBC with cantools and then encoded with ``struct``: 8 to 10x faster than
+the DBC with cantools and then encoded with ``struct``: 8 to 20x faster than
 ``cantools.Message.encode`` with the E2E CRC (bench/bench_record.py) and byte-identical to it plus
 ``cantools.autosar.end_to_end.compute_profile2_crc`` (tests/test_ecu_frames.py proves it). A DBC
 whose signals are not byte-aligned little-endian 16-bit falls back to cantools encoding.
