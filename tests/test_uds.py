@@ -738,3 +738,16 @@ def test_docs_hold_the_current_did_table():
     )
     assert m is not None
     assert m.group(1) == did_table_markdown(), "docs/uds.md is stale: python -m diagd.uds"
+
+
+def test_key_is_the_documented_hmac():
+    import hashlib
+    import hmac
+
+    seed = bytes(range(16))
+    want = hmac.new(SECRET, b"\x01" + seed, hashlib.sha256).digest()[:16]
+    assert compute_key(SECRET, seed) == compute_key(SECRET, seed, level=2) == want
+    assert compute_key(SECRET, seed, key_len=8) == want[:8]
+    assert compute_key(SECRET + b"x", seed) != want
+    with pytest.raises(ValueError):
+        SecurityConfig(secret=b"short")
