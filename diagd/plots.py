@@ -223,7 +223,7 @@ def residuals_figure(
             ax.axhline(-lo[c], color=THRESHOLD_COLOUR, ls="--", lw=1.0)
             # Threshold values at the right edge, where they do not hide the trace.
             ax.annotate(
-                f"+{hi[c]:.3g}",
+                f"+{hi[c]:.4f}",
                 xy=(1.0, hi[c]),
                 xycoords=("axes fraction", "data"),
                 xytext=(3, 0),
@@ -233,7 +233,7 @@ def residuals_figure(
                 color=THRESHOLD_COLOUR,
             )
             ax.annotate(
-                f"-{lo[c]:.3g}",
+                f"-{lo[c]:.4f}",
                 xy=(1.0, -lo[c]),
                 xycoords=("axes fraction", "data"),
                 xytext=(3, 0),
@@ -287,7 +287,7 @@ def combined_figure(
         _shade_windows(ax, x, windows, label_top=False)
         (line,) = ax.plot(x, re, color=LINE_COLOUR, lw=0.6, label="combined residual re")
         thr = ax.axhline(
-            threshold, color=THRESHOLD_COLOUR, ls="--", lw=1.0, label=f"threshold {threshold:.3g}"
+            threshold, color=THRESHOLD_COLOUR, ls="--", lw=1.0, label=f"threshold {threshold:.4f}"
         )
         ax.set_ylim(0.0, 4.0 * threshold if n == 1 else None)
         ax.set_ylabel("re (scaled)" if n == 0 else "zoom:\n0 to 4x threshold", fontsize=9)
@@ -342,7 +342,12 @@ def classifier_figure(
         if outputs is not None
         else "confidence of the isolated fault (the trace holds only the winning output)"
     )
-    fig.suptitle(f"Fault isolation: {what}" + (f"\n{subtitle}" if subtitle else ""), fontsize=10)
+    rule = f"a sample is isolated to a fault when detected and that output is the largest and >= {threshold:g}"
+    if outputs is not None:
+        rule += "\n(coloured bars under each panel: the samples the trace isolated to that fault)"
+    fig.suptitle(
+        f"Fault isolation: {what}\n{rule}" + (f"\n{subtitle}" if subtitle else ""), fontsize=10
+    )
     handles = []
     for i, (f, ax) in enumerate(zip(FAULTS, axes, strict=True)):
         _shade_windows(ax, x, windows, label_top=(i == 0))
@@ -440,9 +445,17 @@ def confusion_figure(counts: np.ndarray, *, subtitle: str = ""):
     return fig
 
 
-def save(fig, path: str | Path) -> Path:
-    """Write a figure as PNG; returns the path."""
+def save(fig, path: str | Path, colours: int = 256) -> Path:
+    """Write a figure as a palette PNG (``colours`` colours: line plots need few, and the files
+    stay small enough for docs); returns the path."""
+    from PIL import Image  # a matplotlib dependency
+
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, format="png", dpi=DPI)
+    fig.canvas.draw()
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    img = Image.fromarray(np.ascontiguousarray(rgb)).quantize(
+        colors=colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+    )
+    img.save(p, format="PNG", optimize=True)
     return p
