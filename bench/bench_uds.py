@@ -15,6 +15,7 @@ Aim (issue 5): median under 5 ms on the virtual bus.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import threading
@@ -82,6 +83,25 @@ class EcuFeeder(threading.Thread):
         self.t_end = time.monotonic()
 
 
+def thread_cpu_s() -> dict[int, tuple[str, float]]:
+    """CPU seconds (user + system) of each thread of this process, by native id (Linux)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    out: dict[int, tuple[str, float]] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[int(tid)] = (names.get(int(tid), tid), (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
 def stats_ms(xs: list[float]) -> tuple[float, float, float]:
     xs = sorted(xs)
     p99 = xs[min(len(xs) - 1, int(round(0.99 * (len(xs) - 1))))]
@@ -124,7 +144,17 @@ def main() -> int:
     server = UdsServer.for_daemon(daemon, config=cfg).start()
     feeder = EcuFeeder(bus_ecu, args.first_sample)
     feeder.start()
-    time.sleep(3.0)  # warm-up and the first fault (sample 3000): DTCs with freeze frames
+    # Warm-up and the first fault (sample 3000): DTCs with freeze frames. Meanwhile: what the
+    # idle server costs (its threads are the only ISO-TP and uds-* threads so far).
+    cpu0, w0 = thread_cpu_s(), time.monotonic()
+    time.sleep(5.0)
+    cpu1, idle_s = thread_cpu_s(), time.monotonic() - w0
+
+    def cpu_of(pred) -> float:
+        return sum(v - cpu0.get(t, (n, v))[1] for t, (n, v) in cpu1.items() if pred(n))
+
+    server_cpu = cpu_of(lambda n: n.startswith("uds-") or "_thread_fn" in n)
+    notifier_cpu = cpu_of(lambda n: n.startswith("Notifier"))
     p0336 = encode_dtc("P0336")
     eight = [0xFD00, 0xFD10, 0xFD11, 0xFD12, 0xFD20, 0xFD21, 0xFD22, 0xFD50]
     kinds = [
@@ -221,6 +251,11 @@ def main() -> int:
     print(
         f"server: {server.stats.requests} requests, {server.stats.pending_sent} x 0x78, "
         f"max handle {server.stats.max_handle_ms:.2f} ms, ISO-TP errors {server.stats.isotp_errors}"
+    )
+    print(
+        f"idle server threads (2 ISO-TP stacks, 2 readers, watchdog): {server_cpu:.3f} s CPU in "
+        f"{idle_s:.1f} s = {100 * server_cpu / idle_s:.2f} % of a core; the daemon's notifier "
+        f"thread (decode + diagnose + UDS filter): {100 * notifier_cpu / idle_s:.2f} %"
     )
     print(f"client timeouts (P2 {cfg.p2_ms} ms): {sum(timeouts.values())} {timeouts or ''}")
     worst = max(r[2] for r in rows)
