@@ -89,3 +89,152 @@ def replay(
     summary.samples = session.stats.samples
     summary.decoder = session.decoder.stats.as_dict()
     return summary
+
+
+def replay_batch(
+    sources: Iterable[str | Path],
+    session: DiagSession,
+    *,
+    trace: TraceWriter | None = None,
+    strict: bool = False,
+    on_bad: Callable[[BadLine], None] | None = None,
+) -> ReplaySummary:
+    """Same result as :func:`replay`, computed in bulk: the whole log is parsed and checked with
+    numpy, the free-running model runs over all samples at once (restarted where the stream
+    went silent), and only the per-sample bookkeeping (DTC debouncing, events, trace) runs
+    sample by sample.
+
+    The session's timers are ticked at exactly the frames where streaming would have acted
+    (each 1 s period, each silence), with the decoder's counters as they were at that frame.
+    One difference: a frame dropped as ``unpaired`` is counted at its own position, where
+    streaming counts it when its would-be partner arrives, so a U0401 window can differ by that
+    one frame. The whole log is held in memory (about 60 bytes a frame).
+    """
+    import numpy as np
+
+    from diagd.decoder import DROP_REASONS, OUTCOMES
+    from diagd.logs import read_frames
+    from diagd.session import FrameCounts
+
+    summary = ReplaySummary()
+    events: EventLog = session.events
+    names = [str(s) for s in sources]
+    summary.files = names
+    bad_by_file: dict[int, list[BadLine]] = {}
+
+    def _bad(b: BadLine) -> None:
+        summary.bad_lines += 1
+        if len(summary.bad_lines_shown) < MAX_BAD_LINES_SHOWN:
+            summary.bad_lines_shown.append(str(b))
+        bad_by_file.setdefault(names.index(str(b.path)) if str(b.path) in names else 0, []).append(
+            b
+        )
+        if on_bad is not None:
+            on_bad(b)
+
+    frames, _log_stats = read_frames(names, on_bad=_bad, strict=strict)
+    n = len(frames)
+    summary.frames = n
+
+    def _bad_line_events() -> None:  # streaming reports them at the end of each file
+        for k, bads in sorted(bad_by_file.items()):
+            events.emit(
+                "bad_lines",
+                float(frames.time_s[-1]) if n else 0.0,
+                file=names[k],
+                count=len(bads),
+                first=[str(b) for b in bads[:5]],
+            )
+
+    if n == 0:
+        _bad_line_events()
+        summary.decoder = session.decoder.stats.as_dict()
+        return summary
+    t = frames.time_s
+    outcome = np.empty(n, dtype=np.int8)
+    samples, _ = session.decoder.decode_arrays(
+        frames.frame_id, frames.data, t, lengths=frames.length, flags=frames.flags,
+        first_index=0, outcome=outcome,
+    )  # fmt: skip
+    m = len(samples)
+    f = samples.frame_index.astype(np.int64)  # frame that completed each sample
+    ts = samples.time_s
+    timeout = session.comm_timeout_s
+
+    # Silences: between sample j and j+1, the first frame (up to and including the one that
+    # completes j+1) whose time is more than `timeout` after sample j.
+    lost_at: list[int] = []  # frame index where the loss is noticed
+    restarts: list[int] = []  # samples after which the model restarts
+    if m:
+        ends = np.append(f[1:], n - 1)
+        runmax = np.maximum.accumulate(t)  # a frame later in the log can only see a later max
+        late = runmax[ends] - ts > timeout
+        for j in np.flatnonzero(late):
+            lo, hi = f[j] + 1, ends[j] + 1
+            i = lo + int(np.argmax(t[lo:hi] - ts[j] > timeout))
+            lost_at.append(i)
+            if j + 1 < m:
+                restarts.append(j + 1)
+    verdicts = session.diagnoser.run(samples, restarts=restarts)
+
+    # 1 s periods: the first tick sets the deadline, each firing re-arms it from its own frame.
+    periods: list[int] = []
+    deadline = t[0] + session.period_s
+    i = 0
+    while True:
+        i = int(np.searchsorted(runmax, deadline, side="left"))
+        if i >= n:
+            break
+        periods.append(i)
+        deadline = t[i] + session.period_s
+
+    drop_codes = [OUTCOMES.index(r) for r in DROP_REASONS]
+    is_drop = np.isin(outcome, drop_codes)
+    cum_drop = np.concatenate(([0], np.cumsum(is_drop)))
+    reason_pos = {r: np.flatnonzero(outcome == OUTCOMES.index(r)) for r in DROP_REASONS}
+    jumps = np.flatnonzero(samples.counter_jump)
+    jump_frames = f[jumps]
+
+    def counts_before(i: int) -> FrameCounts:
+        by_reason = {r: int(np.searchsorted(pos, i)) for r, pos in reason_pos.items()}
+        by_reason["counter_jump"] = int(np.searchsorted(jump_frames, i))
+        done = int(np.searchsorted(f, i))  # samples completed by frames before i
+        last = ""
+        if cum_drop[i]:
+            k = int(np.flatnonzero(is_drop[:i])[-1])
+            last = f"{OUTCOMES[outcome[k]]}: frame 0x{int(frames.frame_id[k]):03X} at {t[k]:.6f} s"
+        return FrameCounts(2 * done, int(cum_drop[i]), by_reason, last)
+
+    # Merge ticks and samples in frame order; a tick at a frame comes before that frame's sample.
+    ticks = sorted(set(periods) | set(lost_at))
+    session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
+    ti = 0
+    fields = (samples.map_kpa, samples.mat_degc, samples.speed_rpm, samples.throttle_deg,
+              samples.fuel_gps, samples.counter)  # fmt: skip
+    cols = [a.tolist() for a in fields]
+    from diagd.schema import Sample
+
+    write = trace.write if trace is not None else None
+    for j in range(m):
+        fj = f[j]
+        while ti < len(ticks) and ticks[ti] <= fj:
+            k = ticks[ti]
+            session.tick(float(t[k]), counts_before(k))
+            ti += 1
+        s = Sample(float(ts[j]), int(cols[5][j]), cols[0][j], cols[1][j], cols[2][j], cols[3][j],
+                   cols[4][j])  # fmt: skip
+        v = verdicts.verdict(j)
+        session._on_sample(s, v)
+        if write is not None:
+            write(s, v)
+    while ti < len(ticks):
+        k = ticks[ti]
+        session.tick(float(t[k]), counts_before(k))
+        ti += 1
+    _bad_line_events()
+    session.tick(float(t[-1]), counts_before(n))
+    summary.first_time_s = float(t[0])
+    summary.last_time_s = float(t[-1])
+    summary.samples = session.stats.samples
+    summary.decoder = session.decoder.stats.as_dict()
+    return summary

@@ -24,6 +24,16 @@ COMM_TIMEOUT_S = 0.5  # U0100: no complete sample for longer than this
 PERIOD_S = 1.0  # DIAG_Status, DIAG_DTC repeats, bad-frame summaries
 
 
+@dataclass(frozen=True)
+class FrameCounts:
+    """The decoder's cumulative counters at one moment (what the 1 s summary reports)."""
+
+    accepted: int
+    rejected: int
+    by_reason: dict[str, int]
+    last: str  # the last rejection, one line
+
+
 @dataclass
 class SessionStats:
     samples: int = 0
@@ -95,18 +105,22 @@ class DiagSession:
                 return None
             return self._on_sample(sample)
 
-    def _on_sample(self, sample: Sample) -> Verdict:
+    def _on_sample(self, sample: Sample, verdict: Verdict | None = None) -> Verdict:
+        """One complete sample; ``verdict`` given (batch replay) means the diagnoser already
+        produced it, restarts included, so only the bookkeeping after it runs here."""
         t = sample.time_s
         if self.comm_lost:
             self.comm_lost = False
-            self.diagnoser.reset()  # the free-running model restarts from measurements
+            if verdict is None:
+                self.diagnoser.reset()  # the free-running model restarts from measurements
             self.events.emit("communication_restored", t)
             self._apply(self.dtc.communication_restored(t), t)
         if self.state != "running":
             self.state = "running"
         self.last_sample_time = t
         self._last_sample_clock = self.clock() if self.clock is not None else t
-        verdict = self.diagnoser.step(sample)
+        if verdict is None:
+            verdict = self.diagnoser.step(sample)
         self.stats.samples += 1
         self.last_verdict = verdict
         self.last_sample = sample
@@ -144,8 +158,11 @@ class DiagSession:
         self._isolated = v.fault
 
     # -- time -------------------------------------------------------------------------------
-    def tick(self, now: float) -> None:
-        """Time-driven work: U0100 on silence, the 1 s status/DTC repeat, bad-frame summaries."""
+    def tick(self, now: float, counts: FrameCounts | None = None) -> None:
+        """Time-driven work: U0100 on silence, the 1 s status/DTC repeat, bad-frame summaries.
+
+        ``counts``: the decoder's counters as of ``now`` (batch replay, where the decoder has
+        already seen the whole log); default: the decoder's own counters."""
         with self.lock:
             if (
                 not self.comm_lost
@@ -164,11 +181,19 @@ class DiagSession:
             elif now >= self._next_period:
                 # Catch up without a burst after a long gap: one period's work, then re-arm.
                 self._next_period = now + self.period_s
-                self._periodic(now)
+                self._periodic(now, counts or self._decoder_counts())
 
-    def _periodic(self, now: float) -> None:
+    def _decoder_counts(self) -> FrameCounts:
         st = self.decoder.stats
-        accepted, rejected = _frame_counts(st)
+        return FrameCounts(
+            st.accepted,
+            st.rejected,
+            dict(st.rejected_by_reason),
+            str(self.decoder.last_rejection or ""),
+        )
+
+    def _periodic(self, now: float, counts: FrameCounts) -> None:
+        accepted, rejected = counts.accepted, counts.rejected
         self._apply(self.dtc.frame_stats(now, accepted, rejected), now)
         if rejected > self._rejected_reported:
             self.events.emit(
@@ -176,8 +201,8 @@ class DiagSession:
                 now,
                 new=rejected - self._rejected_reported,
                 total=rejected,
-                by_reason=dict(getattr(st, "rejected_by_reason", {}) or {}),
-                last=str(getattr(self.decoder, "last_rejection", "")),
+                by_reason=counts.by_reason,
+                last=counts.last,
             )
             self._rejected_reported = rejected
         if self.tx is not None and self.send is not None:
@@ -218,11 +243,3 @@ class DiagSession:
             self.send(msg)
         except Exception:  # a failed TX must not stop diagnosis; counted
             self.stats.tx_errors += 1
-
-
-def _frame_counts(st: Any) -> tuple[int, int]:
-    accepted = int(getattr(st, "accepted", 0))
-    rejected = getattr(st, "rejected", None)
-    if rejected is None:
-        rejected = sum((getattr(st, "rejected_by_reason", {}) or {}).values())
-    return accepted, int(rejected)

@@ -52,7 +52,7 @@ class TxEncoder:
         self,
         dtc: int,
         status: int,
-        fault_class: str,
+        fault_class: int | str,
         confidence: float,
         occurrence: int,
         fdc: int,
@@ -63,7 +63,9 @@ class TxEncoder:
             {
                 "DTC": dtc,
                 "DTCStatus": status,
-                "FaultClass": FAULT_CLASS.get(fault_class, 0),
+                "FaultClass": fault_class
+                if isinstance(fault_class, int)
+                else FAULT_CLASS.get(fault_class, 0),
                 "Confidence": 100.0 * confidence,
                 "OccurrenceCounter": occurrence,
                 "FaultDetectionCounter": fdc,

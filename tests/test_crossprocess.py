@@ -115,6 +115,74 @@ def test_two_processes_over_udp_multicast_then_sigterm(tmp_path):
         store.close()
 
 
+def test_uds_client_reads_and_clears_the_daemons_dtcs_and_writes_with_the_key(tmp_path):
+    """udsoncan (this process) against `diagd` (another process) over udp_multicast."""
+    import can
+    import udsoncan
+    from udsoncan.exceptions import NegativeResponseException
+
+    from diagd.busconfig import open_bus, resolve_bus_config
+    from diagd.dtc import encode_dtc
+    from diagd.uds import UdsTester
+
+    env, group = _bus_env()
+    secret = tmp_path / "secret"
+    secret.write_bytes(b"bench-secret-1234")
+    scen = tmp_path / "xproc.toml"
+    scen.write_text(SCENARIO)
+    ev, store_path = tmp_path / "events.jsonl", tmp_path / "dtc.sqlite3"
+    daemon = subprocess.Popen(
+        [BIN / "diagd", "-i", "udp_multicast", "-c", group, "--events", ev, "--store", store_path,
+         "--uds-secret-file", secret, "--max-runtime", "120", "-q"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    port = json.loads(env["CAN_CONFIG"])["port"]
+    bus = open_bus(resolve_bus_config(interface="udp_multicast", channel=group, port=port))
+    notifier = can.Notifier(bus, [], timeout=0.1)
+    try:
+        assert _wait_for(lambda: any(e["event"] == "started" for e in _events(ev)), 30)
+        ecu = subprocess.run(
+            [BIN / "virtual-ecu", "run", "-i", "udp_multicast", "-c", group, "--scenario", scen,
+             "--speed", "10", "--quiet"],
+            env=env, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert ecu.returncode == 0, ecu.stderr
+        with UdsTester(bus, notifier, secret=secret.read_bytes()) as t:
+            c = t.client
+            r = c.get_dtc_by_status_mask(0x08)
+            codes = {d.id for d in r.service_data.dtcs}
+            assert encode_dtc("P0106") in codes
+            # The security gate: a write without the key is refused, with it accepted.
+            c.change_session(
+                udsoncan.services.DiagnosticSessionControl.Session.extendedDiagnosticSession
+            )
+            try:
+                c.write_data_by_identifier(0xFD80, 1.2)
+                raise AssertionError("write without SecurityAccess was accepted")
+            except NegativeResponseException as exc:
+                assert exc.response.code == 0x33
+            c.unlock_security_access(1)
+            c.write_data_by_identifier(0xFD80, 1.2)
+            # Clear, and see it gone over UDS.
+            c.clear_dtc(0xFFFFFF)
+            r = c.get_dtc_by_status_mask(0x08)
+            assert not r.service_data.dtcs
+    finally:
+        notifier.stop()
+        bus.shutdown()
+        daemon.send_signal(signal.SIGTERM)
+        out, err = daemon.communicate(timeout=20)
+    assert daemon.returncode == 0, err
+    # ... and gone from the store; the written setting persisted and was applied.
+    store = DtcStore(store_path)
+    try:
+        assert not any(s.status & 0x08 for s in store.load_dtcs().values())
+        assert abs(store.get_setting("detection.threshold_scale") - 1.2) < 1e-3
+    finally:
+        store.close()
+    assert any(e["event"] == "setting_written" for e in _events(ev))
+
+
 def test_missing_socketcan_is_one_clear_line(tmp_path):
     if os.path.exists("/sys/class/net/vcan0"):
         pytest.skip("this machine has vcan0")

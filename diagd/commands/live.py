@@ -10,6 +10,7 @@ from typing import Any
 
 from diagd.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
 from diagd.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID, DbcError, load_database
+from diagd.settings import SettingsApplier
 
 LIVE_EPILOG = """\
 examples:
@@ -38,8 +39,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="DTC memory, SQLite (default: $XDG_STATE_HOME/diagd/dtc.sqlite3)",
     )
     live.add_argument("--events", help="append events as JSON lines to this file ('-': stdout)")
-    live.add_argument(
-        "--no-uds", action="store_true", help="do not answer UDS/OBD requests on 0x7E1/0x7DF"
+    uds = parser.add_argument_group("UDS / OBD-II server (ISO-TP, see docs/uds.md)")
+    uds.add_argument("--no-uds", action="store_true", help="do not answer UDS/OBD requests")
+    uds.add_argument(
+        "--uds-rx", type=_can_id, default=0x7E1, metavar="ID",
+        help="physical request ID (default 0x7E1)",
+    )  # fmt: skip
+    uds.add_argument(
+        "--uds-tx", type=_can_id, default=0x7E9, metavar="ID",
+        help="response ID (default 0x7E9)",
+    )  # fmt: skip
+    uds.add_argument(
+        "--uds-functional", type=_can_id, default=0x7DF, metavar="ID",
+        help="functional (OBD-II) request ID (default 0x7DF)",
+    )  # fmt: skip
+    uds.add_argument(
+        "--uds-secret-file",
+        type=Path,
+        metavar="F",
+        help="SecurityAccess secret (>= 8 bytes, file contents); without it 0x27 and writes "
+        "(0x2E) are refused. Also $DIAGD_UDS_SECRET",
     )
     live.add_argument(
         "--max-runtime",
@@ -48,6 +67,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop by itself after S seconds (scripted runs); default: until SIGINT/SIGTERM",
     )
     live.add_argument("--quiet", "-q", action="store_true", help="print only errors")
+
+
+def _can_id(text: str) -> int:
+    try:
+        v = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a CAN ID: {text!r} (e.g. 0x7E1)") from None
+    if not 0 <= v <= 0x7FF:
+        raise argparse.ArgumentTypeError(f"11-bit CAN IDs only: {text}")
+    return v
 
 
 def _err(msg: str) -> int:
@@ -132,17 +161,30 @@ def run(args: argparse.Namespace) -> int:
         clock=time.time,
     )
     parts["dtc"].start_operation_cycle(time.time())
-    own_ids = frozenset({DTC_ID, RESIDUALS_ID, STATUS_ID, 0x7E9})
+    own_ids = frozenset({DTC_ID, RESIDUALS_ID, STATUS_ID, args.uds_tx})
     daemon = Daemon(bus, session, own_ids=own_ids)
+    applier = SettingsApplier(parts["diagnoser"])
+    if parts["store"] is not None:
+        for problem in applier.apply(parts["store"].settings()):
+            events.emit("setting_ignored", time.time(), problem=problem)
     uds = None
     if not args.no_uds:
-        uds = _start_uds(bus, daemon, session, parts)
+        try:
+            uds = _start_uds(args, daemon, parts, applier, events)
+        except (ValueError, OSError) as exc:
+            daemon.stop()
+            bus.shutdown()
+            return _err(f"cannot start the UDS server: {exc}")
     daemon.install_signal_handlers()
     events.emit("started", time.time(), bus=describe(cfg), uds=uds is not None)
     if not args.quiet:
         print(
             f"diagd: listening on {describe(cfg)}"
-            + (", UDS on 0x7E1/0x7DF -> 0x7E9" if uds else "")
+            + (
+                f", UDS on 0x{args.uds_rx:03X}/0x{args.uds_functional:03X} -> 0x{args.uds_tx:03X}"
+                if uds
+                else ""
+            )
             + (f", events -> {args.events}" if args.events else "")
             + ". Ctrl-C to stop.",
             file=sys.stderr,
@@ -177,12 +219,37 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _start_uds(bus: Any, daemon: Any, session: Any, parts: dict[str, Any]) -> Any:
-    try:
-        from diagd import uds
-    except ImportError:
-        return None
-    starter = getattr(uds, "start_for_daemon", None)
-    if starter is None:
-        return None
-    return starter(bus=bus, notifier=daemon.notifier, session=session, parts=parts)
+def _start_uds(args, daemon, parts, applier, events) -> Any:
+    import hashlib
+    import os
+
+    from diagd.modelfile import default_model_path
+    from diagd.security import SecurityConfig
+    from diagd.uds import UdsConfig, UdsServer
+
+    secret = None
+    if args.uds_secret_file is not None:
+        secret = args.uds_secret_file.read_bytes().strip()
+    elif os.environ.get("DIAGD_UDS_SECRET"):
+        secret = os.environ["DIAGD_UDS_SECRET"].encode()
+    config = UdsConfig(
+        physical_rxid=args.uds_rx,
+        physical_txid=args.uds_tx,
+        functional_rxid=args.uds_functional,
+        security=SecurityConfig(secret=secret),
+    )
+    model_path = Path(args.model) if args.model else default_model_path()
+    npz = model_path.with_suffix(".npz")
+    model_hash = hashlib.sha256(npz.read_bytes()).hexdigest() if npz.is_file() else ""
+    d = parts["diagnoser"]
+    version = f"{d.preset} {d.meta.get('diagd_version', '')}".strip()
+
+    def on_setting(key: str, value: float) -> None:
+        with daemon.session.lock:
+            applier.set(key, value)
+        events.emit("setting_written", time.time(), key=key, value=value)
+
+    return UdsServer.for_daemon(
+        daemon, config=config, model_version=version, model_hash=model_hash,
+        on_setting=on_setting,
+    ).start()  # fmt: skip

@@ -37,6 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
     p.add_argument("--model", type=Path, help="model file (default: the shipped model)")
     p.add_argument("--store", type=Path, help="persist DTCs to this SQLite file (default: memory)")
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help="process frame by frame as the live daemon does (default for '-'; files are "
+        "processed in bulk, same results, several times faster)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("--quiet", "-q", action="store_true", help="no summary, only errors")
     p.set_defaults(func=run)
@@ -46,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from diagd.commands.live import build_components
     from diagd.events import EventLog
     from diagd.logs import LogError, LogLineError
-    from diagd.replay import replay
+    from diagd.replay import replay, replay_batch
     from diagd.session import DiagSession
     from diagd.trace import TraceWriter
 
@@ -60,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     rc = 0
     try:
-        summary = replay(args.logs, session, trace=trace, strict=args.strict)
+        bulk = not args.stream and "-" not in args.logs
+        fn = replay_batch if bulk else replay
+        summary = fn(args.logs, session, trace=trace, strict=args.strict)
     except LogLineError as exc:
         print(f"diagd replay: {exc}", file=sys.stderr)
         rc = 2
