@@ -12,6 +12,7 @@ them, ``cantools decode`` reads the capture, and diagd and virtual-ecu run as se
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import signal
@@ -245,3 +246,263 @@ def test_busconfig_names_a_missing_socketcan_interface():
     with pytest.raises(BusOpenError, match="vcan97") as info:
         open_bus(cfg)
     assert "ip link add dev vcan0 type vcan" in str(info.value)  # tells how to create one
+
+
+# --- diagd and virtual-ecu as two processes on the real vcan0 ---------------------------------
+#
+# One live run serves all the tests below (under emulation each Python process costs ~15 s to
+# start): candump captures vcan0 while diagd runs and virtual-ecu plays a fault scenario; when
+# the ECU is done a udsoncan client reads the DTCs, then diagd is stopped with SIGINT. The tests
+# then check the capture, the events, a replay of the capture and the UDS answer.
+
+# Under the VM lane's emulation the daemon's whole pipeline costs ~10 ms a sample (0.2 ms
+# natively), and it shares one CPU with the ECU: the paper scenario's 6000 samples would need
+# minutes at less than real time. So by default the ECU plays a short scenario of our own, in the
+# documented TOML schema (docs/scenarios.md), in real time: two of the paper's faults.
+# DIAGD_VCAN_SCENARIO=paper (and DIAGD_VCAN_SPEED=realtime|max|K) run the paper's instead.
+SHORT_SCENARIO = """\
+name = "vcan-short"
+description = "Two of the paper's faults in 30 s: speed sensor +10 %, then MAP sensor +20 %."
+samples = 1500
+sample_time = 0.02
+seed = 1
+[excitation]
+throttle_deg = [20.0, 60.0]
+hold_s = [0.2, 2.0]
+fuel = "feedforward"
+[noise]
+sensor_rel_sd = 0.002
+[[fault]]
+kind = "speed_sensor"
+start = 600
+stop = 900
+magnitude = 0.1
+[[fault]]
+kind = "map_sensor"
+start = 1100
+stop = 1400
+magnitude = 0.2
+"""
+SCENARIO = os.environ.get("DIAGD_VCAN_SCENARIO", "short")
+SPEED = os.environ.get("DIAGD_VCAN_SPEED", "1" if SCENARIO == "short" else "realtime")
+# Issue 4's DTC per fault kind; the scenario's faults must be confirmed, nothing else but U0100
+# (the ECU stops at the end, and diagd reports the silence).
+DTC_OF_FAULT = {
+    "speed_sensor": "P0336",
+    "map_sensor": "P0106",
+    "mat_sensor": "P0111",
+    "injector": "P026C",
+    "air_leak": "P2279",
+}
+EXPECTED_DTCS = (
+    {"P0336", "P0106"} if SCENARIO == "short" else set(DTC_OF_FAULT.values())
+)  # paper: all five
+CONFIRMED = 0x08  # ISO 14229-1 status bit 3, confirmedDTC
+UDS_PHYSICAL_REQUEST_ID = 0x7E1
+UDS_RESPONSE_ID = 0x7E9
+# What a command that is not there yet prints: diagd's placeholders, argparse on an unknown
+# option or subcommand. Anything else that fails is a failure, not a skip.
+NOT_BUILT = re.compile(r"not built yet|unrecognized arguments|invalid choice|No module named")
+
+
+def console_script(name: str) -> str:
+    """The project's console script next to this interpreter, else on PATH; skip if neither."""
+    here = Path(sys.executable).parent / name
+    found = str(here) if here.exists() else shutil.which(name)
+    if found is None:
+        pytest.skip(f"{name} is not installed (pip install -e .)")
+    return found
+
+
+def skip_or_fail(what: str, rc: int, output: str) -> None:
+    """A command ended badly: skip if it says it is not built yet, else fail with its output."""
+    tail = output.strip()[-2000:]
+    if rc == 2 and NOT_BUILT.search(output):
+        pytest.skip(f"{what} is not ready yet: {tail.splitlines()[-1] if tail else rc}")
+    pytest.fail(f"{what} exited with {rc}:\n{tail}")
+
+
+def j2012(dtc: int) -> str:
+    """SAE J2012 text of a 3-byte DTC (2 bits letter, 2 + 12 bits digits, failure type byte)."""
+    code = dtc >> 8
+    return f"{'PCBU'[code >> 14]}{(code >> 12) & 3}{code & 0xFFF:03X}"
+
+
+def read_events(path: Path) -> list[dict]:
+    import json
+
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def confirmed_codes(events: list[dict], until_s: float = float("inf")) -> set[str]:
+    """Codes whose status had confirmedDTC set by a ``dtc_status`` event up to ``until_s``."""
+    status: dict[str, int] = {}
+    for ev in events:
+        if ev.get("event") == "dtc_status" and ev.get("time_s", 0.0) <= until_s:
+            status[ev["code"]] = int(ev["new_status"])
+    return {code for code, st in status.items() if st & CONFIRMED}
+
+
+def wait_for_event(path: Path, kind: str, proc: subprocess.Popen, limit_s: float) -> dict:
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        for ev in read_events(path):
+            if ev.get("event") == kind:
+                return ev
+        if proc.poll() is not None:
+            return {}
+        time.sleep(0.2)
+    return {}
+
+
+def uds_read_dtcs(timeout_s: float = 20.0) -> dict[str, int]:
+    """ReadDTCInformation 0x19 0x02 (by status mask 0xFF) with udsoncan over vcan0.
+
+    ISO-TP runs in user space (can-isotp), physical request 0x7E1, response 0x7E9.
+    """
+    import isotp
+    import udsoncan.client
+    import udsoncan.configs
+    from udsoncan.connections import PythonIsoTpConnection
+
+    with socketcan_bus() as bus:
+        address = isotp.Address(
+            isotp.AddressingMode.Normal_11bits,
+            txid=UDS_PHYSICAL_REQUEST_ID,
+            rxid=UDS_RESPONSE_ID,
+        )
+        stack = isotp.CanStack(bus, address=address)
+        # Lenient timing: under emulation a 50 ms P2 would fail a correct server.
+        config = dict(udsoncan.configs.default_client_config)
+        config.update(request_timeout=timeout_s, p2_timeout=5.0, p2_star_timeout=timeout_s)
+        with udsoncan.client.Client(PythonIsoTpConnection(stack), config=config) as client:
+            response = client.get_dtc_by_status_mask(0xFF)
+    return {j2012(d.id): d.status.get_byte_as_int() for d in response.service_data.dtcs}
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """diagd and virtual-ecu on vcan0 with candump capturing; returns what each one left."""
+    diagd_cmd = console_script("diagd")
+    ecu_cmd = console_script("virtual-ecu")
+    work = tmp_path_factory.mktemp("live")
+    run = {
+        "capture": work / "candump.log",
+        "events": work / "live-events.jsonl",
+        "store": work / "dtc.sqlite3",
+        "diagd_log": work / "diagd.log",
+    }
+    with candump(run["capture"]), run["diagd_log"].open("w") as diagd_log:
+        diagd = subprocess.Popen(
+            [diagd_cmd, "--interface", "socketcan", "--channel", CHANNEL]
+            + ["--events", str(run["events"]), "--store", str(run["store"])],
+            stdout=diagd_log,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            # diagd's "started" event comes once its bus (and UDS server) is open.
+            started = wait_for_event(run["events"], "started", diagd, PROC_TIMEOUT_S)
+            if not started:
+                if diagd.poll() is None:
+                    pytest.fail(f"diagd wrote no 'started' event within {PROC_TIMEOUT_S} s")
+                skip_or_fail("diagd (live)", diagd.returncode, run["diagd_log"].read_text())
+            run["started"] = started
+            scenario = SCENARIO
+            if scenario == "short":
+                scenario = str(work / "vcan-short.toml")
+                Path(scenario).write_text(SHORT_SCENARIO)
+            ecu = subprocess.run(
+                [ecu_cmd, "run", "--interface", "socketcan", "--channel", CHANNEL]
+                + ["--scenario", scenario, "--speed", SPEED],
+                capture_output=True,
+                text=True,
+                timeout=PROC_TIMEOUT_S * 3,
+            )
+            run["ecu_rc"], run["ecu_output"] = ecu.returncode, ecu.stdout + ecu.stderr
+            if ecu.returncode != 0:
+                skip_or_fail("virtual-ecu run", ecu.returncode, run["ecu_output"])
+            # Let diagd finish the last samples and send a once-a-second DTC repeat.
+            time.sleep(2.0)
+            assert diagd.poll() is None, (
+                "diagd died during the run:\n" + run["diagd_log"].read_text()[-2000:]
+            )
+            run["uds_time_s"] = time.time()
+            if started.get("uds"):
+                try:
+                    run["uds"] = uds_read_dtcs()
+                except Exception as exc:  # reported by the UDS test, not here
+                    run["uds"] = exc
+        finally:
+            diagd.send_signal(signal.SIGINT)
+            try:
+                run["diagd_rc"] = diagd.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                diagd.kill()
+                run["diagd_rc"] = diagd.wait()
+    run["live_events"] = read_events(run["events"])
+    run["frames"] = read_candump_log(run["capture"])
+    return run
+
+
+def test_live_daemon_on_vcan0_confirms_the_scenario_dtcs(live_run):
+    assert live_run["diagd_rc"] == 0, live_run["diagd_log"].read_text()[-2000:]
+    events = live_run["live_events"]
+    confirmed = confirmed_codes(events)
+    assert confirmed & EXPECTED_DTCS == EXPECTED_DTCS, f"confirmed: {sorted(confirmed)}"
+    assert confirmed - EXPECTED_DTCS <= {"U0100"}, f"unexpected DTCs: {sorted(confirmed)}"
+    # Every sample the ECU put on vcan0 was diagnosed, and no frame was rejected: the kernel
+    # bus loses nothing and the daemon kept up at this speed.
+    sent = sum(1 for m in live_run["frames"] if m.arbitration_id == AIRPATH_ID)
+    stopped = [ev for ev in events if ev.get("event") == "stopped"]
+    assert stopped, "diagd wrote no 'stopped' event"
+    assert stopped[-1]["samples"] == sent > 0
+    assert stopped[-1]["frames_rejected"] == 0
+
+
+def test_daemon_dtc_frames_are_in_the_candump_capture(live_run):
+    db = load_database()
+    dtc_msg = db.get_message_by_name("DIAG_DTC")
+    frames = live_run["frames"]
+    on_bus: dict[str, int] = {}
+    for m in frames:
+        if m.arbitration_id == dtc_msg.frame_id:
+            sig = dtc_msg.decode(m.data, decode_choices=False)
+            on_bus[j2012(int(sig["DTC"]))] = int(sig["DTCStatus"])
+    confirmed_on_bus = {code for code, st in on_bus.items() if st & CONFIRMED}
+    assert confirmed_on_bus == confirmed_codes(live_run["live_events"])
+    ids = {m.arbitration_id for m in frames}
+    for name in ("DIAG_Residuals", "DIAG_Status"):
+        assert db.get_message_by_name(name).frame_id in ids, f"no {name} frame in the capture"
+
+
+def test_replay_of_the_capture_gives_the_live_dtcs(live_run, tmp_path):
+    events = tmp_path / "replay-events.jsonl"
+    done = subprocess.run(
+        [console_script("diagd"), "replay", str(live_run["capture"]), "--events", str(events)],
+        capture_output=True,
+        text=True,
+        timeout=PROC_TIMEOUT_S * 2,
+    )
+    if done.returncode != 0:
+        skip_or_fail("diagd replay", done.returncode, done.stdout + done.stderr)
+    assert confirmed_codes(read_events(events)) == confirmed_codes(live_run["live_events"])
+
+
+def test_cantools_decodes_the_whole_capture(live_run):
+    db = load_database()
+    lines = cantools_decode(live_run["capture"])
+    assert len(lines) == len(live_run["frames"])
+    assert undecoded_lines(lines, {m.name for m in db.messages}) == []
+
+
+def test_udsoncan_reads_the_dtcs_over_vcan0(live_run):
+    if not live_run["started"].get("uds"):
+        pytest.skip("diagd started without its UDS server ('started' event has uds=false)")
+    result = live_run["uds"]
+    if isinstance(result, Exception):
+        pytest.fail(f"UDS ReadDTCInformation over vcan0 failed: {type(result).__name__}: {result}")
+    by_uds = {code for code, st in result.items() if st & CONFIRMED}
+    assert by_uds == confirmed_codes(live_run["live_events"], until_s=live_run["uds_time_s"])
+    assert by_uds >= EXPECTED_DTCS

@@ -52,13 +52,14 @@ mount -t 9p -o ro,trans=virtio,version=9p2000.L,msize=262144,cache=loose hostroo
 mount -t tmpfs -o mode=0755 tmpfs /newroot/run
 mount -t tmpfs -o mode=1777 tmpfs /newroot/tmp
 
-# Read-write shares, no page cache (cache=none is 9p's default), so what the guest writes is on
-# the host when the VM powers off.
+# Read-write shares. cache=mmap caches nothing but shared writable mappings, so what the guest
+# writes is on the host at once, and mmap works: SQLite's WAL (the DTC store) maps its -shm file
+# and fails with "disk I/O error" on 9p's default cache=none.
 i=0
 IFS=,
 for dir in $RW; do
     mkdir -p "/newroot$dir" 2>/dev/null # creates mount points on tmpfs; on the ro root they exist
-    mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 "rw$i" "/newroot$dir" ||
+    mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144,cache=mmap "rw$i" "/newroot$dir" ||
         die "cannot mount read-write share rw$i at $dir"
     i=$((i + 1))
 done

@@ -12,6 +12,7 @@
 #   VM_TIMEOUT=900     seconds before the VM is killed (-> 125)
 #   VM_ACCEL=auto      kvm | tcg | auto (kvm only with /dev/kvm read-write AND vmx/svm in cpuinfo)
 #   VM_MEM=1536        guest memory, MiB
+#   VM_SMP=1           virtual CPUs (see the qemu line for why 1)
 #   VM_RW=DIR,...      extra host directories shared read-write
 #   VM_PASSENV="A B"   host environment variables copied into the guest (nothing else is)
 #   VM_CACHE, VM_KERNEL_PKG: see prepare-kernel.sh
@@ -30,6 +31,7 @@ cache=$("$here/prepare-kernel.sh") || { say "could not prepare the kernel"; exit
 
 timeout_s=${VM_TIMEOUT:-900}
 mem=${VM_MEM:-1536}
+smp=${VM_SMP:-1}
 
 # Pitfall 1: /dev/kvm here is PVM-backed (kvm_pvm, no vmx/svm), opens fine and hangs every stock
 # kernel. Use KVM only when the CPU really has hardware virtualisation.
@@ -81,7 +83,7 @@ rw_list=$(IFS=,; echo "${rw_dirs[*]}")
 
 # The uncompressed vmlinux boots through PVH and skips the bzImage's xz decompression, which
 # under TCG takes ~7 s. -smp 1: on a 2-core host a second vCPU thread competes with the first
-# (measured 23 s vs 43 s for the same job). tsc=reliable/no_timer_check: TCG's clock is too
+# (reference: 23 s vs 43 s for the same single-process job). tsc=reliable/no_timer_check: TCG's clock is too
 # jittery for the kernel's TSC checks, which otherwise add seconds of calibration.
 append="console=ttyS0 quiet loglevel=3 panic=-1 tsc=reliable no_timer_check mitigations=off"
 append+=" i8042.noaux i8042.nokbd"
@@ -90,7 +92,7 @@ append+=" vcanvm.rw=$rw_list vcanvm.ctl=$ctl vcanvm.init=$here/guest-init.sh"
 start_us=${EPOCHREALTIME/./}
 # Guest console output comes on the serial port with \r\n line ends (pitfall 9): strip the \r.
 # qemu runs in the background so that our INT/TERM trap can kill it; timeout kills a hung VM.
-timeout --kill-after=10 "$timeout_s" qemu-system-x86_64 "${accel_args[@]}" -smp 1 -m "$mem" \
+timeout --kill-after=10 "$timeout_s" qemu-system-x86_64 "${accel_args[@]}" -smp "$smp" -m "$mem" \
     -nodefaults -no-user-config -display none -serial stdio -no-reboot \
     -kernel "$cache/vmlinux" -initrd "$cache/initrd.cpio" -append "$append" \
     "${virtfs[@]}" </dev/null > >(tr -d '\r') &
