@@ -108,3 +108,48 @@ def e2e_profiles(db: cantools.database.can.Database) -> dict[int, E2EProfile2]:
         if prof is not None and prof.value == "P02":
             out[msg.frame_id] = E2EProfile2(int(attrs["E2E_DataID"].value))
     return out
+
+
+def frame_table_markdown(db: cantools.database.can.Database | None = None) -> str:
+    """The frame table of docs/frames.md, generated from the DBC (``python -m diagd.dbc``)."""
+    db = db if db is not None else load_database()
+    prof = e2e_profiles(db)
+    out = [
+        "| ID | message | length | sender | cycle | E2E | signal | bits | scale, offset | range | unit | comment |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for msg in sorted(db.messages, key=lambda m: m.frame_id):
+        cycle = f"{msg.cycle_time} ms" if msg.cycle_time else "event"
+        e2e = (
+            f"profile 2, data ID 0x{prof[msg.frame_id].data_id:02X}" if msg.frame_id in prof else ""
+        )
+        first = True
+        for sig in msg.signals:
+            order = "LE" if sig.byte_order == "little_endian" else "BE"
+            kind = "signed" if sig.is_signed else "unsigned"
+            rng = f"{_g(sig.minimum)} .. {_g(sig.maximum)}" if sig.minimum is not None else ""
+            comment = (sig.comment or "").replace("|", "/")
+            if sig.choices:
+                comment = (
+                    comment + " " + ", ".join(f"{k} {v}" for k, v in sig.choices.items())
+                ).strip()
+            head = (
+                f"| 0x{msg.frame_id:03X} | {msg.name} | {msg.length} | {', '.join(msg.senders)} "
+                f"| {cycle} | {e2e} "
+                if first
+                else "| | | | | | "
+            )
+            out.append(
+                head + f"| {sig.name} | {sig.start}\\|{sig.length} {order} {kind} "
+                f"| {_g(sig.scale)}, {_g(sig.offset)} | {rng} | {sig.unit or ''} | {comment} |"
+            )
+            first = False
+    return "\n".join(out) + "\n"
+
+
+def _g(v: float) -> str:
+    return f"{v:.10g}"
+
+
+if __name__ == "__main__":
+    print(frame_table_markdown(), end="")

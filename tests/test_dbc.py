@@ -47,3 +47,13 @@ def test_resolution_finer_than_0_1_percent_of_typical():
 def test_hash_is_stable_hex():
     h = dbc_sha256()
     assert len(h) == 64 and h == dbc_sha256()
+
+
+def test_docs_frame_table_matches_the_dbc():
+    from pathlib import Path
+
+    from diagd.dbc import frame_table_markdown
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "frames.md").read_text()
+    table = text.split("<!-- frame-table:begin -->\n")[1].split("<!-- frame-table:end -->")[0]
+    assert table == frame_table_markdown(), "regenerate with: python -m diagd.dbc"
