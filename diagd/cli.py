@@ -53,6 +53,11 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except OSError as exc:
+        # A file we were told to read or write (events, trace, store, output folder).
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"diagd: error: cannot use{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -98,6 +98,7 @@ def replay_batch(
     trace: TraceWriter | None = None,
     strict: bool = False,
     on_bad: Callable[[BadLine], None] | None = None,
+    progress: Any = None,
 ) -> ReplaySummary:
     """Same result as :func:`replay`, computed in bulk: the whole log is parsed and checked with
     numpy, the free-running model runs over all samples at once (restarted where the stream
@@ -132,6 +133,8 @@ def replay_batch(
         if on_bad is not None:
             on_bad(b)
 
+    if progress is not None:
+        progress.update(0, label="reading and checking frames")
     frames, _log_stats = read_frames(names, on_bad=_bad, strict=strict)
     n = len(frames)
     summary.frames = n
@@ -175,7 +178,13 @@ def replay_batch(
             lost_at.append(i)
             if j + 1 < m:
                 restarts.append(j + 1)
+    if progress is not None:
+        progress.update(0, label=f"running the engine model over {m:,} samples")
     verdicts = session.diagnoser.run(samples, restarts=restarts)
+    if progress is not None:
+        progress.total = m
+        progress.unit = "samples"
+        progress.update(0, label="DTCs, events, trace")
 
     # 1 s periods: the first tick sets the deadline, each firing re-arms it from its own frame.
     periods: list[int] = []
@@ -227,6 +236,8 @@ def replay_batch(
         session._on_sample(s, v)
         if write is not None:
             write(s, v)
+        if progress is not None and not j & 1023:
+            progress.update(j)
     while ti < len(ticks):
         k = ticks[ti]
         session.tick(float(t[k]), counts_before(k))

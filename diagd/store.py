@@ -145,7 +145,12 @@ class DtcStore:
         self.synchronous = synchronous.upper()
         self.load_problems: list[str] = []
         self._lock = threading.RLock()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(
+                f"DTC store {self.path}: cannot create its folder: {exc.strerror or exc}"
+            ) from None
         try:
             self._conn = sqlite3.connect(
                 self.path, timeout=5.0, isolation_level=None, check_same_thread=False

@@ -64,6 +64,13 @@ def damaged_log(paper_log, tmp_path_factory):
     return p
 
 
+def _rounded(snap):
+    """Bulk and streaming model runs agree to round-off (~1e-15), not bit for bit."""
+    if snap is None:
+        return None
+    return {k: float(f"{v:.9g}") if isinstance(v, float) else v for k, v in snap.items()}
+
+
 def _run(fn, log, tmp_path, tag):
     d = Diagnoser.from_file()
     ev = tmp_path / f"{tag}.jsonl"
@@ -74,7 +81,7 @@ def _run(fn, log, tmp_path, tag):
     summary = fn([log], s, trace=tw)
     tw.close()
     events.close()
-    recs = [(r.code, r.status, r.occurrence, r.fdc, r.snapshot) for r in s.dtc.records()]
+    recs = [(r.code, r.status, r.occurrence, r.fdc, _rounded(r.snapshot)) for r in s.dtc.records()]
     evs = [json.loads(x) for x in ev.read_text().splitlines()]
     return summary, recs, evs, (tmp_path / f"{tag}.csv").read_text()
 

@@ -207,8 +207,14 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     sc = _load(args)
     t = time.perf_counter()
+    from diagd.progress import Progress
+
     try:
-        summary = record(sc, args.out, args.truth, channel=args.channel, start_time=args.start_time)
+        with Progress(sc.samples, "simulating", unit="samples") as bar:
+            summary = record(
+                sc, args.out, args.truth, channel=args.channel, start_time=args.start_time,
+                progress=bar.update,
+            )  # fmt: skip
     except RecordError as exc:
         _err(str(exc))
         return 1

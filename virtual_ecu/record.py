@@ -125,12 +125,15 @@ def record(
     start_time: float = DEFAULT_START_TIME,
     channel: str = DEFAULT_CHANNEL,
     result: SimResult | None = None,
+    progress=None,
 ) -> RecordSummary:
-    """Simulate ``scenario`` (unless ``result`` is given) and write its frames and ground truth."""
+    """Simulate ``scenario`` (unless ``result`` is given) and write its frames and ground truth.
+
+    ``progress``: optional callable taking the sample index, called during the simulation."""
     out = Path(out_path)
     if out.is_dir():
         raise RecordError(f"cannot write {out}: it is a directory (give a file name, e.g. run.log)")
-    res = result if result is not None else simulate(scenario)
+    res = result if result is not None else simulate(scenario, progress=progress)
     enc = FrameEncoder()
     name = out.name.lower()
     if name.endswith(".log") or name.endswith(".log.gz"):

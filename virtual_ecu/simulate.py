@@ -29,6 +29,7 @@ fuel and noise, so changing the noise level does not change the excitation.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,8 +112,11 @@ def simulate(
     params: Params = SET_A,
     substeps: int | None = None,
     throttle_deg: np.ndarray | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> SimResult:
     """Simulate ``scenario``: returns the broadcast samples, the ground truth and the true engine.
+
+    ``progress`` (optional) is called with the sample index every 4096 samples (long runs).
 
     ``throttle_deg`` (deg, one value per sample) replaces the throttle RAS, e.g. for step tests
     or constant-throttle runs; everything else (fuel, noise, faults) still follows the scenario.
@@ -187,6 +191,7 @@ def simulate(
         trim.tolist(),
         inj_gain.tolist(),
         leak.tolist(),
+        progress,
     )
     *arrays, refined = out
     p_bar, t_k, n_krpm, lam, t_sens, fuel_cmd, fuel_eng, m_at, m_ap = (
@@ -223,7 +228,9 @@ def _port(x, params: Params) -> float:
     return max(c * (params.s_i * x[0] - params.y_i_bar) * x[2] / x[1], 0.0)
 
 
-def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l, leak_l):
+def _integrate(
+    x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l, leak_l, progress=None
+):
     """The hot loop: scalar math only, everything local. Returns per-sample lists.
 
     Each sample takes ``substeps`` RK4 steps, or ``substeps * r`` when an estimate of the fastest
@@ -279,6 +286,8 @@ def _integrate(x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l
     o_ap = [0.0] * N
     refined = 0
     for k in range(N):
+        if progress is not None and not k & 4095:
+            progress(k)
         thr = thr_l[k]
         m_ap = c_ap * (s_i * p - y_i) * n / T
         if m_ap < 0.0:

@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from diagd.commands.live import build_components
     from diagd.events import EventLog
     from diagd.logs import LogError, LogLineError
+    from diagd.progress import Progress
     from diagd.replay import replay, replay_batch
     from diagd.session import DiagSession
     from diagd.trace import TraceWriter
@@ -67,8 +68,17 @@ def run(args: argparse.Namespace) -> int:
     rc = 0
     try:
         bulk = not args.stream and "-" not in args.logs
-        fn = replay_batch if bulk else replay
-        summary = fn(args.logs, session, trace=trace, strict=args.strict)
+        with Progress(
+            None, "replay", unit="frames", enabled=None if not args.quiet else False
+        ) as bar:
+            if bulk:
+                summary = replay_batch(
+                    args.logs, session, trace=trace, strict=args.strict, progress=bar
+                )
+            else:
+                summary = replay(
+                    args.logs, session, trace=trace, strict=args.strict, progress=bar.update
+                )
     except LogLineError as exc:
         print(f"diagd replay: {exc}", file=sys.stderr)
         rc = 2

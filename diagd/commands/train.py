@@ -49,18 +49,24 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    from diagd.progress import Progress
+
+    bar = Progress(len(args.healthy) + len(faults) + 1, "reading logs", unit="steps")
     try:
         healthy = []
         for path in args.healthy:
+            bar.update(label=f"reading {path}")
             arrays, _ = load_log([path], args.dbc)
             if len(arrays) < 100:
                 raise TruthError(f"{path}: only {len(arrays)} valid samples, need at least 100")
             healthy.append(arrays)
         labelled = []
         for path, tpath in zip(faults, truths, strict=True):
+            bar.update(label=f"reading {path}")
             arrays, _ = load_log([path], args.dbc)
             labels, _ = align_truth(arrays.time_s, tpath, read_truth(tpath))
             labelled.append((arrays, labels))
+        bar.update(label=f"training ({args.preset} preset)")
         diag, rep = train_diagnoser(
             healthy,
             labelled,
@@ -68,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
             meta={"trained_from": [str(p) for p in args.healthy + faults]},
         )
         out = diag.save(args.out, dbc_path=args.dbc)
+        bar.close()
     except (LogError, DbcError, TruthError) as exc:
+        bar.close()
         print(f"diagd train: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
