@@ -15,7 +15,8 @@ from importlib import resources
 from pathlib import Path
 
 import cantools
-from cantools.autosar.end_to_end import compute_profile2_crc
+
+from diagd.e2e import profile2_crc
 
 DBC_NAME = "engine.dbc"
 
@@ -85,14 +86,14 @@ class E2EProfile2:
         """Return the payload with the alive counter (0..15) and the CRC written in."""
         buf = bytearray(payload)
         buf[1] = (buf[1] & 0xF0) | (counter & 0x0F)
-        buf[0] = compute_profile2_crc(bytes(buf), self.data_id)
+        buf[0] = profile2_crc(buf, self.data_id)
         return bytes(buf)
 
     def check(self, payload: bytes | bytearray) -> bool:
         """True when byte 0 is the correct CRC of the rest of the payload."""
         if len(payload) < 2:
             return False
-        return compute_profile2_crc(bytes(payload), self.data_id) == payload[0]
+        return profile2_crc(payload, self.data_id) == payload[0]
 
     @staticmethod
     def counter(payload: bytes | bytearray) -> int:

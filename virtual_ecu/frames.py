@@ -26,6 +26,7 @@ import can
 import cantools
 
 from diagd.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles, load_database
+from diagd.e2e import profile2_crc
 from diagd.schema import SIGNAL_OF_FIELD
 
 DEFAULT_START_TIME = 1_700_000_000.0  # s since the epoch: fixed, so logs are reproducible
@@ -34,30 +35,6 @@ DEFAULT_CHANNEL = "vcan0"
 
 AIRPATH_FIELDS = ("map_kpa", "mat_degc", "speed_rpm")
 ACTUATION_FIELDS = ("throttle_deg", "fuel_gps")
-
-
-def _crc8_autosar_table() -> tuple[int, ...]:
-    """CRC-8/AUTOSAR (poly 0x2F), the CRC of E2E profile 2, as a byte table."""
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc8_autosar_table()
-
-
-def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
-    """E2E profile 2 CRC of ``payload[1:]`` followed by the data ID (init 0xFF, xor-out 0xFF)."""
-    crc = 0xFF
-    t = _CRC_TABLE
-    for b in payload[1:]:
-        crc = t[crc ^ b]
-    crc = t[crc ^ (data_id & 0xFF)]
-    return crc ^ 0xFF
 
 
 @dataclass(frozen=True)
