@@ -12,12 +12,17 @@ above its own threshold. A sample is *detected* when any channel or the combined
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from diagd.schema import CHANNELS
+
+# Above this many values eq8_filter hands over to scipy.signal.lfilter (imported then, not at
+# module level: importing scipy.signal takes 0.6-2.5 s, which every diagd command would pay).
+# The plain-Python loop costs ~0.1-0.3 us a value, so below ~1e6 values it beats the import.
+_LFILTER_MIN_VALUES = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -57,8 +62,36 @@ PAPER_DETECTOR = DetectorConfig(
 
 
 def eq8_filter(x: np.ndarray, filter_x: float, axis: int = 0) -> np.ndarray:
-    """Batch eq. 8 along axis, from a zero initial state (bit-identical to the per-sample loop)."""
-    return lfilter([1.0 - filter_x], [1.0, -filter_x], np.asarray(x, dtype=float), axis=axis)
+    """Batch eq. 8 along axis, from a zero initial state (bit-identical to the per-sample loop).
+
+    Both paths evaluate e = Y r + X e in that order in IEEE doubles, as ``ResidualDetector`` and
+    ``scipy.signal.lfilter([Y], [1, -X])`` do, so the result does not depend on the path taken.
+    """
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        raise ValueError("eq8_filter needs at least one axis")
+    fx = float(filter_x)
+    if a.size >= _LFILTER_MIN_VALUES or "scipy.signal" in sys.modules:
+        from scipy.signal import lfilter
+
+        return lfilter([1.0 - fx], [1.0, -fx], a, axis=axis)
+    return _eq8_loop(a, fx, axis)
+
+
+def _eq8_loop(a: np.ndarray, fx: float, axis: int) -> np.ndarray:
+    """eq8_filter in plain Python floats, column by column."""
+    m = np.moveaxis(a, axis, 0)
+    flat = m.reshape(m.shape[0], -1)
+    out = np.empty(flat.shape)
+    xf, yf = fx, 1.0 - fx
+    for c in range(flat.shape[1]):
+        e = 0.0
+        col = flat[:, c].tolist()
+        for i, v in enumerate(col):
+            e = yf * v + xf * e
+            col[i] = e
+        out[:, c] = col
+    return np.moveaxis(out.reshape(m.shape), 0, axis)
 
 
 def combined_residual(e: np.ndarray) -> np.ndarray:
@@ -107,9 +140,14 @@ class ResidualDetector:
     def update(self, r0: float, r1: float, r2: float) -> tuple[float, float, float, float, bool]:
         """Filter one residual triple; returns (e_speed, e_pressure, e_temperature, re, alarm)."""
         x, y = self._x, self._y
-        e0 = self.e0 = y * r0 + x * self.e0
-        e1 = self.e1 = y * r1 + x * self.e1
-        e2 = self.e2 = y * r2 + x * self.e2
+        self.e0 = y * r0 + x * self.e0
+        self.e1 = y * r1 + x * self.e1
+        self.e2 = y * r2 + x * self.e2
+        return self.held()
+
+    def held(self) -> tuple[float, float, float, float, bool]:
+        """The current state without a new residual, as ``update`` returns it."""
+        e0, e1, e2 = self.e0, self.e1, self.e2
         re = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
         hi, lo = self._hi, self._lo
         alarm = (

@@ -28,6 +28,27 @@ def test_eq8_batch_filter_is_bit_identical_to_the_per_sample_detector():
         assert ak == a[k]
 
 
+def test_eq8_python_loop_is_bit_identical_to_lfilter():
+    from scipy.signal import lfilter
+
+    from diagd.detect import _eq8_loop
+
+    r = np.random.default_rng(2).normal(size=(2000, 5))
+    for x in (0.9, 0.85, 0.0):
+        for axis, a in ((0, r), (1, r.T), (0, r[:, 0])):
+            ref = lfilter([1.0 - x], [1.0, -x], a, axis=axis)
+            assert np.array_equal(_eq8_loop(a, x, axis), ref)
+
+
+def test_importing_the_pipeline_does_not_import_scipy_signal():
+    import subprocess
+    import sys
+
+    code = "import sys, diagd.pipeline; print('scipy.signal' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_eq8_is_the_papers_first_order_filter():
     e = eq8_filter(np.array([1.0, 1.0, 1.0, 0.0]), 0.75)
     np.testing.assert_allclose(
