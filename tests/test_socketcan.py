@@ -373,7 +373,11 @@ def uds_read_dtcs(timeout_s: float = 20.0) -> dict[str, int]:
             txid=UDS_PHYSICAL_REQUEST_ID,
             rxid=UDS_RESPONSE_ID,
         )
-        stack = isotp.CanStack(bus, address=address)
+        # Every frame padded to 8 bytes, as ISO 15765-4 wants on classic CAN and as the DBC's
+        # 8-byte UDS_PhysicalRequest says (cantools decode rejects shorter ones).
+        stack = isotp.CanStack(
+            bus, address=address, params={"tx_padding": 0xAA, "tx_data_min_length": 8}
+        )
         # Lenient timing: under emulation a 50 ms P2 would fail a correct server.
         config = dict(udsoncan.configs.default_client_config)
         config.update(request_timeout=timeout_s, p2_timeout=5.0, p2_star_timeout=timeout_s)
@@ -494,7 +498,8 @@ def test_cantools_decodes_the_whole_capture(live_run):
     db = load_database()
     lines = cantools_decode(live_run["capture"])
     assert len(lines) == len(live_run["frames"])
-    assert undecoded_lines(lines, {m.name for m in db.messages}) == []
+    bad = undecoded_lines(lines, {m.name for m in db.messages})
+    assert bad == [], f"{len(bad)} lines cantools could not decode, the first: {bad[:5]}"
 
 
 def test_udsoncan_reads_the_dtcs_over_vcan0(live_run):

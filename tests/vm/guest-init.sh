@@ -18,8 +18,7 @@ finish() { # $1: exit code to hand back to the host
 }
 
 # The root filesystem is read-only: home, temp files and Python's bytecode must not go there
-# (reference pitfall 4). PY_COLORS=0: the serial console is a tty, and colour codes would
-# garble the host's log (pitfall 9).
+# (reference pitfall 4). PY_COLORS=0: no colour codes in the host's log (pitfall 9).
 export HOME=/run/home TMPDIR=/tmp PYTHONDONTWRITEBYTECODE=1 PY_COLORS=0 TERM=dumb
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
 mkdir -p "$HOME" /run/shm
@@ -38,5 +37,7 @@ cd "$(cat "$CTL/cwd")" || finish 125
 # shellcheck disable=SC1091
 . "$CTL/env.sh"
 echo "vcanvm: vcan0 up after $(cut -d' ' -f1 /proc/uptime) s of guest uptime; running the command"
-bash "$CTL/cmd.sh" </dev/null
-finish $?
+# Through a pipe, not the console: programs then see no tty and print plain lines (no progress
+# redraws with \r, no colours) for the host's log.
+bash "$CTL/cmd.sh" </dev/null 2>&1 | cat
+finish "${PIPESTATUS[0]}"
