@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from diagd.commands.common import status_short
+from diagd.commands.common import STATUS_ABBREV, status_short
 from diagd.dbc import (
     ACTUATION_ID,
     AIRPATH_ID,
@@ -27,15 +27,8 @@ from diagd.dbc import (
     STATUS_ID,
     e2e_profiles,
 )
-from diagd.dtc import DEFAULT_TABLE, decode_dtc
+from diagd.dtc import DEFAULT_TABLE, STATUS_BIT_NAMES, decode_dtc
 
-# The status bits by their abbreviations (as `diagd replay` and `diagd demo`
-# print them), spelled out in full.
-STATUS_LEGEND = (
-    "status bits: TF testFailed, TFTOC testFailedThisOperationCycle, PDTC pendingDTC, "
-    "CDTC confirmedDTC, TNCSLC testNotCompletedSinceLastClear, TFSLC testFailedSinceLastClear, "
-    "TNCTOC testNotCompletedThisOperationCycle, WIR warningIndicatorRequested"
-)
 RESIDUAL_NAMES = ("speed", "pressure", "temperature")
 RESIDUAL_SIGNALS = ("ResSpeed", "ResPressure", "ResTemperature")
 # ECM signals shown, in display order: (signal, label, unit, format).
@@ -48,7 +41,7 @@ SIGNAL_ROWS = (
 )
 DTC_MEANING = {d.code: d.description for d in DEFAULT_TABLE}
 STALE_S = 1.0  # data older than this is marked stale
-BAR_WIDTH = 31  # odd: the centre cell is zero
+BAR_WIDTH = 23  # odd: the centre cell is zero
 
 
 def status_bits(status: int) -> str:
@@ -211,40 +204,27 @@ class BusMonitor:
 
 
 # -- rendering ----------------------------------------------------------------------------------
+# Lines are built as plain text, cut to the width, and only then coloured, so a cut never
+# leaves an escape sequence open and widths are counted in visible characters.
 
-_RED, _YELLOW, _GREEN, _BOLD, _DIM, _RESET = (
-    "\x1b[31m",
-    "\x1b[33m",
-    "\x1b[32m",
-    "\x1b[1m",
-    "\x1b[2m",
-    "\x1b[0m",
-)
-
-
-def _c(text: str, code: str, color: bool) -> str:
-    return f"{code}{text}{_RESET}" if color else text
+_RED, _YELLOW, _GREEN, _BOLD, _RESET = "\x1b[31m", "\x1b[33m", "\x1b[32m", "\x1b[1m", "\x1b[0m"
+_TOKENS = (("ABOVE", _RED), ("STALE", _YELLOW), ("running", _GREEN))
 
 
 def _age(now_s: float, t: float | None) -> str:
     if t is None:
         return "never"
     a = max(0.0, now_s - t)
-    return f"{a:.1f} s ago" if a < 100 else f"{a:.0f} s ago"
-
-
-def _section(title: str, width: int, color: bool) -> str:
-    text = f"-- {title} "
-    return _c(text + "-" * max(0, width - len(text)), _BOLD, color)
+    return f"{a:.1f}s ago" if a < 100 else f"{a:.0f}s ago"
 
 
 def residual_bar(value: float, lo: float | None, hi: float | None, scale: float) -> str:
-    """A centred bar of ``value`` on [-scale, +scale], ``:`` at -lo and +hi, ``<``/``>`` when
-    the value is off the scale. lo None: a one-sided bar on [0, scale] (the combined residual)."""
+    """A centred bar of ``value`` on [-scale, +scale], ``:`` at -lo and +hi (``|`` where the bar
+    crosses them), ``<``/``>`` when the value is off the scale. lo None: a one-sided bar on
+    [0, scale] (the combined residual)."""
     n = BAR_WIDTH
     cells = [" "] * n
     if lo is None:
-        # One-sided: cell k covers (k/n .. (k+1)/n) * scale.
         fill = 0 if not math.isfinite(value) else int(round(max(0.0, value) / scale * n))
         for k in range(min(fill, n)):
             cells[k] = "#"
@@ -254,8 +234,7 @@ def residual_bar(value: float, lo: float | None, hi: float | None, scale: float)
         if value > scale:
             cells[-1] = ">"
         return "[" + "".join(cells) + "]"
-    mid = n // 2
-    half = n // 2
+    mid = half = n // 2
     pos = 0 if not math.isfinite(value) else int(round(value / scale * half))
     pos = max(-half, min(half, pos))
     a, b = sorted((mid, mid + pos))
@@ -273,96 +252,144 @@ def residual_bar(value: float, lo: float | None, hi: float | None, scale: float)
     return "[" + "".join(cells) + "]"
 
 
-def _render_signals(st: MonitorState, now_s: float, color: bool) -> list[str]:
+class _Page:
+    """Plain lines, each with an optional whole-line colour."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str | None]] = []
+
+    def add(self, text: str, colour: str | None = None) -> None:
+        self.lines.append((text, colour))
+
+    def section(self, title: str, width: int) -> None:
+        text = f"-- {title} "
+        self.add(text + "-" * max(0, width - len(text)), _BOLD)
+
+    def out(self, width: int, color: bool) -> list[str]:
+        res = []
+        for text, colour in self.lines:
+            text = text[:width]
+            if color:
+                if colour is not None:
+                    text = f"{colour}{text}{_RESET}"
+                else:
+                    for tok, code in _TOKENS:
+                        text = text.replace(tok, f"{code}{tok}{_RESET}")
+            res.append(text)
+        return res
+
+
+def _signals(p: _Page, st: MonitorState, now_s: float) -> None:
     if st.signals_s is None:
-        return ["  no ECM_AirPath/ECM_Actuation frames yet (is the ECU on this bus?)"]
-    out = []
+        p.add("  no ECM_AirPath/ECM_Actuation frames yet (is the ECU on this bus?)")
+        return
+    cells = []
     for sig, label, unit, fmt in SIGNAL_ROWS:
         v = st.signals.get(sig)
         shown = fmt.format(v) if v is not None else "       -"
-        out.append(f"  {label:<22}{shown} {unit}")
-    age = now_s - st.signals_s
-    line = f"  alive counter {st.counter if st.counter is not None else '-'}, updated {_age(now_s, st.signals_s)}"
-    if age > STALE_S:
-        line += "  " + _c("STALE: no ECM frames", _YELLOW, color)
-    out.append(line)
-    return out
+        cells.append(f"{label:<21}{shown} {unit:<4}")
+    ctr = st.counter if st.counter is not None else "-"
+    stale = "  STALE: no ECM frames" if now_s - st.signals_s > STALE_S else ""
+    cells.append(f"alive counter {ctr}, {_age(now_s, st.signals_s)}{stale}")
+    for i in range(0, len(cells), 2):
+        p.add("  " + "   ".join(cells[i : i + 2]))
 
 
-def _render_residuals(st: MonitorState, now_s: float, color: bool) -> list[str]:
+def _residuals(p: _Page, st: MonitorState, now_s: float) -> None:
     if st.residuals_s is None:
-        return ["  no DIAG_Residuals frames yet (is diagd running on this bus?)"]
+        p.add("  no DIAG_Residuals frames yet (is diagd running on this bus?)")
+        return
     th = st.thresholds
-    out = []
-    rows = [
-        (RESIDUAL_NAMES[i], st.residuals[i], th.lo[i] if th else None, th.hi[i] if th else None)
-        for i in range(3)
-    ]
-    for i, (name, v, lo, hi) in enumerate(rows):
+    for i, name in enumerate(RESIDUAL_NAMES):
+        v = st.residuals[i]
+        lo, hi = (th.lo[i], th.hi[i]) if th else (None, None)
         scale = 2.0 * max(lo, hi) if th else 0.1
-        over = th is not None and (v > hi or v < -lo)
-        thr = f"-{lo:.3f}/+{hi:.3f}" if th else "       -      "
-        mark = _c("ABOVE", _RED, color) if over else ("ok" if th else "")
-        out.append(
-            f"  {name:<12}{v:+7.3f} {residual_bar(v, lo, hi, scale)} {thr}  {mark:<5}"
-            + (f"  over {st.above[i]}" if th else "")
-        )
+        if th:
+            mark = "ABOVE" if v > hi or v < -lo else "ok"
+            tail = f" -{lo:.3f}/+{hi:.3f} {mark:<5} {st.above[i]:>5} over"
+        else:
+            tail = ""
+        p.add(f"  {name:<11} {v:+7.3f} {residual_bar(v, lo, hi, scale)}{tail}")
     c = st.combined
     ct = th.combined if th else None
-    scale = 2.0 * ct if th else 0.2
-    over = th is not None and c > ct
-    mark = _c("ABOVE", _RED, color) if over else ("ok" if th else "")
-    thr = f"      {ct:.3f}  " if th else "       -      "
-    out.append(
-        f"  {'combined':<12}{c:7.3f} {residual_bar(c, None, ct, scale)} {thr}  {mark:<5}"
-        + (f"  over {st.above[3]}" if th else "")
-    )
-    note = f"  {st.residual_frames} frames, updated {_age(now_s, st.residuals_s)}"
+    if th:
+        mark = "ABOVE" if c > ct else "ok"
+        tail = f" {ct:13.3f} {mark:<5} {st.above[3]:>5} over"
+    else:
+        tail = ""
+    p.add(f"  {'combined':<11} {c:7.3f} {residual_bar(c, None, ct, 2.0 * ct if th else 0.2)}{tail}")
+    note = f"  {st.residual_frames} frames, {_age(now_s, st.residuals_s)}"
     if th is not None:
-        note += "; bars span 2x threshold, ':' marks it; over = frames above (since start)"
+        note += "; bars span 2x threshold (':'); over = frames above it"
     if now_s - st.residuals_s > STALE_S:
-        note += "  " + _c("STALE", _YELLOW, color)
-    out.append(note)
-    return out
+        note += "  STALE"
+    p.add(note)
 
 
-def _render_dtcs(st: MonitorState, now_s: float, color: bool, width: int) -> list[str]:
+def _dtcs(p: _Page, st: MonitorState, now_s: float, width: int) -> None:
     if not st.dtcs:
-        return ["  no DIAG_DTC frames yet (diagd sends one per status change, 1/s while active)"]
-    head = f"  {'DTC':<6} {'status':<6} {'bits':<30} {'class':<14} {'conf':>6} {'occ':>4} {'FDC':>5}  last seen"
-    out = [head]
-    for row in sorted(st.dtcs.values(), key=lambda r: r.code):
-        bits = status_bits(row.status)
-        line = (
-            f"  {row.code:<6} 0x{row.status:02X}   {bits:<30} {row.fault_class:<14} "
-            f"{row.confidence_pct:5.1f}% {row.occurrence:>4} {row.fdc:>5}  {_age(now_s, row.last_seen_s)}"
-        )
-        meaning = DTC_MEANING.get(row.code)
-        if meaning and width >= len(line) + 4 + 20:
-            line += "  " + meaning[: width - len(line) - 2]
-        if row.status & 0x01:  # testFailed: the fault is present now
-            line = _c(line, _RED, color)
-        elif row.status & 0x0C:  # pending or confirmed, not failing now
-            line = _c(line, _YELLOW, color)
-        out.append(line)
-    out.extend(_wrap(STATUS_LEGEND, width, "  "))
-    return out
+        p.add("  no DIAG_DTC frames yet (diagd sends one per status change, 1/s while active)")
+        return
+    rows = sorted(st.dtcs.values(), key=lambda r: r.code)
+    bw = max(4, *(len(status_bits(r.status)) for r in rows))
+    cw = max(5, *(len(r.fault_class) for r in rows))
 
+    def fmt(code, status, bits, cls, conf, occ, fdc, seen, with_class):
+        mid = f" {cls:<{cw}}" if with_class else ""
+        return f"  {code:<5} {status:<6} {bits:<{bw}}{mid} {conf:>6} {occ:>3} {fdc:>4}  {seen}"
 
-def _render_status(st: MonitorState, now_s: float, color: bool) -> list[str]:
-    if st.status is None:
-        return ["  no DIAG_Status frames yet (diagd sends one a second)"]
-    s = st.status
-    state = str(s.get("DaemonState"))
-    shown = _c(state, _GREEN if state == "running" else _YELLOW, color)
-    line = (
-        f"  state {shown}, active DTCs {s.get('ActiveDTCs')}, frames accepted "
-        f"{s.get('FramesAccepted')}, rejected {s.get('FramesRejected')}, samples "
-        f"{s.get('Samples')}; updated {_age(now_s, st.status_s)}"
+    head = ("DTC", "status", "bits", "class", "conf", "occ", "FDC", "last seen")
+    # Narrow terminals drop the class column first (the code already names the fault), then
+    # the word "ago".
+    with_class, ago = next(
+        (
+            (c, a)
+            for c, a in ((True, True), (False, True))
+            if len(fmt(*head[:7], "9.9s ago", c)) < width
+        ),
+        (False, False),
     )
-    if now_s - st.status_s > 3.0:
-        line += "  " + _c("STALE: no heartbeat", _YELLOW, color)
-    return [line]
+    p.add(fmt(*head[:7], head[7] if ago else "seen", with_class))
+    used = 0
+    for r in rows:
+        seen = _age(now_s, r.last_seen_s)
+        line = fmt(
+            r.code,
+            f"0x{r.status:02X}",
+            status_bits(r.status),
+            r.fault_class,
+            f"{r.confidence_pct:.1f}%",
+            r.occurrence,
+            r.fdc,
+            seen if ago else seen.removesuffix(" ago"),
+            with_class,
+        )
+        meaning = DTC_MEANING.get(r.code)
+        if meaning and width - len(line) >= 24:
+            line += "  " + meaning
+        # testFailed: failing now (red); pending or confirmed but passing: yellow.
+        p.add(line, _RED if r.status & 0x01 else _YELLOW if r.status & 0x0C else None)
+        used |= r.status
+    legend = [
+        f"{a} {n}"
+        for i, (a, n) in enumerate(zip(STATUS_ABBREV, STATUS_BIT_NAMES, strict=True))
+        if used >> i & 1
+    ]
+    for line in _wrap("bits: " + ", ".join(legend), width - 1, "  "):
+        p.add(line)
+
+
+def _status_lines(st: MonitorState, now_s: float, width: int) -> list[str]:
+    if st.status is None:
+        return ["  daemon: no DIAG_Status frames yet (diagd sends one a second)"]
+    s = st.status
+    stale = "  STALE: no heartbeat" if now_s - st.status_s > 3.0 else ""
+    text = (
+        f"daemon {s.get('DaemonState')}, active DTCs {s.get('ActiveDTCs')}, frames accepted "
+        f"{s.get('FramesAccepted')}, rejected {s.get('FramesRejected')}, samples "
+        f"{s.get('Samples')}, {_age(now_s, st.status_s)}{stale}"
+    )
+    return _wrap(text, width, "  ")
 
 
 def _wrap(text: str, width: int, indent: str) -> list[str]:
@@ -381,25 +408,27 @@ def _wrap(text: str, width: int, indent: str) -> list[str]:
 def render(
     state: MonitorState, now_s: float, *, width: int = 100, color: bool = False
 ) -> list[str]:
-    """The whole view as lines (no trailing newlines). ``color`` adds ANSI colour codes."""
+    """The whole view as lines of at most ``width`` visible characters (no newlines), most
+    important first so that a short terminal loses the end. ``color`` adds ANSI colours."""
     st = state
     width = max(60, int(width))
     up = max(0.0, now_s - st.started_s)
-    th = st.thresholds
-    head = (
-        f"diagd monitor  {st.bus}  up {up:.1f} s  frames {st.total_frames}"
-        f" (shown {sum(st.frames.values())}, other {st.other_frames}, bad {st.bad_frames})"
+    p = _Page()
+    p.add(
+        f"diagd monitor  {st.bus}  up {up:.1f}s  frames {st.total_frames} "
+        f"(other {st.other_frames}, bad {st.bad_frames})",
+        _BOLD,
     )
-    lines = [_c(head, _BOLD, color)]
     if st.bad_frames:
-        lines.append("  " + _c(f"last bad frame: {st.last_bad}", _YELLOW, color))
-    lines.append(_section("signals (ECM_AirPath 0x100, ECM_Actuation 0x101)", width, color))
-    lines += _render_signals(st, now_s, color)
-    src = f"thresholds from {th.source}" if th else "no thresholds (no model)"
-    lines.append(_section(f"residuals (DIAG_Residuals 0x6F1, scaled; {src})", width, color))
-    lines += _render_residuals(st, now_s, color)
-    lines.append(_section("DTCs (DIAG_DTC 0x6F0)", width, color))
-    lines += _render_dtcs(st, now_s, color, width)
-    lines.append(_section("daemon (DIAG_Status 0x6F2)", width, color))
-    lines += _render_status(st, now_s, color)
-    return lines
+        p.add(f"  last bad frame: {st.last_bad}", _YELLOW)
+    for line in _status_lines(st, now_s, width - 1):
+        p.add(line)
+    p.section("signals (ECM_AirPath 0x100, ECM_Actuation 0x101)", width - 1)
+    _signals(p, st, now_s)
+    th = st.thresholds
+    src = f"thresholds: {th.source}" if th else "no thresholds (no model)"
+    p.section(f"residuals, scaled (DIAG_Residuals 0x6F1; {src})", width - 1)
+    _residuals(p, st, now_s)
+    p.section("DTCs (DIAG_DTC 0x6F0)", width - 1)
+    _dtcs(p, st, now_s, width)
+    return p.out(width - 1, color)

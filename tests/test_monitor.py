@@ -1,11 +1,17 @@
 """diagd monitor: real encoded frames through the state updater and the renderer, bad frames,
 and the command itself on python-can's virtual bus and over udp_multicast (a second process)."""
 
+import fcntl
 import os
+import pty
 import random
 import re
+import select
+import signal
+import struct
 import subprocess
 import sys
+import termios
 import threading
 import time
 
@@ -15,7 +21,7 @@ import pytest
 from diagd.cli import main
 from diagd.dbc import AIRPATH_ID, DTC_ID, RESIDUALS_ID, load_database
 from diagd.dtc import encode_dtc
-from diagd.monitor_view import BusMonitor, Thresholds, render, residual_bar
+from diagd.monitor_view import BAR_WIDTH, BusMonitor, Thresholds, render, residual_bar
 from diagd.txframes import TxEncoder
 from virtual_ecu.frames import messages
 from virtual_ecu.scenario import Scenario
@@ -28,8 +34,12 @@ SIM = simulate(Scenario(name="mon", samples=40, seed=3))
 
 
 def _number(lines, label):
-    line = next(ln for ln in lines if ln.strip().startswith(label))
-    return float(re.search(r"[-+]?\d+\.\d+", line[len(label) + 2 :]).group())
+    """The number printed right after ``label`` anywhere in the view."""
+    for ln in lines:
+        m = re.search(re.escape(label) + r"\s+([-+]?\d+\.\d+)", ln)
+        if m:
+            return float(m.group(1))
+    raise AssertionError(f"{label!r} not in view")
 
 
 def _frames():
@@ -66,12 +76,13 @@ def test_real_frames_render_signals_residuals_dtcs_status():
     p0106 = next(ln for ln in lines if ln.strip().startswith("P0106"))
     assert "0x2F" in p0106 and "TF TFTOC PDTC CDTC TFSLC" in p0106
     assert "map_sensor" in p0106 and "93.0%" in p0106 and " 127 " in p0106
+    assert "Manifold Absolute Pressure" in p0106  # the meaning, on a wide view
     assert re.search(r"\s2\s+127", p0106)  # occurrence 2, FDC 127
     p2279 = next(ln for ln in lines if ln.strip().startswith("P2279"))
     assert "0x28" in p2279 and "CDTC TFSLC" in p2279 and "TF " not in p2279 and "-128" in p2279
     assert "testFailedSinceLastClear" in text  # the bits spelled out
     # Heartbeat.
-    assert "state running, active DTCs 1, frames accepted 1234, rejected 5, samples 617" in text
+    assert "daemon running, active DTCs 1, frames accepted 1234, rejected 5, samples 617" in text
     assert "bad 0" in lines[0] and "STALE" not in text
     # Nothing is fresh five seconds later.
     later = "\n".join(render(mon.state, now + 5.0))
@@ -101,17 +112,20 @@ def test_bad_frames_are_counted_and_change_nothing():
 
 
 def test_residual_bar_marks_thresholds_and_clips():
+    n = BAR_WIDTH
+    mid, half = 1 + n // 2, n // 2  # index of zero in the string ("[" first)
     b = residual_bar(0.0, 0.03, 0.03, 0.06)
-    assert len(b) == 33 and b[16] == "0" and b.count(":") == 2
+    assert len(b) == n + 2 and b[mid] == "0" and b.count(":") == 2
     # Threshold marks are symmetric at half the span; an over-threshold value crosses its mark.
-    assert b.index(":") == 1 + 7 and b.rindex(":") == 1 + 23
+    assert b.index(":") == mid - round(half / 2) and b.rindex(":") == mid + round(half / 2)
     over = residual_bar(0.045, 0.03, 0.03, 0.06)
     assert "|" in over and over.rindex("#") > over.index("|")
     assert residual_bar(1.0, 0.03, 0.03, 0.06).endswith(">]")
     assert residual_bar(-1.0, 0.03, 0.03, 0.06).startswith("[<")
     one = residual_bar(0.05, None, 0.1, 0.2)
-    assert one.startswith("[#######") and ":" in one
-    assert residual_bar(float("nan"), 0.03, 0.03, 0.06)[16] == "0"
+    # A quarter of the scale fills a quarter of the cells; the threshold (half) is marked.
+    assert one[1:].index(" ") == round(n / 4) and one.index(":") == 1 + round(n / 2)
+    assert residual_bar(float("nan"), 0.03, 0.03, 0.06)[mid] == "0"
 
 
 def test_render_without_data_or_thresholds():
@@ -155,7 +169,7 @@ def test_monitor_command_on_virtual_bus_is_read_only(capsys):
     assert rc == 0 and 0.45 < took < 5
     assert "\x1b[" not in out  # not a terminal: a plain snapshot
     assert "virtual:" + channel in out
-    assert "P0106" in out and "ABOVE" in out and "state running" in out
+    assert "P0106" in out and "ABOVE" in out and "daemon running" in out
     assert "engine speed" in out and "no ECM_AirPath" not in out
     # Read-only: everything on the bus came from the sender.
     seen = 0
@@ -167,7 +181,25 @@ def test_monitor_command_on_virtual_bus_is_read_only(capsys):
     observer.shutdown()
 
 
-def test_monitor_over_udp_multicast_second_process():
+def _read_until(fd, want: bytes, timeout_s: float) -> bytes:
+    buf = b""
+    t_end = time.monotonic() + timeout_s
+    while want not in buf and time.monotonic() < t_end:
+        r, _, _ = select.select([fd], [], [], 0.1)
+        if r:
+            try:
+                chunk = os.read(fd, 65536)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            buf += chunk
+    return buf
+
+
+def test_live_view_in_a_terminal_over_udp_multicast_then_ctrl_c():
+    """A second process on a pseudo-terminal: live redraws with decoded data, Ctrl-C exits 0
+    and gives the terminal back (cursor shown, alternate screen left), then prints the view."""
     port = random.randint(40000, 60000)
     group = f"ff11::{random.randint(1, 0xFFFF):x}:{os.getpid() & 0xFFFF:x}"
     from diagd.busconfig import open_bus, resolve_bus_config
@@ -175,21 +207,44 @@ def test_monitor_over_udp_multicast_second_process():
     sender = open_bus(resolve_bus_config("udp_multicast", group, port=port))
     stop = threading.Event()
     t = _send_in_thread(sender, _frames(), 0.002, stop)
+    master, slave = pty.openpty()
+    # The classic 80x24 terminal: the whole view has to fit.
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
     try:
-        proc = subprocess.run(
+        proc = subprocess.Popen(
             [sys.executable, "-m", "diagd", "monitor", "--interface", "udp_multicast",
-             "--channel", group, "--port", str(port), "--duration", "1.0"],
-            capture_output=True, text=True, timeout=60,
+             "--channel", group, "--port", str(port), "--duration", "30"],
+            stdin=slave, stdout=slave, stderr=subprocess.PIPE, close_fds=True,
         )  # fmt: skip
+        os.close(slave)
+        seen = _read_until(master, b"frames accepted 1234", 30)
+        redraws_before = seen.count(b"\x1b[H")
+        seen += _read_until(master, b"\x1b[H" * 0 + b"Ctrl-C quits", 5)
+        proc.send_signal(signal.SIGINT)
+        seen += _read_until(master, b"\x1b[?1049l", 10)
+        seen += _read_until(master, b"heartbeat-never", 1.5)  # the final snapshot
+        rc = proc.wait(timeout=10)
+        err = proc.stderr.read().decode()
     finally:
         stop.set()
         t.join(2)
         sender.shutdown()
-    assert proc.returncode == 0, proc.stderr
-    out = proc.stdout
-    assert "Traceback" not in proc.stderr
-    assert "P0106" in out and "map_sensor" in out and "frames accepted 1234" in out
-    assert "engine speed" in out and "pressure" in out and "bad 0" in out
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+    text = seen.decode("utf-8", "replace")
+    assert rc == 0, err
+    assert "Traceback" not in err
+    assert redraws_before >= 1 and "\x1b[?1049h" in text  # full-screen redraws
+    live, _, after = text.rpartition("\x1b[?1049l")
+    assert "\x1b[?25h" in live[-40:]  # cursor shown again before leaving the screen
+    assert "\x1b[31m" in live  # colour on a terminal: an ABOVE mark / failing DTC in red
+    last = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", live.rsplit("\x1b[H", 1)[1])
+    rows = last.replace("\r", "").split("\n")
+    assert len(rows) <= 24 and max(len(r) for r in rows) < 80
+    assert any("frames accepted 1234" in r for r in rows)
+    assert "P0106" in after and "map_sensor" in after and "engine speed" in after
+    assert "\x1b[" not in after  # the snapshot left behind is plain text
 
 
 def test_bus_that_cannot_open_is_one_line(capsys, monkeypatch):

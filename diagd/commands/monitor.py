@@ -39,7 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "monitor",
         help="live terminal view of the bus: signals, residuals vs thresholds, DTCs",
-        description=__doc__.split("\n\n", 1)[1].replace("\n", " ").strip(),
+        description=(
+            "A live, read-only terminal view of a diagd bus. On a terminal it redraws four\n"
+            "times a second until Ctrl-C or --duration; when output is not a terminal, or with\n"
+            "--once, it listens quietly and prints one plain snapshot at the end."
+        ),
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -176,11 +180,11 @@ def run(args: argparse.Namespace) -> int:
             with _Screen(out, color) as screen:
 
                 def draw(now_s: float) -> None:
-                    width = shutil.get_terminal_size((100, 40)).columns
-                    screen.draw(
-                        render(monitor.state, now_s, width=width, color=color)
-                        + ["", "Ctrl-C quits"]
-                    )
+                    size = shutil.get_terminal_size((100, 40))
+                    lines = render(monitor.state, now_s, width=size.columns, color=color)
+                    if len(lines) + 2 < size.lines:
+                        lines += ["", "Ctrl-C quits"]
+                    screen.draw(lines)
 
                 watch(bus, monitor, duration_s=duration, draw=draw, stop=stop)
         else:
