@@ -415,8 +415,8 @@ def render(
     up = max(0.0, now_s - st.started_s)
     p = _Page()
     p.add(
-        f"diagd monitor  {st.bus}  up {up:.1f}s  frames {st.total_frames} "
-        f"(other {st.other_frames}, bad {st.bad_frames})",
+        f"diagd monitor {st.bus}: {st.total_frames} frames, {st.bad_frames} bad, "
+        f"{st.other_frames} other, up {up:.0f}s",
         _BOLD,
     )
     if st.bad_frames:

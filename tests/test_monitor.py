@@ -83,7 +83,7 @@ def test_real_frames_render_signals_residuals_dtcs_status():
     assert "testFailedSinceLastClear" in text  # the bits spelled out
     # Heartbeat.
     assert "daemon running, active DTCs 1, frames accepted 1234, rejected 5, samples 617" in text
-    assert "bad 0" in lines[0] and "STALE" not in text
+    assert " 0 bad" in lines[0] and "STALE" not in text
     # Nothing is fresh five seconds later.
     later = "\n".join(render(mon.state, now + 5.0))
     assert later.count("STALE") == 3
@@ -108,7 +108,7 @@ def test_bad_frames_are_counted_and_change_nothing():
     assert st.residuals is None and not st.dtcs
     assert "DIAG_DTC: 3 bytes, want 8" in st.last_bad
     head = render(st, 1.0)[:2]
-    assert "bad 3" in head[0] and "last bad frame: 0x6F0" in head[1]
+    assert "7 frames, 3 bad, 2 other" in head[0] and "last bad frame: 0x6F0" in head[1]
 
 
 def test_residual_bar_marks_thresholds_and_clips():
