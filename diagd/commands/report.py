@@ -207,7 +207,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "report",
         help="PNG figures of a run (residuals, thresholds, classifier, confusion matrix)",
-        description=__doc__.split("\n\n", 1)[1].replace("\n", " ").strip(),
+        description=(
+            "PNG figures of a diagnosed run, like the paper's Figures 7 to 12. "
+            "Needs matplotlib: pip install 'diagd[plot]'."
+        ),
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
