@@ -103,6 +103,9 @@ class MonitorState:
     other_frames: int = 0  # IDs the view does not show (UDS, other ECUs)
     bad_frames: int = 0
     last_bad: str = ""
+    bus_errors: int = 0  # errors raised by the bus itself (interface down, ...)
+    last_bus_error: str = ""
+    last_bus_error_s: float | None = None
 
 
 class BusMonitor:
@@ -123,6 +126,13 @@ class BusMonitor:
         st = self.state
         st.bad_frames += 1
         st.last_bad = f"0x{fid:03X} {why}"
+
+    def bus_error(self, exc: BaseException, now_s: float) -> None:
+        """Note an error the bus raised while receiving (the view keeps running)."""
+        st = self.state
+        st.bus_errors += 1
+        st.last_bus_error = f"{type(exc).__name__}: {exc}"[:200]
+        st.last_bus_error_s = now_s
 
     def feed(self, msg: can.Message, now_s: float) -> None:
         """Take one received frame (receive time ``now_s``); never raises on frame content."""
@@ -421,6 +431,12 @@ def render(
     )
     if st.bad_frames:
         p.add(f"  last bad frame: {st.last_bad}", _YELLOW)
+    if st.bus_errors:
+        p.add(
+            f"  bus errors {st.bus_errors}, last {_age(now_s, st.last_bus_error_s)}: "
+            f"{st.last_bus_error}",
+            _RED,
+        )
     for line in _status_lines(st, now_s, width - 1):
         p.add(line)
     p.section("signals (ECM_AirPath 0x100, ECM_Actuation 0x101)", width - 1)

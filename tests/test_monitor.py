@@ -260,3 +260,25 @@ def test_explicit_bad_model_is_one_line(tmp_path, capsys):
     rc = main(["monitor", "-i", "virtual", "--model", str(bad), "--once"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "nope" in err
+
+
+def test_bus_that_fails_while_watching_is_shown_not_fatal():
+    from diagd.commands.monitor import watch
+
+    channel = f"mon-fail-{os.getpid()}-{random.randint(0, 1 << 30)}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    sender = can.Bus(interface="virtual", channel=channel)
+    mon = BusMonitor(DB, TH, now_s=time.time())
+    for m in _frames()[:4]:
+        sender.send(m)
+    stop = threading.Event()
+    draws = []
+    # The bus goes away under the monitor (python-can raises CanOperationError from then on).
+    threading.Timer(0.3, bus.shutdown).start()
+    watch(bus, mon, duration_s=1.2, draw=draws.append, stop=stop)
+    st = mon.state
+    assert st.total_frames == 4 and st.bus_errors >= 1
+    assert "CanOperationError" in st.last_bus_error
+    assert len(draws) >= 3  # kept redrawing after the failure
+    assert "bus errors" in "\n".join(render(st, time.time()))
+    sender.shutdown()

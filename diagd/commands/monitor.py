@@ -18,6 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
+import can
+
+BUS_ERROR_BACKOFF_S = 0.5  # between receive attempts while the bus raises errors
 REFRESH_S = 0.25  # 4 redraws a second: readable, and cheap next to 150 frames/s
 ONCE_DEFAULT_S = 2.0  # long enough to catch a DIAG_Status heartbeat (1/s)
 
@@ -106,13 +109,18 @@ def watch(
         wait = 0.05 if draw is None else next_draw - mono
         if t_end is not None:
             wait = min(wait, t_end - mono)
-        msg = bus.recv(timeout=max(0.0, min(wait, 0.1)))
-        # Drain what is queued before the next redraw, so 150 frames/s never lag the view.
-        while msg is not None:
-            monitor.feed(msg, clock())
-            if draw is not None and time.monotonic() >= next_draw:
-                break
-            msg = bus.recv(timeout=0.0)
+        try:
+            msg = bus.recv(timeout=max(0.0, min(wait, 0.1)))
+            # Drain what is queued before the next redraw, so 150 frames/s never lag the view.
+            while msg is not None:
+                monitor.feed(msg, clock())
+                if draw is not None and time.monotonic() >= next_draw:
+                    break
+                msg = bus.recv(timeout=0.0)
+        except (can.CanError, OSError) as exc:
+            # An interface that goes down is shown, not fatal: it may come back.
+            monitor.bus_error(exc, clock())
+            stop.wait(BUS_ERROR_BACKOFF_S)
 
 
 class _Screen:
