@@ -86,6 +86,7 @@ class MonitorState:
 
     bus: str = ""
     thresholds: Thresholds | None = None
+    no_thresholds_why: str = ""  # why there are none (e.g. the model file does not load)
     started_s: float = 0.0
     signals: dict[str, float] = field(default_factory=dict)
     signals_s: float | None = None
@@ -442,8 +443,10 @@ def render(
     p.section("signals (ECM_AirPath 0x100, ECM_Actuation 0x101)", width - 1)
     _signals(p, st, now_s)
     th = st.thresholds
-    src = f"thresholds: {th.source}" if th else "no thresholds (no model)"
+    src = f"thresholds: {th.source}" if th else "no thresholds"
     p.section(f"residuals, scaled (DIAG_Residuals 0x6F1; {src})", width - 1)
+    if th is None and st.no_thresholds_why:
+        p.add(f"  no thresholds: {st.no_thresholds_why}", _YELLOW)
     _residuals(p, st, now_s)
     p.section("DTCs (DIAG_DTC 0x6F0)", width - 1)
     _dtcs(p, st, now_s, width)

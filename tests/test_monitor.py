@@ -133,8 +133,9 @@ def test_render_without_data_or_thresholds():
     text = "\n".join(render(mon.state, 0.5))
     assert "no ECM_AirPath" in text and "no DIAG_Residuals" in text and "no DIAG_DTC" in text
     mon.feed(TX.residuals((0.5, 0.0, 0.0), 0.5), 0.6)
+    mon.state.no_thresholds_why = "model.json: made for another DBC"
     text = "\n".join(render(mon.state, 0.7))
-    assert "no thresholds" in text and "ABOVE" not in text
+    assert "no thresholds: model.json: made for another DBC" in text and "ABOVE" not in text
 
 
 def _send_in_thread(bus, frames, period_s, stop):

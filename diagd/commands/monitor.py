@@ -174,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
         args.duration if args.duration is not None else (ONCE_DEFAULT_S if args.once else None)
     )
     monitor = BusMonitor(db, thresholds, bus=describe(cfg), now_s=time.time())
+    monitor.state.no_thresholds_why = why or ""
     stop = threading.Event()
 
     def _on_signal(_signum, _frame) -> None:
