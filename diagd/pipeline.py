@@ -85,6 +85,55 @@ def _field(arrays, name: str) -> np.ndarray:
     return np.asarray(v, dtype=float)
 
 
+def _time_gap(dt: float, sample_time_s: float, max_gap: int) -> int:
+    """Samples missing in a time gap dt (s); max_gap + 1 for anything longer than bridgeable."""
+    if not (dt > 0.0 and math.isfinite(dt)):
+        return 0  # duplicated or backward time stamps: taken as consecutive
+    q = dt / sample_time_s
+    if q > max_gap + 2:  # surely too long; also keeps round() finite
+        return max_gap + 1
+    return max(round(q) - 1, 0)
+
+
+COUNTER_MODULUS = 16  # E2E profile 2 alive counter
+# Longer than this (in time) is a restart even when the counter cannot confirm it: the counter
+# has wrapped at least twice, so it can no longer tell how many samples are missing.
+COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
+
+
+def _reconcile(n_time: int, n_ctr: int, max_gap: int) -> int:
+    """Missing samples from the time gap and the counter gap (module docstring of _missing)."""
+    if n_time > COUNTER_TRUST_SAMPLES:
+        return max_gap + 1
+    if n_time >= COUNTER_MODULUS and (n_time - n_ctr) % COUNTER_MODULUS == 0:
+        return n_time
+    return n_ctr
+
+
+def _counter_of(sample) -> int | None:
+    """The sample's alive counter 0..15, or None when it has none (e.g. a simulation row)."""
+    c = getattr(sample, "counter", None)
+    try:
+        c = int(c)
+    except (TypeError, ValueError):
+        return None
+    return c if 0 <= c <= 15 else None
+
+
+def _counter_array(arrays, n: int) -> np.ndarray | None:
+    """The alive counters of a batch (SampleArrays have them; simulation results do not)."""
+    try:
+        c = arrays["counter"] if isinstance(arrays, dict) else arrays.counter
+    except (KeyError, AttributeError):
+        return None
+    c = np.asarray(c)
+    if c.shape != (n,) or not np.issubdtype(c.dtype, np.integer):
+        return None
+    if len(c) and (c.min() < 0 or c.max() > 15):
+        return None
+    return c.astype(np.int64)
+
+
 def io_arrays(arrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(time_s (N,), u (N, 2): throttle_deg, fuel_gps, y (N, 3): speed_rpm, map_kpa, mat_degc)."""
     t = _field(arrays, "time_s")
@@ -182,6 +231,7 @@ class Diagnoser:
         self._since_start = 0
         self._co = np.zeros(len(FAULTS))
         self._last_t: float | None = None  # latest finite time since the (re)start
+        self._last_c: int | None = None  # alive counter of the last diagnosed sample
         self._last_us = None  # scaled inputs of the last diagnosed sample
         self._hold_left = 0  # samples the filters still hold after an input step in a gap
 
@@ -195,18 +245,25 @@ class Diagnoser:
         )
         return us, ys
 
-    def _missing(self, t: float) -> int:
-        """Samples missing before one at time t (s), from the latest time since the start."""
+    def _missing(self, t: float, counter: int | None = None) -> int:
+        """Samples missing before one at time t (s) with alive counter ``counter`` (0..15).
+
+        The counter is the witness for short gaps: a stream replayed or generated faster than
+        real time has time stamps that say nothing about missing samples, and a frame delayed
+        in a queue looks like a gap in time only. Time decides for gaps of 16 or more samples
+        (the counter wraps), and only where it agrees with the counter modulo 16.
+        """
         last = self._last_t
         if last is None or not math.isfinite(t):
             return 0
         dt = t - last
-        if not (dt > 0.0 and math.isfinite(dt)):
-            return 0  # duplicated or backward time stamps: taken as consecutive
-        q = dt / self.sample_time_s
-        if q > self.max_gap_samples + 2:  # surely too long; also keeps round() finite
-            return self.max_gap_samples + 1
-        return max(round(q) - 1, 0)
+        lc = self._last_c
+        if counter is None or lc is None:
+            return _time_gap(dt, self.sample_time_s, self.max_gap_samples)
+        return _reconcile(
+            _time_gap(dt, self.sample_time_s, 1 << 40), (int(counter) - lc - 1) % 16,
+            self.max_gap_samples,
+        )  # fmt: skip
 
     def _skipped(self, k: int, time_s) -> Verdict:
         """Verdict of a sample that was not diagnosed (non-finite signal): filters held."""
@@ -251,7 +308,7 @@ class Diagnoser:
             return self._skipped(k, t)
         runner = self._runner
         if runner.started:
-            missing = self._missing(t)
+            missing = self._missing(t, _counter_of(sample))
             if missing > self.max_gap_samples:
                 self.reset()  # too long to bridge: restart from this sample
             elif missing:
@@ -265,6 +322,7 @@ class Diagnoser:
                     self._hold_left = max(self._hold_left, hold)
         if math.isfinite(t):
             self._last_t = t if self._last_t is None else max(self._last_t, t)
+        self._last_c = _counter_of(sample)
         self._last_us = us
         if runner.started:
             yh = runner.step(us)
@@ -320,9 +378,10 @@ class Diagnoser:
         )
 
     # -- batch ----------------------------------------------------------------------------------
-    def _gaps(self, tv: np.ndarray) -> np.ndarray:
-        """Missing samples before each of the diagnosed samples at times tv (one start), as
-        ``_missing`` sees them (latest finite time so far as the reference)."""
+    def _gaps(self, tv: np.ndarray, cv: np.ndarray | None = None) -> np.ndarray:
+        """Missing samples before each of the diagnosed samples at times tv (one start), with
+        alive counters cv (or None), as ``_missing`` sees them (latest finite time so far as the
+        reference, the previous diagnosed sample's counter)."""
         if len(tv) == 0:
             return np.zeros(0, dtype=np.int64)
         tm = np.where(np.isfinite(tv), tv, -np.inf)
@@ -333,7 +392,21 @@ class Diagnoser:
             q = np.where(ok, dt, 0.0) / self.sample_time_s
         cap = self.max_gap_samples + 1
         miss = np.where(q > self.max_gap_samples + 2, cap, np.maximum(np.rint(q) - 1.0, 0.0))
-        return np.where(ok, miss, 0.0).astype(np.int64)
+        n_time = np.where(ok, miss, 0.0).astype(np.int64)
+        n_time[0] = 0  # the first row has no previous sample: it starts the model
+        if cv is None:
+            return n_time
+        with np.errstate(invalid="ignore", over="ignore"):
+            exact = np.where(ok, np.maximum(np.rint(np.minimum(q, 1e15)) - 1.0, 0.0), 0.0)
+        exact = exact.astype(np.int64)
+        c = np.asarray(cv, dtype=np.int64)
+        n_ctr = np.zeros(len(c), dtype=np.int64)
+        n_ctr[1:] = (c[1:] - c[:-1] - 1) % COUNTER_MODULUS
+        m = COUNTER_MODULUS
+        out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, n_ctr)
+        out = np.where(exact > COUNTER_TRUST_SAMPLES, cap, out)
+        out[0] = 0
+        return out
 
     def _fed(self, m: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Which rows of one start feed the filters: not those within ``_hold_after(m)`` rows of
@@ -362,6 +435,7 @@ class Diagnoser:
         non-finite samples are handled as ``step`` does.
         """
         t, u, y = io_arrays(arrays)
+        cnt = _counter_array(arrays, len(t))
         n = len(t)
         sc = self.model.scaling_
         us, ys = sc.u(u), sc.y(y)
@@ -377,7 +451,7 @@ class Diagnoser:
             idx = a + np.flatnonzero(valid[a:b])
             if len(idx) == 0:
                 continue
-            miss = self._gaps(t[idx])
+            miss = self._gaps(t[idx], None if cnt is None else cnt[idx])
             cuts = [0, *np.flatnonzero(miss > nmax).tolist(), len(idx)]
             for p, q in zip(cuts[:-1], cuts[1:], strict=True):
                 if p == q:

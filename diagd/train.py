@@ -65,7 +65,7 @@ class DefaultSettings:
     class_filter_x: float = 0.9
     quantile: float = 0.9999
     margin: float = 1.75
-    warmup_samples: int = 50
+    warmup_samples: int = 150  # 3 s: the speed transient of a cold start settles (see method.md)
     classifier_centres: int = 50
     classifier_delta: float = 1e5
     classifier_inputs: str = "direction"

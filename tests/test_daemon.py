@@ -263,9 +263,10 @@ def test_bus_errors_and_reconnect_keep_the_daemon_running(diagnoser, tmp_path, h
     session, store, _ = make_session(diagnoser, tmp_path, clock=time.time)
     daemon = Daemon(bus, session, own_ids=OWN)
     try:
-        now = time.time()
+        # Engine time runs on across the outage: the frames after it are the next samples.
+        base = time.time() - healthy_frames[0].timestamp
         for m in healthy_frames[:400]:
-            ecu.send(_copy(m, timestamp=now))
+            ecu.send(_copy(m, timestamp=m.timestamp + base))
         daemon.run(until=lambda: session.stats.samples >= 200, duration_s=20)
         down.set()
         time.sleep(0.3)
@@ -276,7 +277,7 @@ def test_bus_errors_and_reconnect_keep_the_daemon_running(diagnoser, tmp_path, h
         assert bus.connected and errors
         n0 = session.stats.samples
         for m in healthy_frames[400:800]:
-            ecu.send(_copy(m, timestamp=time.time()))
+            ecu.send(_copy(m, timestamp=m.timestamp + base))
         daemon.run(until=lambda: session.stats.samples >= n0 + 150, duration_s=20)
         assert session.stats.samples >= n0 + 150
         assert not (set_codes(session) & FAULT_CODES)

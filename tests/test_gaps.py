@@ -49,14 +49,17 @@ def _keep_bursts(n, count, seed):
 
 
 def _arrays(r, keep):
-    return {f: np.asarray(getattr(r, f), dtype=float)[keep] for f in FIELDS}
+    """The kept samples, with the alive counters the ECU gave them (so the gaps show there too)."""
+    a = {f: np.asarray(getattr(r, f), dtype=float)[keep] for f in FIELDS}
+    a["counter"] = (np.arange(len(keep)) % 16)[keep]
+    return a
 
 
 def _samples(a):
     return [
         Sample(
             a["time_s"][k],
-            k % 16,
+            int(a["counter"][k]),
             a["map_kpa"][k],
             a["mat_degc"][k],
             a["speed_rpm"][k],
@@ -111,6 +114,7 @@ def test_without_bridging_the_same_gaps_do_raise_alarms(diag, healthy):
     keep = _keep_bursts(len(healthy), 60, 11)
     a = _arrays(healthy, keep)
     a["time_s"] = healthy.time_s[0] + 0.02 * np.arange(len(a["time_s"]))  # gaps hidden
+    a["counter"] = np.arange(len(a["time_s"])) % 16  # from the counter too
     assert diag.run(a).detected.sum() > 20
 
 
@@ -119,7 +123,8 @@ def test_step_and_run_agree_on_gapped_data(diag, paper):
     a = _arrays(paper, keep)
     a["time_s"][900] = a["time_s"][899]  # duplicated stamp
     a["time_s"][1500] = a["time_s"][1499] - 0.3  # backwards
-    a["time_s"][2000:] += 0.8  # a gap longer than 25 samples: restart
+    a["time_s"][2000:] += 0.8  # a gap longer than 25 samples (40 more missing): restart
+    a["counter"][2000:] = (a["counter"][2000:] + 40) % 16
     a["speed_rpm"][2500] = np.nan
     a["throttle_deg"][2600:2603] = np.inf
     a["time_s"][2700] = np.nan
@@ -157,7 +162,7 @@ def test_a_gap_longer_than_the_limit_restarts_with_warm_up(diag, healthy):
 def test_non_finite_signals_are_skipped_and_do_not_poison_the_model(diag, healthy):
     a = _arrays(healthy, np.ones(len(healthy), dtype=bool))
     clean = diag.run(a)
-    b = {f: a[f].copy() for f in FIELDS}
+    b = {f: v.copy() for f, v in a.items()}
     b["map_kpa"][300] = np.nan
     b["fuel_gps"][301] = -np.inf
     b["speed_rpm"][302] = 1e308 * 10
@@ -171,3 +176,21 @@ def test_non_finite_signals_are_skipped_and_do_not_poison_the_model(diag, health
     diag.reset()
     odd = Sample(math.nan, 0, math.nan, 20.0, 1000.0, "x", None)  # a library user's garbage
     assert diag.step(odd).warming_up
+
+
+def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
+    """A stream replayed or generated 20x faster, pausing now and then (the demo, a busy bus):
+    its time stamps say nothing about missing samples; the alive counter does."""
+    a = _arrays(healthy, np.ones(len(healthy), dtype=bool))
+    t = 0.001 * np.arange(len(a["time_s"]))
+    t[2000:] += 0.5  # a pause that, in time, looks like 24 missing samples
+    t[4000:] += 0.03
+    a["time_s"] = t
+    v = _agree(diag, a)
+    assert not v.detected.any() and not v.warming_up[diag.warmup_samples :].any()
+    # and with real samples missing, the counter shows them however fast the stream runs
+    keep = _keep_bursts(len(healthy), 40, 21)
+    b = _arrays(healthy, keep)
+    b["time_s"] = 0.001 * np.arange(len(b["time_s"]))
+    w = diag.run(b)
+    assert not w.detected.any()

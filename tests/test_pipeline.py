@@ -91,7 +91,7 @@ def test_model_never_sees_the_measured_outputs_after_the_start(diag, paper_run):
     )
     a, b = diag.run(paper_run), diag.run(bent)
     np.testing.assert_array_equal(a.predicted, b.predicted)
-    assert b.detected[100:].all()  # and the bent measurements are all flagged
+    assert b.detected[diag.warmup_samples :].all()  # and the bent measurements are all flagged
 
 
 def test_default_model_detects_and_isolates_the_paper_faults(diag, paper_run):
