@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -74,14 +75,41 @@ def read_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return s, np.array(labels, dtype=object), np.array(mags)
 
 
-def align_truth(time_s: np.ndarray, truth_path, truth) -> tuple[np.ndarray, np.ndarray]:
+def sample_numbers(time_s: np.ndarray, counter: np.ndarray | None = None) -> np.ndarray:
+    """Sample number of each decoded sample, counting from 0 at the first.
+
+    With alive counters (what a log decodes to) the counter steps decide, so a log recorded
+    faster than real time (``diagd demo``) lines up with its truth as well as a real-time one;
+    the time gap decides only gaps of 16 samples or more where it agrees with the counter, as
+    in the diagnoser (``diagd.pipeline``). Without counters, time alone.
+    """
+    t = np.asarray(time_s, dtype=float)
+    n = len(t)
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    dt = np.diff(t)
+    by_time = np.maximum(np.rint(np.where(np.isfinite(dt), dt, 0.0) / SAMPLE_TIME_S), 1).astype(int)
+    if counter is None:
+        steps = by_time
+    else:
+        c = np.asarray(counter, dtype=int)
+        by_ctr = np.diff(c) % 16
+        by_ctr = np.where(by_ctr == 0, 16, by_ctr)  # same counter again: a full wrap
+        agree = (by_time >= 16) & ((by_time - by_ctr) % 16 == 0)
+        steps = np.where(agree, by_time, by_ctr)
+    return np.concatenate(([0], np.cumsum(steps)))
+
+
+def align_truth(
+    time_s: np.ndarray, truth_path, truth, counter=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Truth label and magnitude for each decoded sample.
 
-    The first decoded sample is taken as the first truth row; later samples are placed by their
-    timestamp (so samples lost in the log leave their truth rows unused).
+    The first decoded sample is taken as the first truth row; later samples are placed by
+    :func:`sample_numbers` (so samples lost in the log leave their truth rows unused).
     """
     t_samples, labels, mags = truth
-    idx = np.rint((np.asarray(time_s) - time_s[0]) / SAMPLE_TIME_S).astype(int) + int(t_samples[0])
+    idx = sample_numbers(time_s, counter) + int(t_samples[0])
     pos = np.searchsorted(t_samples, idx)
     ok = (pos < len(t_samples)) & (t_samples[np.minimum(pos, len(t_samples) - 1)] == idx)
     if not ok.all():
@@ -138,11 +166,16 @@ def run(args: argparse.Namespace) -> int:
         arrays, stats = load_log(args.log, args.dbc)
         if len(arrays) == 0:
             raise TruthError(f"no valid samples decoded from {', '.join(map(str, args.log))}")
-        labels, mags = align_truth(arrays.time_s, args.truth, read_truth(args.truth))
+        labels, mags = align_truth(
+            arrays.time_s, args.truth, read_truth(args.truth), counter=arrays.counter
+        )
     except (ModelFileError, LogError, DbcError, TruthError) as exc:
         print(f"diagd evaluate: {exc}", file=sys.stderr)
         return 2
     verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))
+    # Delays in engine time (sample numbers), right also for a log recorded faster than real time.
+    engine_t = sample_numbers(arrays.time_s, arrays.counter) * SAMPLE_TIME_S
+    verdicts = dataclasses.replace(verdicts, time_s=engine_t)
     s = score(verdicts, labels, mags)
     s["model"] = {
         "preset": diag.preset,

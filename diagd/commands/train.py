@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         for path, tpath in zip(faults, truths, strict=True):
             bar.update(label=f"reading {path}")
             arrays, _ = load_log([path], args.dbc)
-            labels, _ = align_truth(arrays.time_s, tpath, read_truth(tpath))
+            labels, _ = align_truth(arrays.time_s, tpath, read_truth(tpath), counter=arrays.counter)
             labelled.append((arrays, labels))
         bar.update(label=f"training ({args.preset} preset)")
         diag, rep = train_diagnoser(
