@@ -76,14 +76,14 @@ def main() -> int:
         from diagd.commands.replay import register  # noqa: F401  (import cost outside timing)
         from diagd.decoder import FrameDecoder
         from diagd.dtc import DtcManager
-        from diagd.replay import replay
+        from diagd.replay import replay_batch
         from diagd.session import DiagSession
         from diagd.trace import TraceWriter
 
         s = DiagSession(decoder=FrameDecoder(), diagnoser=DIAG, dtc=DtcManager())
         DIAG.reset()
         tw = TraceWriter(tmp / "trace2.csv")
-        replay([log], s, trace=tw)
+        replay_batch([log], s, trace=tw)
         tw.close()
 
     from diagd.pipeline import Diagnoser

@@ -519,6 +519,10 @@ class DtcManager:
         self._settings: dict[str, Any] = {}
         self._dirty: set[int] = set()
         self._state_dirty = False
+        # True when a sample without a detection would change nothing (every fault DTC and
+        # U0100 already PASSED, tested, nothing unsaved): update() then only notes the sample.
+        # Replay of long healthy logs spends most of its samples here.
+        self._quiet = False
         self.operation_cycle = 0
         self.cycle_open = False
         self.persist_errors = 0
@@ -548,6 +552,10 @@ class DtcManager:
             self._last_verdict, self._last_signals = verdict, signals
             t = verdict.time_s
             self._last_sample_time = t
+            if self._quiet and (
+                verdict.warming_up or not verdict.detected or verdict.fault == NO_FAULT
+            ):
+                return []
             changes: list[DtcChange] = []
             if not verdict.warming_up:
                 fault = verdict.fault if verdict.detected else NO_FAULT
@@ -563,7 +571,38 @@ class DtcManager:
                 if c is not None:
                     changes.append(c)
             self._persist()
+            self._quiet = self._compute_quiet()
             return changes
+
+    def note(self, verdict: Verdict, signals: Mapping[str, Any] | Any = None) -> None:
+        """Record the latest sample (for freeze frames) without a test result: what `update`
+        does for a quiet sample; batch replay calls it before time-driven work."""
+        with self._lock:
+            self._last_verdict, self._last_signals = verdict, signals
+            self._last_sample_time = verdict.time_s
+
+    @property
+    def quiet(self) -> bool:
+        """True when a verdict without a detection would change nothing (see update)."""
+        return self._quiet
+
+    def _compute_quiet(self) -> bool:
+        if self._dirty or self._state_dirty:
+            return False
+        busy = (
+            TEST_FAILED
+            | TEST_NOT_COMPLETED_SINCE_LAST_CLEAR
+            | TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
+        )
+        entries = [e for _, e in self._faults]
+        if self._timeout is not None:
+            entries.append(self._timeout)
+        for e in entries:
+            if e.fdc > e.defn.debounce.passed_threshold or e.status & busy:
+                return False
+            if _indicator(e.status) != e.status:
+                return False
+        return True
 
     def communication_lost(self, time_s: float) -> list[DtcChange]:
         """U0100 FAILED: sensor frames stopped for longer than the table's timeout."""
@@ -641,6 +680,7 @@ class DtcManager:
 
     def _report(self, e: _Entry, result: str, time_s: float, conf: float) -> DtcChange | None:
         """Apply one test result to one DTC (lock held). Returns a change if the status did."""
+        self._quiet = False
         deb = e.defn.debounce
         failing = result in (PREFAILED, FAILED)
         if result == PREFAILED:
@@ -728,6 +768,7 @@ class DtcManager:
         testFailedThisOperationCycle 0, testNotCompletedThisOperationCycle 1, FDC 0.
         Call once when the daemon starts (one daemon run or one drive = one cycle)."""
         with self._lock:
+            self._quiet = False
             what: dict[int, list[str]] = {dtc: [] for dtc in self._entries}
             old = {dtc: e.status for dtc, e in self._entries.items()}
             if self.cycle_open:
@@ -753,6 +794,7 @@ class DtcManager:
         pendingDTC is cleared and a confirmed DTC ages by one (confirmed cleared at
         ``aging_cycles``); a failure this cycle had already reset aging. No-op if none is open."""
         with self._lock:
+            self._quiet = False
             if not self.cycle_open:
                 return []
             what: dict[int, list[str]] = {dtc: [] for dtc in self._entries}
@@ -799,6 +841,7 @@ class DtcManager:
         Cleared DTCs get status 0x50 and zero counters, FDC and freeze frame. Raises ValueError
         for any other group (UDS answers NRC 0x31 requestOutOfRange)."""
         with self._lock:
+            self._quiet = False
             if isinstance(group, str):
                 group = encode_dtc(group)
             if not isinstance(group, int) or isinstance(group, bool):

@@ -218,26 +218,47 @@ def replay_batch(
     ticks = sorted(set(periods) | set(lost_at))
     session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
     ti = 0
-    fields = (samples.map_kpa, samples.mat_degc, samples.speed_rpm, samples.throttle_deg,
-              samples.fuel_gps, samples.counter)  # fmt: skip
-    cols = [a.tolist() for a in fields]
-    from diagd.schema import Sample
-
-    write = trace.write if trace is not None else None
+    # The trace is written in bulk; the session sees every sample, but a sample without a
+    # detection while nothing is open (DTCs settled, no detection/isolation edge pending) only
+    # counts (DiagSession.quiet), which is most of a healthy log.
+    saved_on_verdict, session.on_verdict = session.on_verdict, None
+    detected = verdicts.detected.tolist()
+    ts_l = ts.tolist()
+    f_l = f.tolist()
+    n_ticks = len(ticks)
+    next_tick = ticks[0] if n_ticks else n
+    last_quiet = -1
     for j in range(m):
-        fj = f[j]
-        while ti < len(ticks) and ticks[ti] <= fj:
-            k = ticks[ti]
-            session.tick(float(t[k]), counts_before(k))
-            ti += 1
-        s = Sample(float(ts[j]), int(cols[5][j]), cols[0][j], cols[1][j], cols[2][j], cols[3][j],
-                   cols[4][j])  # fmt: skip
-        v = verdicts.verdict(j)
-        session._on_sample(s, v)
-        if write is not None:
-            write(s, v)
+        fj = f_l[j]
+        if fj >= next_tick:
+            if last_quiet >= 0:  # the DTC memory's latest sample, for a freeze frame now
+                session.dtc.note(verdicts.verdict(last_quiet), samples.sample(last_quiet))
+                last_quiet = -1
+            while ti < n_ticks and ticks[ti] <= fj:
+                k = ticks[ti]
+                session.tick(float(t[k]), counts_before(k))
+                ti += 1
+            next_tick = ticks[ti] if ti < n_ticks else n
+        if not detected[j] and session.quiet:
+            session._quiet_sample(ts_l[j])
+            last_quiet = j
+        else:
+            last_quiet = -1
+            s = samples.sample(j)
+            v = verdicts.verdict(j)
+            session._on_sample(s, v)
+            if saved_on_verdict is not None:
+                saved_on_verdict(s, v)
         if progress is not None and not j & 1023:
             progress.update(j)
+    session.on_verdict = saved_on_verdict
+    if last_quiet >= 0:
+        session.dtc.note(verdicts.verdict(last_quiet), samples.sample(last_quiet))
+    if m:
+        session.last_sample = samples.sample(m - 1)
+        session.last_verdict = verdicts.verdict(m - 1)
+    if trace is not None:
+        trace.write_arrays(ts, verdicts)
     while ti < len(ticks):
         k = ticks[ti]
         session.tick(float(t[k]), counts_before(k))

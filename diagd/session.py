@@ -139,6 +139,26 @@ class DiagSession:
             self._send(self.tx.residuals(verdict.residuals, verdict.combined, t))
         return verdict
 
+    @property
+    def quiet(self) -> bool:
+        """A sample without a detection would change nothing here or in the DTC memory but the
+        counters (no open detection or isolation, communication up, DTCs settled)."""
+        return (
+            self.state == "running"
+            and not self.comm_lost
+            and not self._detected
+            and self._isolated == NO_FAULT
+            and self.on_verdict is None
+            and self.tx is None
+            and bool(getattr(self.dtc, "quiet", False))
+        )
+
+    def _quiet_sample(self, t: float) -> None:
+        """Bookkeeping of a sample known to change nothing (``quiet`` held, not detected)."""
+        self.last_sample_time = t
+        self._last_sample_clock = t
+        self.stats.samples += 1
+
     def _edges(self, v: Verdict, t: float) -> None:
         if v.detected and not self._detected:
             self.events.emit(

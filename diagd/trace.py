@@ -40,3 +40,20 @@ class TraceWriter:
             self._fh.close()
         else:
             self._fh.flush()
+
+    def write_arrays(self, time_s, verdicts) -> None:
+        """Rows for a whole batch (``diagd.pipeline.VerdictArrays``), same text as ``write``."""
+        r = verdicts.residuals.tolist()
+        comb = verdicts.combined.tolist()
+        det = verdicts.detected.tolist()
+        fault = verdicts.fault.tolist()
+        conf = verdicts.confidence.tolist()
+        t = list(map(float, time_s))
+        k0 = self.rows
+        lines = [
+            f"{k0 + k},{t[k]:.6f},{r[k][0]:.6g},{r[k][1]:.6g},{r[k][2]:.6g},{comb[k]:.6g},"
+            f"{int(det[k])},{fault[k]},{conf[k]:.4f}\n"
+            for k in range(len(t))
+        ]
+        self._fh.writelines(lines)
+        self.rows += len(lines)
