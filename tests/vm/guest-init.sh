@@ -27,6 +27,12 @@ mount -t tmpfs -o mode=1777 tmpfs /dev/shm # multiprocessing and some libraries 
 mount -t devpts devpts /dev/pts
 
 ip link set lo up
+# Emulation makes the guest stall for seconds whenever the host is busy. The default 208 KiB
+# socket receive buffer holds only ~2 s of the ECU's 100 frames/s, so diagd lost frames in such
+# a stall (seen here: paper scenario in real time, ~200 frames gone in one burst). 8 MiB holds
+# over a minute; natively diagd is ~50x faster and never gets near it.
+echo 8388608 >/proc/sys/net/core/rmem_default
+echo 8388608 >/proc/sys/net/core/rmem_max
 # The modules are already loaded by the initramfs; vcan0 is the point of the whole VM.
 if ! { ip link add dev vcan0 type vcan && ip link set up vcan0; }; then
     echo "vcanvm: could not create vcan0" >&2

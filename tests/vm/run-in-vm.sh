@@ -51,9 +51,10 @@ esac
 
 # Per-run control directory, shared read-write: the command in, the exit code out.
 ctl=$(mktemp -d "${TMPDIR:-/tmp}/vcanvm.XXXXXX")
-qemu_pid=
 cleanup() {
-    [ -n "$qemu_pid" ] && kill "$qemu_pid" 2>/dev/null || true
+    # qemu writes its pid here and removes the file when it exits: kill it if it still runs.
+    if [ -s "$ctl/qemu.pid" ]; then kill "$(cat "$ctl/qemu.pid")" 2>/dev/null || true; fi
+    wait 2>/dev/null
     rm -rf "$ctl"
 }
 trap cleanup EXIT
@@ -83,31 +84,37 @@ rw_list=$(IFS=,; echo "${rw_dirs[*]}")
 
 # The uncompressed vmlinux boots through PVH and skips the bzImage's xz decompression, which
 # under TCG takes ~7 s. -smp 1: on a 2-core host a second vCPU thread competes with the first
-# (reference: 23 s vs 43 s for the same single-process job). tsc=reliable/no_timer_check: TCG's clock is too
-# jittery for the kernel's TSC checks, which otherwise add seconds of calibration.
+# (reference: 23 s vs 43 s for the same single-process job). tsc=reliable and no_timer_check
+# spare the emulated clock the kernel's sanity checks; quiet/loglevel=3 keep the log to ours.
 append="console=ttyS0 quiet loglevel=3 panic=-1 tsc=reliable no_timer_check mitigations=off"
 append+=" i8042.noaux i8042.nokbd"
 append+=" vcanvm.rw=$rw_list vcanvm.ctl=$ctl vcanvm.init=$here/guest-init.sh"
 
 start_us=${EPOCHREALTIME/./}
 # Guest console output comes on the serial port with \r\n line ends (pitfall 9): strip the \r.
-# qemu runs in the background so that our INT/TERM trap can kill it; timeout kills a hung VM.
-timeout --kill-after=10 "$timeout_s" qemu-system-x86_64 "${accel_args[@]}" -smp "$smp" -m "$mem" \
-    -nodefaults -no-user-config -display none -serial stdio -no-reboot \
-    -kernel "$cache/vmlinux" -initrd "$cache/initrd.cpio" -append "$append" \
-    "${virtfs[@]}" </dev/null > >(tr -d '\r') &
-qemu_pid=$!
-set +e
-wait "$qemu_pid"
-qemu_rc=$?
-set -e
-qemu_pid=
+# In the background, so that the INT/TERM trap runs (and kills qemu by its pidfile) at once;
+# waiting for tr, the pipeline's end, means all output is out before we report.
+{
+    qrc=0 # (set -e holds in this group too: catch the status rather than die on it)
+    timeout --kill-after=10 "$timeout_s" qemu-system-x86_64 "${accel_args[@]}" \
+        -smp "$smp" -m "$mem" -nodefaults -no-user-config -display none -serial stdio \
+        -no-reboot -pidfile "$ctl/qemu.pid" \
+        -kernel "$cache/vmlinux" -initrd "$cache/initrd.cpio" -append "$append" \
+        "${virtfs[@]}" </dev/null || qrc=$?
+    echo "$qrc" >"$ctl/qemu.rc"
+} | tr -d '\r' &
+wait $! || true
+qemu_rc=$(cat "$ctl/qemu.rc" 2>/dev/null || echo '?')
 elapsed_ms=$(((${EPOCHREALTIME/./} - start_us) / 1000))
 elapsed=$((elapsed_ms / 1000)).$(printf %03d $((elapsed_ms % 1000)))
 
 if [ -s "$ctl/rc" ]; then
     rc=$(cat "$ctl/rc")
-    say "command exited $rc (VM wall time ${elapsed} s, accel $accel)"
+    if [ "$rc" = $VM_FAILED ]; then
+        say "the guest reported a VM problem, see above (exit 125, ${elapsed} s)"
+    else
+        say "command exited $rc (VM wall time ${elapsed} s, accel $accel)"
+    fi
     exit "$rc"
 fi
 if [ "$qemu_rc" = 124 ] || [ "$qemu_rc" = 137 ]; then
