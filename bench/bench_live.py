@@ -64,7 +64,17 @@ def main() -> int:
     samples = int(args.seconds / 0.02)
     scen = tmp / "bench.toml"
     scen.write_text(f'name = "bench"\nsamples = {samples}\nseed = 7\n')
+    # Peer: a bare python-can receiver on the same bus (recv in a loop, nothing else): the
+    # transport's own CPU floor on this machine, measured over the same window.
+    peer = subprocess.Popen(
+        [sys.executable, "-c",
+         "import sys; from diagd.busconfig import open_bus, resolve_bus_config\n"
+         f"b = open_bus(resolve_bus_config(interface='udp_multicast', channel='{group}', port={port}))\n"
+         "while True: b.recv(1.0)"],
+    )  # fmt: skip
+    time.sleep(1.0)
     cpu0, t0 = proc_cpu_s(daemon.pid), time.monotonic()
+    peer0 = proc_cpu_s(peer.pid)
     ecu = subprocess.Popen(
         [BIN / "virtual-ecu", "run", "-i", "udp_multicast", "-c", group, "--scenario", scen,
          "--quiet"],
@@ -92,6 +102,9 @@ def main() -> int:
         if m is not None and m.arbitration_id == 0x6F1 and t_last_ac:
             lat.append(m.timestamp - t_last_ac.pop(0))
     cpu1, t1 = proc_cpu_s(daemon.pid), time.monotonic()
+    peer1 = proc_cpu_s(peer.pid)
+    peer.kill()
+    peer.wait()
     daemon.send_signal(signal.SIGTERM)
     _, status, ru = os.wait4(daemon.pid, 0)
     listener.shutdown()
@@ -111,6 +124,11 @@ def main() -> int:
         f"diagd CPU while the bus ran: {cpu1 - cpu0:.2f} s over {t1 - t0:.1f} s = "
         f"{100 * (cpu1 - cpu0) / (t1 - t0):.2f} % of a core "
         f"(whole process life incl. start-up: {cpu_s:.2f} s)"
+    )
+    peer_pct = 100 * (peer1 - peer0) / (t1 - t0)
+    print(
+        f"peer, a bare python-can receiver on the same bus: {peer_pct:.2f} % of a core "
+        f"(diagd = {(cpu1 - cpu0) / max(peer1 - peer0, 1e-9):.1f}x the bare receiver)"
     )
     print(f"diagd peak RSS: {ru.ru_maxrss / 1024:.1f} MiB")
     return 0
