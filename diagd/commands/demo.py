@@ -51,13 +51,11 @@ def run(args: argparse.Namespace) -> int:
     import can
 
     from diagd.commands.common import STATUS_LEGEND, status_short
-    from diagd.commands.live import build_components
+    from diagd.commands.live import build_components, make_session
     from diagd.daemon import Daemon
     from diagd.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID
     from diagd.events import EventLog
-    from diagd.session import DiagSession
     from diagd.trace import TraceWriter
-    from diagd.txframes import TxEncoder
     from virtual_ecu.broadcast import broadcast
     from virtual_ecu.record import truth_lines
     from virtual_ecu.scenario import ScenarioError, load_scenario
@@ -94,15 +92,8 @@ def run(args: argparse.Namespace) -> int:
     total = scenario.samples
     sample_time = scenario.sample_time
 
-    session = DiagSession(
-        decoder=parts["decoder"],
-        diagnoser=parts["diagnoser"],
-        dtc=parts["dtc"],
-        events=events,
-        tx=TxEncoder(parts["db"]),
-        send=daemon_bus.send,
-        on_verdict=trace.write,
-        clock=time.time,
+    session = make_session(
+        parts, events, send=daemon_bus.send, on_verdict=trace.write, clock=time.time
     )
 
     def engine_time() -> float:

@@ -122,12 +122,27 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
     }
 
 
+def make_session(parts: dict[str, Any], events: Any, *, send: Any = None, **kw: Any) -> Any:
+    """The DiagSession over build_components' parts; with ``send`` it also transmits the DIAG
+    frames (live and demo), without it it only diagnoses (replay)."""
+    from diagd.session import DiagSession
+    from diagd.txframes import TxEncoder
+
+    return DiagSession(
+        decoder=parts["decoder"],
+        diagnoser=parts["diagnoser"],
+        dtc=parts["dtc"],
+        events=events,
+        tx=TxEncoder(parts["db"]) if send is not None else None,
+        send=send,
+        **kw,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from diagd.daemon import Daemon
     from diagd.events import EventLog
     from diagd.reconnect import ResilientBus
-    from diagd.session import DiagSession
-    from diagd.txframes import TxEncoder
 
     try:
         cfg = resolve_bus_config(args.interface, args.channel, args.bitrate, port=args.port)
@@ -151,15 +166,7 @@ def run(args: argparse.Namespace) -> int:
         bus = ResilientBus(lambda: open_bus(cfg), on_error=on_bus_error, on_reconnect=on_reconnect)
     except BusOpenError as exc:
         return _err(str(exc))
-    session = DiagSession(
-        decoder=parts["decoder"],
-        diagnoser=parts["diagnoser"],
-        dtc=parts["dtc"],
-        events=events,
-        tx=TxEncoder(parts["db"]),
-        send=bus.send,
-        clock=time.time,
-    )
+    session = make_session(parts, events, send=bus.send, clock=time.time)
     parts["dtc"].start_operation_cycle(time.time())
     own_ids = frozenset({DTC_ID, RESIDUALS_ID, STATUS_ID, args.uds_tx})
     daemon = Daemon(bus, session, own_ids=own_ids)

@@ -49,20 +49,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diagd.commands.live import build_components
+    from diagd.commands.live import build_components, make_session
     from diagd.events import EventLog
     from diagd.logs import LogError, LogLineError
     from diagd.progress import Progress
     from diagd.replay import replay, replay_batch
-    from diagd.session import DiagSession
     from diagd.trace import TraceWriter
 
     parts = build_components(args, store_default=False)
     events = EventLog(args.events)
     trace = TraceWriter(args.trace) if args.trace else None
-    session = DiagSession(
-        decoder=parts["decoder"], diagnoser=parts["diagnoser"], dtc=parts["dtc"], events=events
-    )
+    session = make_session(parts, events)
     parts["dtc"].start_operation_cycle()
     t0 = time.perf_counter()
     rc = 0
