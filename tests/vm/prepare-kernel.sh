@@ -13,7 +13,8 @@
 set -euo pipefail
 
 here=$(cd "$(dirname "$0")" && pwd)
-cache_root=${VM_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/diagd-vcanvm}
+# (~ rather than $HOME: it still works where HOME is unset, as it may be under CI.)
+cache_root=${VM_CACHE:-${XDG_CACHE_HOME:-$(echo ~)/.cache}/diagd-vcanvm}
 log() { echo "prepare-kernel: $*" >&2; }
 
 # Modules the guest needs; kernel_tools.py adds their dependencies in load order. Debian builds

@@ -6,7 +6,8 @@
 # The guest sees this host's whole filesystem read-only (so .venv, python and can-utils are used
 # as they are), with the current directory (and VM_RW dirs) read-write at the same paths; the
 # command runs there, as root, under bash. Exit code: the command's, or 125 when the VM itself
-# failed (could not boot, vcan0 missing, timed out) and so there is no result.
+# failed or could not be set up (no qemu, no kernel, unshareable path, no boot, vcan0 missing,
+# timed out) and so there is no result.
 #
 # Environment:
 #   VM_TIMEOUT=900     seconds before the VM is killed (-> 125)
@@ -46,7 +47,7 @@ case "$accel" in
 kvm) accel_args=(-accel kvm -cpu host) ;;
 # -cpu max, not qemu64: numpy 2.x wheels need x86-64-v2, which qemu64 lacks.
 tcg) accel_args=(-accel tcg -cpu max) ;;
-*) say "VM_ACCEL must be kvm, tcg or auto, not '$accel'"; exit 2 ;;
+*) say "VM_ACCEL must be kvm, tcg or auto, not '$accel'"; exit $VM_FAILED ;;
 esac
 
 # Per-run control directory, shared read-write: the command in, the exit code out.
@@ -76,7 +77,7 @@ rw_dirs+=("$ctl")
 virtfs=(-virtfs "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap")
 i=0
 for d in "${rw_dirs[@]}"; do
-    case "$d" in *[,\ ]*) say "cannot share a path with a comma or space: '$d'"; exit 2 ;; esac
+    case "$d" in *[,\ ]*) say "cannot share a path with a comma or space: '$d'"; exit $VM_FAILED ;; esac
     virtfs+=(-virtfs "local,path=$d,mount_tag=rw$i,security_model=none,multidevs=remap")
     i=$((i + 1))
 done
