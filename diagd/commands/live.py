@@ -162,8 +162,20 @@ def run(args: argparse.Namespace) -> int:
     def on_reconnect(n: int) -> None:
         events.emit("bus_reconnected", time.time(), reconnects=n)
 
+    # Receive only what the daemon consumes: on SocketCAN the kernel then drops the rest of a
+    # busy vehicle bus (and our own frames) before they wake us; elsewhere python-can filters.
+    wanted = [
+        parts["db"].get_message_by_name(name).frame_id for name in ("ECM_AirPath", "ECM_Actuation")
+    ]
+    if not args.no_uds:
+        wanted += [args.uds_rx, args.uds_functional]
+    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in wanted]
     try:
-        bus = ResilientBus(lambda: open_bus(cfg), on_error=on_bus_error, on_reconnect=on_reconnect)
+        bus = ResilientBus(
+            lambda: open_bus(cfg, can_filters=filters),
+            on_error=on_bus_error,
+            on_reconnect=on_reconnect,
+        )
     except BusOpenError as exc:
         return _err(str(exc))
     session = make_session(parts, events, send=bus.send, clock=time.time)
