@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import can
@@ -36,11 +36,9 @@ class FrameCounts:
 
 @dataclass
 class SessionStats:
-    samples: int = 0
-    verdicts_detected: int = 0
-    tx_errors: int = 0
-    frames_seen: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
+    samples: int = 0  # samples diagnosed
+    tx_errors: int = 0  # DIAG frames the bus refused (dropped, counted)
+    frames_seen: int = 0  # frames handed to on_frame
 
 
 class DiagSession:
