@@ -224,6 +224,16 @@ class Diagnoser:
         return save_diagnoser(self, path, dbc_path=dbc_path)
 
     # -- online ---------------------------------------------------------------------------------
+    def set_detector(self, detector: DetectorConfig) -> None:
+        """Use other thresholds / filter constant from now on (a calibration written over UDS).
+
+        The residual filters keep their state: a new threshold must not erase the history a
+        running detection is built on. ``run`` uses the new settings too."""
+        old = self._det
+        self.detector = detector
+        self._det = ResidualDetector(detector)
+        self._det.e0, self._det.e1, self._det.e2 = old.e0, old.e1, old.e2
+
     def reset(self) -> None:
         """Restart the free-running model from the next sample (e.g. after a communication loss)."""
         self._runner.reset()

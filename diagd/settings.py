@@ -14,7 +14,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from diagd.detect import DetectorConfig, ResidualDetector
+from diagd.detect import DetectorConfig
 
 KEYS = (
     "detection.threshold_scale",
@@ -85,12 +85,7 @@ class SettingsApplier:
             filter_x=self.current.get("detection.filter_x", b.filter_x),
         )
         d = self.diagnoser
-        old = getattr(d, "_det", None)
-        d.detector = cfg
-        det = ResidualDetector(cfg)
-        if old is not None:  # keep the filter state: a new threshold must not reset history
-            det.e0, det.e1, det.e2 = old.e0, old.e1, old.e2
-        d._det = det
+        d.set_detector(cfg)
         clf = getattr(d, "classifier", None)
         if clf is not None and self.base_isolation is not None:
             clf.threshold = self.current.get("isolation.threshold", self.base_isolation)
