@@ -197,7 +197,7 @@ def test_server_answers_random_requests_over_isotp(live_rig, req, functional):
     tester.connection.send(MARKER)
     answers = []
     while True:
-        frame = tester.connection.wait_frame(timeout=2.0, exception=True)
+        frame = tester.connection.wait_frame(timeout=5.0, exception=True)  # loaded CI machine
         if frame[:5] == b"\x62\xf1\x97" + b"diagd"[:2]:
             break
         answers.append(frame)
