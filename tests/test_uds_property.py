@@ -194,7 +194,9 @@ def test_server_answers_random_requests_over_isotp(live_rig, req, functional):
     conn = tester.functional_connection if functional else tester.connection
     conn.empty_rxqueue()
     conn.send(req)
-    tester.connection.send(MARKER)
+    # The marker goes the same way as the request: the physical and functional stacks are read
+    # by separate threads, so only within one addressing mode is arrival order kept.
+    conn.send(MARKER)
     answers = []
     while True:
         frame = tester.connection.wait_frame(timeout=5.0, exception=True)  # loaded CI machine
