@@ -22,9 +22,9 @@ from diagd.build_default_model import (
     VALIDATION_SEEDS,
     fault_training_scenarios,
 )
-from diagd.pipeline import Diagnoser
+from diagd.diagnosis.pipeline import Diagnoser
+from diagd.diagnosis.train import train_diagnoser
 from diagd.schema import Sample
-from diagd.train import train_diagnoser
 
 
 def best_of(fn, repeat=3):

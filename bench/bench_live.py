@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagd.busconfig import open_bus, resolve_bus_config
+from diagd.can.busconfig import open_bus, resolve_bus_config
 
 BIN = Path(sys.executable).parent
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -68,7 +68,7 @@ def main() -> int:
     # transport's own CPU floor on this machine, measured over the same window.
     peer = subprocess.Popen(
         [sys.executable, "-c",
-         "import sys; from diagd.busconfig import open_bus, resolve_bus_config\n"
+         "import sys; from diagd.can.busconfig import open_bus, resolve_bus_config\n"
          f"b = open_bus(resolve_bus_config(interface='udp_multicast', channel='{group}', port={port}))\n"
          "while True: b.recv(1.0)"],
     )  # fmt: skip

@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from diagd.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles, load_database
+from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles, load_database
 from virtual_ecu.frames import FrameEncoder, iter_payloads
 from virtual_ecu.record import record
 from virtual_ecu.scenario import load_scenario

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import can
 
-from diagd.dbc import default_dbc_path
+from diagd.can.dbc import default_dbc_path
 
 BIN = Path(sys.executable).parent
 
@@ -73,12 +73,12 @@ def main() -> int:
             pass
 
     def replay_inprocess() -> None:
-        from diagd.commands.replay import register  # noqa: F401  (import cost outside timing)
-        from diagd.decoder import FrameDecoder
-        from diagd.dtc import DtcManager
-        from diagd.replay import replay_batch
-        from diagd.session import DiagSession
-        from diagd.trace import TraceWriter
+        from diagd.can.decoder import FrameDecoder
+        from diagd.cli.replay import register  # noqa: F401  (import cost outside timing)
+        from diagd.dtc.manager import DtcManager
+        from diagd.runtime.replay import replay_batch
+        from diagd.runtime.session import DiagSession
+        from diagd.runtime.trace import TraceWriter
 
         s = DiagSession(decoder=FrameDecoder(), diagnoser=DIAG, dtc=DtcManager())
         DIAG.reset()
@@ -86,7 +86,7 @@ def main() -> int:
         replay_batch([log], s, trace=tw)
         tw.close()
 
-    from diagd.pipeline import Diagnoser
+    from diagd.diagnosis.pipeline import Diagnoser
 
     global DIAG
     DIAG = Diagnoser.from_file()

@@ -25,11 +25,11 @@ from pathlib import Path
 import can
 import udsoncan.exceptions
 
-from diagd.dtc import DtcManager, encode_dtc
+from diagd.dtc.manager import DtcManager, encode_dtc
+from diagd.dtc.store import DtcStore
 from diagd.schema import NO_FAULT, Verdict
-from diagd.security import SecurityConfig
-from diagd.store import DtcStore
-from diagd.uds import UdsConfig, UdsServer, UdsTester
+from diagd.uds.security import SecurityConfig
+from diagd.uds.server import UdsConfig, UdsServer, UdsTester
 
 SECRET = b"bench-secret-0123"
 
@@ -120,10 +120,10 @@ def main() -> int:
     )
     args = ap.parse_args()
 
-    from diagd.daemon import Daemon
-    from diagd.decoder import FrameDecoder
-    from diagd.pipeline import Diagnoser
-    from diagd.session import DiagSession
+    from diagd.can.decoder import FrameDecoder
+    from diagd.diagnosis.pipeline import Diagnoser
+    from diagd.runtime.daemon import Daemon
+    from diagd.runtime.session import DiagSession
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_uds_"))
     channel = f"bench-uds-{time.monotonic_ns()}"

@@ -5,9 +5,9 @@ import dataclasses
 
 import numpy as np
 
-from diagd.model import EngineModel
-from diagd.pipeline import io_arrays
-from diagd.train import DEFAULT_MODEL, PAPER_MODEL, free_run_residuals
+from diagd.diagnosis.model import EngineModel
+from diagd.diagnosis.pipeline import io_arrays
+from diagd.diagnosis.train import DEFAULT_MODEL, PAPER_MODEL, free_run_residuals
 from virtual_ecu.scenario import load_scenario
 from virtual_ecu.simulate import simulate
 

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "diagnosis"))
 from test_gaps import _arrays, _keep_bursts, _keep_random
 
-from diagd.pipeline import Diagnoser
+from diagd.diagnosis.pipeline import Diagnoser
 from virtual_ecu.scenario import load_scenario
 from virtual_ecu.simulate import simulate
 

@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 
-from diagd.metrics import score
-from diagd.pipeline import Diagnoser
+from diagd.diagnosis.metrics import score
+from diagd.diagnosis.pipeline import Diagnoser
 from diagd.schema import FAULTS, NO_FAULT
 
 SCENARIO_SEEDS = tuple(range(1000, 1024))

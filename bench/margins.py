@@ -14,7 +14,7 @@ from generalisation import VALIDATION_FAR_SEED, VALIDATION_SEEDS, evaluate
 
 from diagd.build_default_model import HEALTHY_SEEDS, fault_training_scenarios
 from diagd.build_default_model import VALIDATION_SEEDS as VS
-from diagd.train import DefaultSettings, train_diagnoser
+from diagd.diagnosis.train import DefaultSettings, train_diagnoser
 from virtual_ecu.scenario import load_scenario
 from virtual_ecu.simulate import simulate
 

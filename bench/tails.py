@@ -4,8 +4,8 @@ import sys
 
 import numpy as np
 
-from diagd.commands.evaluate import align_truth, gap_restarts, load_log, read_truth
-from diagd.pipeline import Diagnoser
+from diagd.cli.evaluate import align_truth, gap_restarts, load_log, read_truth
+from diagd.diagnosis.pipeline import Diagnoser
 from diagd.schema import NO_FAULT
 
 a, _ = load_log([sys.argv[1]])

@@ -53,7 +53,7 @@ def fault_training_scenarios():
 
 def build(preset: str = "default"):
     """Simulate the training data and train; returns (Diagnoser, TrainReport)."""
-    from diagd.train import train_diagnoser
+    from diagd.diagnosis.train import train_diagnoser
     from virtual_ecu.scenario import load_scenario
     from virtual_ecu.simulate import simulate
 

@@ -26,8 +26,8 @@ from pathlib import Path
 import can
 import pytest
 
-from diagd.busconfig import BusOpenError, open_bus, resolve_bus_config
-from diagd.dbc import (
+from diagd.can.busconfig import BusOpenError, open_bus, resolve_bus_config
+from diagd.can.dbc import (
     ACTUATION_ID,
     AIRPATH_ID,
     RESIDUALS_ID,

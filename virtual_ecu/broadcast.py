@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from diagd.dbc import ACTUATION_ID, AIRPATH_ID
+from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 from virtual_ecu.frames import FrameEncoder, iter_payloads
 from virtual_ecu.scenario import Scenario
 from virtual_ecu.simulate import simulate

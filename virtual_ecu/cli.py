@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 
-from diagd.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
+from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
 from virtual_ecu.frames import DEFAULT_START_TIME
 from virtual_ecu.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 
@@ -207,7 +207,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     sc = _load(args)
     t = time.perf_counter()
-    from diagd.progress import Progress
+    from diagd.views.progress import Progress
 
     try:
         with Progress(sc.samples, "simulating", unit="samples") as bar:

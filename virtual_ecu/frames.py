@@ -3,7 +3,7 @@
 The layout (byte-aligned little-endian unsigned 16-bit signals, scale, offset, range) is read from
 the DBC with cantools and then encoded with ``struct``: 8 to 20x faster than
 ``cantools.Message.encode`` with the E2E CRC (bench/bench_record.py) and byte-identical to it plus
-``cantools.autosar.end_to_end.compute_profile2_crc`` (tests/test_ecu_frames.py proves it). A DBC
+``cantools.autosar.end_to_end.compute_profile2_crc`` (tests/virtual_ecu/test_ecu_frames.py proves it). A DBC
 whose signals are not byte-aligned little-endian 16-bit falls back to cantools encoding.
 
 Values outside a signal's DBC range are clipped to the range (NaN to the minimum) and counted in
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import can
 import cantools
 
-from diagd.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles, load_database
-from diagd.e2e import profile2_crc
+from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles, load_database
+from diagd.can.e2e import profile2_crc
 from diagd.schema import SIGNAL_OF_FIELD
 
 DEFAULT_START_TIME = 1_700_000_000.0  # s since the epoch: fixed, so logs are reproducible

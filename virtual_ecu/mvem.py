@@ -2,7 +2,7 @@
 
 Pure numerics, no I/O. Python-control style: ``derivatives(t, x, u, params)`` is a pure function,
 the caller keeps the state (and the delay history). Equations and numbers follow
-``shared/reference/mvem-parameters.md`` (cited below as "ref."), parameter Set A from its source S1.
+``docs/engine-model.md`` (cited below as "ref."), parameter Set A from its source S1
 
 Units are Hendricks' (ref. section 1, suggested choice 8), used internally throughout:
 pressure in bar, crank speed n in krpm, power in kW, mass flows in kg/s, temperatures in K,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import can
 
-from diagd.dbc import ACTUATION_ID, AIRPATH_ID
+from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 from diagd.schema import TRUTH_COLUMNS
 from virtual_ecu.frames import (
     ACTUATION_OFFSET_S,

@@ -122,7 +122,7 @@ def simulate(
     or constant-throttle runs; everything else (fuel, noise, faults) still follows the scenario.
     ``substeps`` RK4 steps per sample; by default as many as make steps of at most
     ``BASE_STEP_S`` (5 ms: 4 per 20 ms sample), which keeps the broadcast channels within 0.1 %
-    of a 40-substep reference (tests/test_mvem.py). Fewer are faster but not accurate.
+    of a 40-substep reference (tests/virtual_ecu/test_mvem.py). Fewer are faster but not accurate.
     """
     sc = scenario
     n_samp = sc.samples

@@ -1,0 +1,64 @@
+"""`diagd` command line: the live daemon by default, plus subcommands.
+
+Each subcommand lives in ``diagd/cli/<name>.py`` and exposes ``register(subparsers)``,
+which adds its parser and sets ``func`` to a ``run(args) -> int``. The live daemon's options are
+the top-level options (``diagd --channel vcan0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from diagd import __version__
+
+# Subcommand modules, in the order --help lists them.
+SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from diagd.cli import live
+
+    parser = argparse.ArgumentParser(
+        prog="diagd",
+        description=(
+            "Engine air-path fault diagnosis on the CAN bus. Without a subcommand, diagd runs as a "
+            "daemon on a live bus: it decodes ECM_AirPath/ECM_Actuation frames, runs the "
+            "independent RBF engine model, detects and isolates faults, keeps DTCs and answers UDS."
+        ),
+        epilog=live.LIVE_EPILOG
+        + "\nStart with `diagd demo` (no setup needed). `diagd SUBCOMMAND --help` for details.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"diagd {__version__}")
+    live.add_arguments(parser)
+    parser.set_defaults(func=live.run)
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+    for name in SUBCOMMANDS:
+        try:
+            mod = importlib.import_module(f"diagd.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"diagd.cli.{name}":
+                continue  # not built yet
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except OSError as exc:
+        # A file we were told to read or write (events, trace, store, output folder).
+        where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"diagd: error: cannot use{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""`diagd evaluate --log LOG --truth CSV [--model MODEL] [--json]`: score a model on a recorded run.
+
+Prints the free-running MAE per channel (scaled, as the paper's Table 2), the per-sample true
+detection rate, false alarm rate and isolation accuracy, the detection delay of every fault
+event and the 5x5 confusion matrix (see ``diagd.diagnosis.metrics``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRUTH_COLUMNS
+
+# A time gap longer than this between samples restarts the model, as the daemon does after a
+# communication loss.
+RESTART_GAP_S = 0.5
+
+
+class TruthError(Exception):
+    """A truth CSV is missing, malformed or does not match the log."""
+
+
+def read_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sample (int), fault labels (object), magnitude) from a ``sample,time_s,fault,magnitude`` CSV."""
+    p = Path(path)
+    try:
+        fh = p.open(newline="", encoding="utf-8")
+    except OSError as exc:
+        raise TruthError(f"cannot read truth file {p}: {exc.strerror or exc}") from None
+    samples, labels, mags = [], [], []
+    with fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise TruthError(f"{p}: empty truth file") from None
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise TruthError(f"{p}:1: not a CSV file ({exc})") from None
+        if tuple(h.strip() for h in header) != TRUTH_COLUMNS:
+            raise TruthError(
+                f"{p}:1: header must be {','.join(TRUTH_COLUMNS)}, got {','.join(header)[:80]}"
+            )
+        valid = set(FAULTS) | {NO_FAULT}
+        try:
+            for line, row in enumerate(reader, start=2):
+                if not row:
+                    continue
+                if len(row) != 4:
+                    raise TruthError(f"{p}:{line}: expected 4 columns, got {len(row)}")
+                try:
+                    k, m = int(row[0]), float(row[3])
+                except ValueError:
+                    raise TruthError(
+                        f"{p}:{line}: sample must be an integer and magnitude a number"
+                    ) from None
+                if row[2] not in valid:
+                    raise TruthError(f"{p}:{line}: unknown fault {row[2][:30]!r}")
+                samples.append(k)
+                labels.append(row[2])
+                mags.append(m)
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise TruthError(f"{p}: not a readable CSV ({exc})") from None
+    if not samples:
+        raise TruthError(f"{p}: no truth rows")
+    s = np.array(samples)
+    if (np.diff(s) <= 0).any():
+        raise TruthError(f"{p}: sample numbers must increase")
+    return s, np.array(labels, dtype=object), np.array(mags)
+
+
+def sample_numbers(time_s: np.ndarray, counter: np.ndarray | None = None) -> np.ndarray:
+    """Sample number of each decoded sample, counting from 0 at the first.
+
+    With alive counters (what a log decodes to) the counter steps decide, so a log recorded
+    faster than real time (``diagd demo``) lines up with its truth as well as a real-time one;
+    the time gap decides only gaps of 16 samples or more where it agrees with the counter, as
+    in the diagnoser (``diagd.diagnosis.pipeline``). Without counters, time alone.
+    """
+    t = np.asarray(time_s, dtype=float)
+    n = len(t)
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    dt = np.diff(t)
+    by_time = np.maximum(np.rint(np.where(np.isfinite(dt), dt, 0.0) / SAMPLE_TIME_S), 1).astype(int)
+    if counter is None:
+        steps = by_time
+    else:
+        c = np.asarray(counter, dtype=int)
+        by_ctr = np.diff(c) % 16
+        by_ctr = np.where(by_ctr == 0, 16, by_ctr)  # same counter again: a full wrap
+        agree = (by_time >= 16) & ((by_time - by_ctr) % 16 == 0)
+        steps = np.where(agree, by_time, by_ctr)
+    return np.concatenate(([0], np.cumsum(steps)))
+
+
+def align_truth(
+    time_s: np.ndarray, truth_path, truth, counter=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Truth label and magnitude for each decoded sample.
+
+    The first decoded sample is taken as the first truth row; later samples are placed by
+    :func:`sample_numbers` (so samples lost in the log leave their truth rows unused).
+    """
+    t_samples, labels, mags = truth
+    idx = sample_numbers(time_s, counter) + int(t_samples[0])
+    pos = np.searchsorted(t_samples, idx)
+    ok = (pos < len(t_samples)) & (t_samples[np.minimum(pos, len(t_samples) - 1)] == idx)
+    if not ok.all():
+        bad = int(np.flatnonzero(~ok)[0])
+        raise TruthError(
+            f"{truth_path}: no truth row for decoded sample {bad} (sample number {idx[bad]}); "
+            "is it the truth file of this log?"
+        )
+    return labels[pos], mags[pos]
+
+
+def gap_restarts(time_s: np.ndarray, gap_s: float = RESTART_GAP_S) -> list[int]:
+    """Sample indices after a time gap longer than gap_s."""
+    return [int(i) + 1 for i in np.flatnonzero(np.diff(np.asarray(time_s)) > gap_s)]
+
+
+def load_log(paths, dbc=None):
+    """Decode logs with diagd.can.logs; raises diagd.can.logs.LogError."""
+    from diagd.can.dbc import load_database
+    from diagd.can.logs import read_samples
+
+    db = load_database(dbc) if dbc is not None else None
+    arrays, stats = read_samples([str(p) for p in paths], db)
+    return arrays, stats
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="score a model on a recorded log against its ground truth",
+        description=__doc__.split("\n")[0].split(": ", 1)[1],
+    )
+    p.add_argument(
+        "--log", required=True, nargs="+", metavar="LOG", help="candump log(s) of one run"
+    )
+    p.add_argument(
+        "--truth", required=True, metavar="CSV", help="its truth CSV (virtual-ecu record --truth)"
+    )
+    p.add_argument("--model", type=Path, help="model file (default: the shipped model)")
+    p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument("--json", action="store_true", help="print the scores as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from diagd.can.dbc import DbcError
+    from diagd.can.logs import LogError
+    from diagd.diagnosis.metrics import format_report, score
+    from diagd.diagnosis.modelfile import ModelFileError
+    from diagd.diagnosis.pipeline import Diagnoser
+
+    try:
+        diag = Diagnoser.from_file(args.model, dbc_path=args.dbc)
+        arrays, stats = load_log(args.log, args.dbc)
+        if len(arrays) == 0:
+            raise TruthError(f"no valid samples decoded from {', '.join(map(str, args.log))}")
+        labels, mags = align_truth(
+            arrays.time_s, args.truth, read_truth(args.truth), counter=arrays.counter
+        )
+    except (ModelFileError, LogError, DbcError, TruthError) as exc:
+        print(f"diagd evaluate: {exc}", file=sys.stderr)
+        return 2
+    verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))
+    # Delays in engine time (sample numbers), right also for a log recorded faster than real time.
+    engine_t = sample_numbers(arrays.time_s, arrays.counter) * SAMPLE_TIME_S
+    verdicts = dataclasses.replace(verdicts, time_s=engine_t)
+    s = score(verdicts, labels, mags)
+    s["model"] = {
+        "preset": diag.preset,
+        "path": str(args.model) if args.model else "(shipped default)",
+    }
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print(f"model: {s['model']['path']} (preset {diag.preset}); {len(arrays)} samples")
+        print(format_report(s))
+    return 0

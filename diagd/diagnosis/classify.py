@@ -1,0 +1,190 @@
+"""RBF fault classifier: filtered residuals in, one output per fault (FAULTS order) out.
+
+Trained on the paper's target matrix (Figure 10): the row of a sample is the one-hot vector of
+its true fault, all zeros where there is none. Its outputs are filtered by eq. 8 and a fault is
+isolated when its filtered output reaches the isolation threshold (0.5 in the paper).
+
+Inputs can be normalised per channel (``input_scale``, e.g. the detector thresholds) so the
+Gaussians see channels of comparable size; the paper feeds the scaled residuals as they are.
+With ``inputs="direction"`` the classifier sees only the direction of the normalised residual
+vector, s / |s|, s = e / input_scale: a sensor or component fault moves the residuals along its
+own direction whatever its size, so this generalises across magnitudes; it is then trained on
+the faulty samples whose |s| >= ``min_norm`` (those the detector would flag), since the
+direction of a residual that is mostly noise says nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diagd.diagnosis.rbf import RBFNetwork
+from diagd.schema import FAULTS, NO_FAULT
+
+
+def target_matrix(labels) -> np.ndarray:
+    """Paper Figure 10 targets (N, 5) from per-sample fault names ("none" or a FAULTS member)."""
+    labels = np.asarray(labels, dtype=object)
+    unknown = set(labels.tolist()) - set(FAULTS) - {NO_FAULT}
+    if unknown:
+        raise ValueError(f"unknown fault labels: {sorted(unknown)}")
+    return np.stack([(labels == f).astype(float) for f in FAULTS], axis=1)
+
+
+class FaultClassifier:
+    """Gaussian RBF classifier (k-means centres, p-NN widths, RLS weights) on three residuals."""
+
+    def __init__(
+        self,
+        n_centres: int = 50,
+        p: int = 2,
+        width_scale: float = 1.0,
+        mu: float = 1.0,
+        delta: float = 1e5,
+        w0: float = 1e-6,
+        solver: str = "rls",
+        bias: bool = False,
+        input_scale: tuple[float, float, float] | None = None,
+        threshold: float = 0.5,
+        inputs: str = "residuals",
+        min_norm: float = 1.0,
+        min_width: float = 0.0,
+        seed: int = 0,
+    ):
+        if inputs not in ("residuals", "direction"):
+            raise ValueError(f"inputs must be 'residuals' or 'direction', got {inputs!r}")
+        self.n_centres = n_centres
+        self.p = p
+        self.width_scale = width_scale
+        self.mu = mu
+        self.delta = delta
+        self.w0 = w0
+        self.solver = solver
+        self.bias = bias
+        self.input_scale = input_scale
+        self.threshold = threshold
+        self.inputs = inputs
+        self.min_norm = min_norm
+        self.min_width = min_width
+        self.seed = seed
+
+    def _normalised(self, e: np.ndarray) -> np.ndarray:
+        e = np.atleast_2d(np.asarray(e, dtype=float))
+        if self.input_scale is not None:
+            # multiply by the reciprocal, as the per-sample path does, for identical rounding
+            e = e * (1.0 / np.asarray(self.input_scale))
+        return e
+
+    def _inputs(self, e: np.ndarray) -> np.ndarray:
+        s = self._normalised(e)
+        if self.inputs == "direction":
+            s = s / np.maximum(np.sqrt((s * s).sum(1)), 1e-12)[:, None]
+        return s
+
+    def fit(self, e: np.ndarray, labels) -> FaultClassifier:
+        """e: filtered residuals (N, 3); labels: per-sample fault names (N,)."""
+        labels = np.asarray(labels, dtype=object)
+        if self.inputs == "direction":
+            s = self._normalised(e)
+            keep = (labels != NO_FAULT) & (np.sqrt((s * s).sum(1)) >= self.min_norm)
+            if not keep.any():
+                raise ValueError("no faulty sample with a residual above min_norm to train on")
+            e, labels = np.asarray(e)[keep], labels[keep]
+        T = target_matrix(labels)
+        self.net_ = RBFNetwork(
+            n_centres=self.n_centres,
+            p=self.p,
+            width_scale=self.width_scale,
+            linear=False,
+            bias=self.bias,
+            solver=self.solver,
+            mu=self.mu,
+            delta=self.delta,
+            w0=self.w0,
+            seed=self.seed,
+            min_width=self.min_width,
+        ).fit(self._inputs(e), T)
+        self._compile()
+        return self
+
+    def _compile(self) -> None:
+        net = self.net_
+        inv = 1.0 / net.widths_**2
+        c = net.centres_
+        # Residual inputs: fold the per-channel normalisation into M. Direction inputs are
+        # normalised before M (predict_raw / the Diagnoser's step).
+        plain = self.input_scale is None or self.inputs == "direction"
+        sc = np.ones(c.shape[1]) if plain else np.asarray(self.input_scale)
+        # Minus the Gaussian distance, expanded and with the input normalisation folded in:
+        # -d2 = M [e*e, e, 1].
+        m = np.empty((len(c), 2 * c.shape[1] + 1))
+        m[:, : c.shape[1]] = -inv[:, None] / sc**2
+        m[:, c.shape[1] : 2 * c.shape[1]] = 2.0 * c * inv[:, None] / sc
+        m[:, -1] = -(c**2).sum(1) * inv
+        self._M = np.ascontiguousarray(m)
+        k = len(c)
+        self._Gt = np.ascontiguousarray(net.W_[:k].T)
+        self._b = net.W_[k].copy() if net.bias else np.zeros(len(FAULTS))
+
+    def predict_raw(self, e: np.ndarray) -> np.ndarray:
+        """Unfiltered outputs (N, 5) for filtered residuals e (N, 3)."""
+        e = np.atleast_2d(np.asarray(e, dtype=float))
+        if self.inputs == "direction":
+            e = self._inputs(e)
+        w = np.hstack((e * e, e, np.ones((len(e), 1))))
+        return np.exp(w @ self._M.T) @ self._Gt.T + self._b
+
+    def predict_one_raw(self, e: np.ndarray) -> np.ndarray:
+        """Unfiltered outputs (5,) for one filtered residual triple e (3,)."""
+        return self.predict_raw(np.asarray(e, dtype=float)[None, :])[0]
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        return {f"classifier.{k}": v for k, v in self.net_.get_state().items()}
+
+    def settings(self) -> dict:
+        return {
+            "n_centres": self.n_centres,
+            "p": self.p,
+            "width_scale": self.width_scale,
+            "mu": self.mu,
+            "delta": self.delta,
+            "w0": self.w0,
+            "solver": self.solver,
+            "bias": self.bias,
+            "input_scale": None if self.input_scale is None else list(self.input_scale),
+            "threshold": self.threshold,
+            "inputs": self.inputs,
+            "min_norm": self.min_norm,
+            "min_width": self.min_width,
+            "seed": self.seed,
+        }
+
+    @classmethod
+    def from_state(cls, settings: dict, arrays: dict) -> FaultClassifier:
+        s = dict(settings)
+        if s.get("input_scale") is not None:
+            s["input_scale"] = tuple(float(v) for v in s["input_scale"])
+        clf = cls(**s)
+        clf.net_ = RBFNetwork(n_centres=clf.n_centres, bias=clf.bias).set_state(
+            {k: arrays[f"classifier.{k}"] for k in ("centres", "widths", "W")}
+        )
+        if clf.net_.W_.shape[1] != len(FAULTS):
+            raise ValueError(
+                f"classifier has {clf.net_.W_.shape[1]} outputs, expected {len(FAULTS)}"
+            )
+        clf._compile()
+        return clf
+
+
+def isolate(outputs: np.ndarray, detected: np.ndarray, threshold: float):
+    """Fault name (object array) and confidence per sample from filtered outputs (N, 5).
+
+    A detected sample is isolated to the fault with the largest filtered output if that output
+    reaches the threshold, else it is detected but unisolated ("none", confidence 0).
+    """
+    outputs = np.atleast_2d(outputs)
+    best = outputs.argmax(1)
+    conf = outputs[np.arange(len(outputs)), best]
+    ok = np.asarray(detected) & (conf >= threshold)
+    names = np.array(FAULTS, dtype=object)[best]
+    fault = np.where(ok, names, NO_FAULT).astype(object)
+    return fault, np.where(ok, conf, 0.0)

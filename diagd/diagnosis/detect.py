@@ -1,0 +1,162 @@
+"""Residual detector: residuals, the paper's first-order filter (eq. 8), thresholds, eq. 9.
+
+Residual r = measured - predicted, both scaled to [0, 1] by the model's training ranges
+(``diagd.diagnosis.model.Scaling``), in CHANNELS order (speed, pressure, temperature).
+
+Filter (eq. 8): e(k) = X e(k-1) + Y r(k), with Y = 1 - X, e(-1) = 0.
+A channel alarms when its filtered residual leaves [-lo, +hi] (two-sided; the paper uses
++0.1/-0.13 for pressure); the combined residual re = sqrt(e_n^2 + e_p^2 + e_t^2) (eq. 9) alarms
+above its own threshold. A sample is *detected* when any channel or the combined residual alarms.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagd.schema import CHANNELS
+
+# Above this many values eq8_filter hands over to scipy.signal.lfilter (imported then, not at
+# module level: importing scipy.signal takes 0.6-2.5 s, which every diagd command would pay).
+# The plain-Python loop costs ~0.1-0.3 us a value, so below ~1e6 values it beats the import.
+_LFILTER_MIN_VALUES = 1_000_000
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Filter constant and thresholds (scaled units). hi/lo are positive magnitudes, CHANNELS order."""
+
+    filter_x: float
+    hi: tuple[float, float, float]
+    lo: tuple[float, float, float]
+    combined: float
+
+    def to_dict(self) -> dict:
+        return {
+            "filter_x": self.filter_x,
+            "hi": list(self.hi),
+            "lo": list(self.lo),
+            "combined": self.combined,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DetectorConfig:
+        hi = tuple(float(v) for v in d["hi"])
+        lo = tuple(float(v) for v in d["lo"])
+        if len(hi) != len(CHANNELS) or len(lo) != len(CHANNELS):
+            raise ValueError("hi and lo need one threshold per channel")
+        x = float(d["filter_x"])
+        if not 0.0 <= x < 1.0:
+            raise ValueError(f"filter_x must be in [0, 1), got {x}")
+        return cls(x, hi, lo, float(d["combined"]))
+
+
+# The paper's thresholds (section 5): speed 0.2, pressure +0.1/-0.13, temperature 0.1, eq. 9 0.18.
+# Its filter constant X is not given; 0.9 (a 10-sample, 0.2 s time constant) is our reading.
+PAPER_DETECTOR = DetectorConfig(
+    filter_x=0.9, hi=(0.2, 0.1, 0.1), lo=(0.2, 0.13, 0.1), combined=0.18
+)
+
+
+def eq8_filter(x: np.ndarray, filter_x: float, axis: int = 0) -> np.ndarray:
+    """Batch eq. 8 along axis, from a zero initial state (bit-identical to the per-sample loop).
+
+    Both paths evaluate e = Y r + X e in that order in IEEE doubles, as ``ResidualDetector`` and
+    ``scipy.signal.lfilter([Y], [1, -X])`` do, so the result does not depend on the path taken.
+    """
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        raise ValueError("eq8_filter needs at least one axis")
+    fx = float(filter_x)
+    if a.size >= _LFILTER_MIN_VALUES or "scipy.signal" in sys.modules:
+        from scipy.signal import lfilter
+
+        return lfilter([1.0 - fx], [1.0, -fx], a, axis=axis)
+    return _eq8_loop(a, fx, axis)
+
+
+def _eq8_loop(a: np.ndarray, fx: float, axis: int) -> np.ndarray:
+    """eq8_filter in plain Python floats, column by column."""
+    m = np.moveaxis(a, axis, 0)
+    flat = m.reshape(m.shape[0], -1)
+    out = np.empty(flat.shape)
+    xf, yf = fx, 1.0 - fx
+    for c in range(flat.shape[1]):
+        e = 0.0
+        col = flat[:, c].tolist()
+        for i, v in enumerate(col):
+            e = yf * v + xf * e
+            col[i] = e
+        out[:, c] = col
+    return np.moveaxis(out.reshape(m.shape), 0, axis)
+
+
+def combined_residual(e: np.ndarray) -> np.ndarray:
+    """Eq. 9 over the last axis."""
+    e = np.asarray(e, dtype=float)
+    return np.sqrt((e * e).sum(-1))
+
+
+def alarms(cfg: DetectorConfig, e: np.ndarray, re: np.ndarray) -> np.ndarray:
+    """Detected flag per sample from filtered residuals e (N, 3) and combined re (N,)."""
+    hi = np.asarray(cfg.hi)
+    lo = np.asarray(cfg.lo)
+    return ((e > hi) | (e < -lo)).any(-1) | (re > cfg.combined)
+
+
+def thresholds_from_validation(
+    e: np.ndarray, filter_x: float, quantile: float = 0.9999, margin: float = 1.5
+) -> DetectorConfig:
+    """Thresholds from fault-free validation filtered residuals e (N, 3): margin x quantile.
+
+    Each side of each channel gets margin times the given quantile of that side's excursions
+    (positive part for hi, negative part for lo), the combined residual likewise.
+    """
+    e = np.asarray(e, dtype=float)
+    hi = tuple(float(margin * np.quantile(np.maximum(e[:, c], 0.0), quantile)) for c in range(3))
+    lo = tuple(float(margin * np.quantile(np.maximum(-e[:, c], 0.0), quantile)) for c in range(3))
+    comb = float(margin * np.quantile(combined_residual(e), quantile))
+    return DetectorConfig(filter_x, hi, lo, comb)
+
+
+class ResidualDetector:
+    """Per-sample detector state (floats: three channels are cheaper in plain Python)."""
+
+    def __init__(self, config: DetectorConfig):
+        self.config = config
+        self._x = float(config.filter_x)
+        self._y = 1.0 - self._x
+        self._hi = tuple(config.hi)
+        self._lo = tuple(-v for v in config.lo)
+        self._comb = float(config.combined)
+        self.reset()
+
+    def reset(self) -> None:
+        self.e0 = self.e1 = self.e2 = 0.0
+
+    def update(self, r0: float, r1: float, r2: float) -> tuple[float, float, float, float, bool]:
+        """Filter one residual triple; returns (e_speed, e_pressure, e_temperature, re, alarm)."""
+        x, y = self._x, self._y
+        self.e0 = y * r0 + x * self.e0
+        self.e1 = y * r1 + x * self.e1
+        self.e2 = y * r2 + x * self.e2
+        return self.held()
+
+    def held(self) -> tuple[float, float, float, float, bool]:
+        """The current state without a new residual, as ``update`` returns it."""
+        e0, e1, e2 = self.e0, self.e1, self.e2
+        re = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        hi, lo = self._hi, self._lo
+        alarm = (
+            e0 > hi[0]
+            or e0 < lo[0]
+            or e1 > hi[1]
+            or e1 < lo[1]
+            or e2 > hi[2]
+            or e2 < lo[2]
+            or re > self._comb
+        )
+        return e0, e1, e2, re, alarm

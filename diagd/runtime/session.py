@@ -1,0 +1,263 @@
+"""One diagnosis session: frames in, verdicts, DTC changes, events and DIAG frames out.
+
+The same object serves the live daemon and log replay. Without a ``clock`` (replay) time is the
+frames' own (``msg.timestamp``): every frame first ticks the timers at its timestamp, so a
+replayed log sets U0100 where the silence is. With a ``clock`` (live, the wall clock) the daemon's
+main thread calls ``tick(clock())`` and silence is measured from when the last sample was
+*processed*, so a daemon that is momentarily behind its receive queue never mistakes the backlog
+for a silent bus. Events are stamped in frame time either way.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from diagd.runtime.events import EventLog
+from diagd.schema import NO_FAULT, Sample, Verdict
+
+COMM_TIMEOUT_S = 0.5  # U0100: no complete sample for longer than this
+PERIOD_S = 1.0  # DIAG_Status, DIAG_DTC repeats, bad-frame summaries
+
+
+@dataclass(frozen=True)
+class FrameCounts:
+    """The decoder's cumulative counters at one moment (what the 1 s summary reports)."""
+
+    accepted: int
+    rejected: int
+    by_reason: dict[str, int]
+    last: str  # the last rejection, one line
+
+
+@dataclass
+class SessionStats:
+    samples: int = 0  # samples diagnosed
+    tx_errors: int = 0  # DIAG frames the bus refused (dropped, counted)
+    frames_seen: int = 0  # frames handed to on_frame
+
+
+class DiagSession:
+    """Feeds frames through decoder -> diagnoser -> DTC manager; emits events and TX frames.
+
+    ``send`` (optional) transmits a ``can.Message``; ``on_verdict`` (optional) sees every
+    (sample, verdict) pair, e.g. the replay's trace writer.
+    """
+
+    def __init__(
+        self,
+        *,
+        decoder: Any,
+        diagnoser: Any,
+        dtc: Any,
+        events: EventLog | None = None,
+        tx: Any = None,
+        send: Callable[[can.Message], None] | None = None,
+        on_verdict: Callable[[Sample, Verdict], None] | None = None,
+        comm_timeout_s: float | None = None,
+        period_s: float = PERIOD_S,
+        send_residuals: bool = True,
+        clock: Callable[[], float] | None = None,
+    ) -> None:
+        self.decoder = decoder
+        self.diagnoser = diagnoser
+        self.dtc = dtc
+        self.events = events or EventLog()
+        self.tx = tx
+        self.send = send
+        self.on_verdict = on_verdict
+        # U0100's timeout lives in the DTC table; COMM_TIMEOUT_S only if the table has none.
+        if comm_timeout_s is None:
+            comm_timeout_s = getattr(dtc, "comm_timeout_s", COMM_TIMEOUT_S)
+            if comm_timeout_s == float("inf"):
+                comm_timeout_s = COMM_TIMEOUT_S
+        self.comm_timeout_s = comm_timeout_s
+        self.period_s = period_s
+        self.send_residuals = send_residuals
+        self.lock = threading.RLock()
+        self.stats = SessionStats()
+        self.state = "starting"
+        self.clock = clock
+        self.last_sample_time: float | None = None  # frame time of the last sample
+        self._last_sample_clock: float | None = None  # tick-clock time of the last sample
+        self.comm_lost = False
+        self._next_period: float | None = None
+        self._detected = False
+        self._isolated = NO_FAULT
+        self._rejected_reported = 0
+        self.last_verdict: Verdict | None = None
+        self.last_sample: Sample | None = None
+
+    # -- frames -----------------------------------------------------------------------------
+    def on_frame(self, msg: can.Message) -> Verdict | None:
+        with self.lock:
+            self.stats.frames_seen += 1
+            if self.clock is None:
+                self.tick(msg.timestamp)
+            sample = self.decoder.feed(msg)
+            if sample is None:
+                return None
+            return self._on_sample(sample)
+
+    def _on_sample(self, sample: Sample, verdict: Verdict | None = None) -> Verdict:
+        """One complete sample; ``verdict`` given (batch replay) means the diagnoser already
+        produced it, restarts included, so only the bookkeeping after it runs here."""
+        t = sample.time_s
+        if self.comm_lost:
+            self.comm_lost = False
+            if verdict is None:
+                self.diagnoser.reset()  # the free-running model restarts from measurements
+            self.events.emit("communication_restored", t)
+            self._apply(self.dtc.communication_restored(t), t)
+        if self.state != "running":
+            self.state = "running"
+        self.last_sample_time = t
+        self._last_sample_clock = self.clock() if self.clock is not None else t
+        if verdict is None:
+            verdict = self.diagnoser.step(sample)
+        self.stats.samples += 1
+        self.last_verdict = verdict
+        self.last_sample = sample
+        signals = {
+            "map_kpa": sample.map_kpa,
+            "mat_degc": sample.mat_degc,
+            "speed_rpm": sample.speed_rpm,
+            "throttle_deg": sample.throttle_deg,
+            "fuel_gps": sample.fuel_gps,
+        }
+        self._edges(verdict, t)
+        self._apply(self.dtc.update(verdict, signals), t)
+        if self.on_verdict is not None:
+            self.on_verdict(sample, verdict)
+        if self.send_residuals and self.tx is not None and self.send is not None:
+            self._send(self.tx.residuals(verdict.residuals, verdict.combined, t))
+        return verdict
+
+    @property
+    def quiet(self) -> bool:
+        """A sample without a detection would change nothing here or in the DTC memory but the
+        counters (no open detection or isolation, communication up, DTCs settled)."""
+        return (
+            self.state == "running"
+            and not self.comm_lost
+            and not self._detected
+            and self._isolated == NO_FAULT
+            and self.on_verdict is None
+            and self.tx is None
+            and bool(getattr(self.dtc, "quiet", False))
+        )
+
+    def _quiet_sample(self, t: float) -> None:
+        """Bookkeeping of a sample known to change nothing (``quiet`` held, not detected)."""
+        self.last_sample_time = t
+        self._last_sample_clock = t
+        self.stats.samples += 1
+
+    def _edges(self, v: Verdict, t: float) -> None:
+        if v.detected and not self._detected:
+            self.events.emit(
+                "detection",
+                t,
+                sample=v.sample,
+                combined=v.combined,
+                residuals=list(v.residuals),
+            )
+        elif not v.detected and self._detected:
+            self.events.emit("detection_cleared", t, sample=v.sample)
+        self._detected = v.detected
+        if v.fault != self._isolated and v.fault != NO_FAULT:
+            self.events.emit(
+                "isolation", t, sample=v.sample, fault=v.fault, confidence=v.confidence
+            )
+        self._isolated = v.fault
+
+    # -- time -------------------------------------------------------------------------------
+    def tick(self, now: float, counts: FrameCounts | None = None) -> None:
+        """Time-driven work: U0100 on silence, the 1 s status/DTC repeat, bad-frame summaries.
+
+        ``counts``: the decoder's counters as of ``now`` (batch replay, where the decoder has
+        already seen the whole log); default: the decoder's own counters."""
+        with self.lock:
+            if (
+                not self.comm_lost
+                and self._last_sample_clock is not None
+                and now - self._last_sample_clock > self.comm_timeout_s
+            ):
+                # Stamp it when the silence crossed the timeout, not when we noticed: live
+                # ticks and replayed frames then put it at the same time.
+                t_lost = self.last_sample_time + self.comm_timeout_s
+                self.comm_lost = True
+                self.state = "no_communication"
+                self.events.emit("communication_lost", t_lost, last_sample_s=self.last_sample_time)
+                self._apply(self.dtc.communication_lost(t_lost), t_lost)
+            if self._next_period is None:
+                self._next_period = now + self.period_s
+            elif now >= self._next_period:
+                # Catch up without a burst after a long gap: one period's work, then re-arm.
+                self._next_period = now + self.period_s
+                self._periodic(now, counts or self._decoder_counts())
+
+    def _decoder_counts(self) -> FrameCounts:
+        st = self.decoder.stats
+        return FrameCounts(
+            st.accepted,
+            st.rejected,
+            dict(st.rejected_by_reason),
+            str(self.decoder.last_rejection or ""),
+        )
+
+    def _periodic(self, now: float, counts: FrameCounts) -> None:
+        accepted, rejected = counts.accepted, counts.rejected
+        self._apply(self.dtc.frame_stats(now, accepted, rejected), now)
+        if rejected > self._rejected_reported:
+            self.events.emit(
+                "bad_frames",
+                now,
+                new=rejected - self._rejected_reported,
+                total=rejected,
+                by_reason=counts.by_reason,
+                last=counts.last,
+            )
+            self._rejected_reported = rejected
+        if self.tx is not None and self.send is not None:
+            active = [r for r in self.dtc.records() if r.status & 0x01]
+            self._send(
+                self.tx.status(self.state, len(active), accepted, rejected, self.stats.samples, now)
+            )
+            for r in active:
+                self._send(self._dtc_frame(r, now))
+
+    # -- DTCs -------------------------------------------------------------------------------
+    def _apply(self, changes: list[Any] | None, t: float) -> None:
+        for ch in changes or ():
+            rec = ch.to_dict()
+            rec.pop("event")
+            rec.pop("time_s")
+            self.events.emit("dtc_status", t, **rec)
+            if self.tx is not None and self.send is not None:
+                self._send(
+                    self.tx.dtc(
+                        ch.dtc,
+                        ch.new_status,
+                        ch.fault_class,
+                        ch.confidence,
+                        ch.occurrence,
+                        ch.fdc,
+                        t,
+                    )
+                )
+
+    def _dtc_frame(self, rec: Any, t: float) -> can.Message:
+        return self.tx.dtc(
+            rec.dtc, rec.status, rec.fault_class, rec.confidence, rec.occurrence, rec.fdc, t
+        )
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.send(msg)
+        except Exception:  # a failed TX must not stop diagnosis; counted
+            self.stats.tx_errors += 1

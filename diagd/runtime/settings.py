@@ -1,0 +1,91 @@
+"""Calibration settings a tester may write over UDS (0x2E), applied to the running diagnoser.
+
+Keys (as persisted in the DTC store's settings table, see docs/uds.md):
+``detection.threshold_scale`` (factor on the model file's per-channel thresholds),
+``detection.combined_threshold``, ``detection.filter_x`` (eq. 8 constant) and
+``isolation.threshold``. Values always apply to the model file's own settings, so a scale
+written twice does not compound. Unknown keys and out-of-range values are refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from diagd.diagnosis.detect import DetectorConfig
+
+KEYS = (
+    "detection.threshold_scale",
+    "detection.combined_threshold",
+    "detection.filter_x",
+    "isolation.threshold",
+)
+RANGES = {
+    "detection.threshold_scale": (0.1, 10.0),
+    "detection.combined_threshold": (1e-4, 100.0),
+    "detection.filter_x": (0.0, 0.999),
+    "isolation.threshold": (0.05, 1.0),
+}
+
+
+class SettingError(ValueError):
+    """A setting key or value is not acceptable."""
+
+
+def check(key: str, value: Any) -> float:
+    if key not in RANGES:
+        raise SettingError(f"unknown setting {key!r} (known: {', '.join(KEYS)})")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SettingError(f"setting {key}: not a number: {value!r}") from None
+    lo, hi = RANGES[key]
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise SettingError(f"setting {key}={v} outside {lo}..{hi}")
+    return v
+
+
+class SettingsApplier:
+    """Applies settings to one diagnoser, always relative to the values it was loaded with."""
+
+    def __init__(self, diagnoser: Any) -> None:
+        self.diagnoser = diagnoser
+        self.base_detector: DetectorConfig = diagnoser.detector
+        clf = getattr(diagnoser, "classifier", None)
+        self.base_isolation = getattr(clf, "threshold", None)
+        self.current: dict[str, float] = {}
+
+    def apply(self, settings: Mapping[str, Any]) -> list[str]:
+        """Apply every known key in ``settings``; returns problems (bad keys/values skipped)."""
+        problems = []
+        for key, value in settings.items():
+            if key not in RANGES:
+                continue  # other settings in the store are not ours
+            try:
+                self.current[key] = check(key, value)
+            except SettingError as exc:
+                problems.append(str(exc))
+        self._rebuild()
+        return problems
+
+    def set(self, key: str, value: Any) -> None:
+        self.current[key] = check(key, value)
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        b = self.base_detector
+        scale = self.current.get("detection.threshold_scale", 1.0)
+        cfg = dataclasses.replace(
+            b,
+            hi=tuple(v * scale for v in b.hi),
+            lo=tuple(v * scale for v in b.lo),
+            combined=self.current.get("detection.combined_threshold", b.combined),
+            filter_x=self.current.get("detection.filter_x", b.filter_x),
+        )
+        d = self.diagnoser
+        d.set_detector(cfg)
+        clf = getattr(d, "classifier", None)
+        if clf is not None and self.base_isolation is not None:
+            clf.threshold = self.current.get("isolation.threshold", self.base_isolation)

@@ -1,0 +1,196 @@
+"""Missing samples (dropped frames), bad time stamps and non-finite signals in the Diagnoser.
+
+The gap handling's settings (input-step tolerance, filter hold) were chosen on removal seeds
+0-5; these tests remove samples with other seeds.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from diagd.diagnosis.metrics import score
+from diagd.diagnosis.pipeline import Diagnoser
+from diagd.schema import FAULTS, Sample
+
+simulate = pytest.importorskip("virtual_ecu.simulate").simulate
+load_scenario = pytest.importorskip("virtual_ecu.scenario").load_scenario
+
+FIELDS = ("time_s", "map_kpa", "mat_degc", "speed_rpm", "throttle_deg", "fuel_gps")
+
+
+@pytest.fixture(scope="module")
+def diag():
+    return Diagnoser.from_file()
+
+
+@pytest.fixture(scope="module")
+def healthy():
+    return simulate(load_scenario("healthy"))
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return simulate(load_scenario("paper"))
+
+
+def _keep_random(n, frac, seed):
+    keep = np.random.default_rng(seed).random(n) >= frac
+    keep[0] = True
+    return keep
+
+
+def _keep_bursts(n, count, seed):
+    rng = np.random.default_rng(seed)
+    keep = np.ones(n, dtype=bool)
+    for s in rng.choice(np.arange(1, n - 12), count, replace=False):
+        keep[s : s + rng.integers(2, 11)] = False
+    return keep
+
+
+def _arrays(r, keep):
+    """The kept samples, with the alive counters the ECU gave them (so the gaps show there too)."""
+    a = {f: np.asarray(getattr(r, f), dtype=float)[keep] for f in FIELDS}
+    a["counter"] = (np.arange(len(keep)) % 16)[keep]
+    return a
+
+
+def _samples(a):
+    return [
+        Sample(
+            a["time_s"][k],
+            int(a["counter"][k]),
+            a["map_kpa"][k],
+            a["mat_degc"][k],
+            a["speed_rpm"][k],
+            a["throttle_deg"][k],
+            a["fuel_gps"][k],
+        )
+        for k in range(len(a["time_s"]))
+    ]
+
+
+def _agree(diag, a, restarts=None):
+    batch = diag.run(a, restarts=restarts)
+    diag.reset()
+    cut = set(restarts or ())
+    online = []
+    for k, s in enumerate(_samples(a)):
+        if k in cut:
+            diag.reset()
+        online.append(diag.step(s))
+    for k, v in enumerate(online):
+        w = batch.verdict(k)
+        assert (v.sample, v.detected, v.fault, v.warming_up) == (
+            w.sample,
+            w.detected,
+            w.fault,
+            w.warming_up,
+        ), k
+        np.testing.assert_allclose(v.residuals, w.residuals, atol=1e-9)
+        np.testing.assert_allclose(v.class_outputs, w.class_outputs, atol=1e-9)
+        np.testing.assert_allclose(v.combined, w.combined, atol=1e-9)
+    return batch
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_healthy_run_with_random_missing_samples_raises_no_alarm(diag, healthy, seed):
+    keep = _keep_random(len(healthy), 0.03, seed)
+    v = diag.run(_arrays(healthy, keep))
+    assert (~keep).sum() > 100
+    assert not v.detected.any()
+    assert v.warming_up.sum() == diag.warmup_samples  # bridged, never restarted
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_healthy_run_with_bursts_of_missing_samples_raises_no_alarm(diag, healthy, seed):
+    keep = _keep_bursts(len(healthy), 60, seed)
+    v = diag.run(_arrays(healthy, keep))
+    assert not v.detected.any()
+
+
+def test_without_bridging_the_same_gaps_do_raise_alarms(diag, healthy):
+    # the property above is not vacuous: a model stepping once per sample drifts off
+    keep = _keep_bursts(len(healthy), 60, 11)
+    a = _arrays(healthy, keep)
+    a["time_s"] = healthy.time_s[0] + 0.02 * np.arange(len(a["time_s"]))  # gaps hidden
+    a["counter"] = np.arange(len(a["time_s"])) % 16  # from the counter too
+    assert diag.run(a).detected.sum() > 20
+
+
+def test_step_and_run_agree_on_gapped_data(diag, paper):
+    keep = _keep_bursts(len(paper), 40, 13) & _keep_random(len(paper), 0.03, 13)
+    a = _arrays(paper, keep)
+    a["time_s"][900] = a["time_s"][899]  # duplicated stamp
+    a["time_s"][1500] = a["time_s"][1499] - 0.3  # backwards
+    a["time_s"][2000:] += 0.8  # a gap longer than 25 samples (40 more missing): restart
+    a["counter"][2000:] = (a["counter"][2000:] + 40) % 16
+    a["speed_rpm"][2500] = np.nan
+    a["throttle_deg"][2600:2603] = np.inf
+    a["time_s"][2700] = np.nan
+    v = _agree(diag, a, restarts=[1234, 3000])
+    assert set(v.fault[v.detected]) >= set(FAULTS)
+    assert v.warming_up[2000] and v.warming_up[1234] and v.warming_up[2500]
+
+
+def test_paper_faults_still_detected_and_isolated_with_missing_samples(diag, paper):
+    keep = _keep_bursts(len(paper), 60, 14) & _keep_random(len(paper), 0.03, 14)
+    v = diag.run(_arrays(paper, keep))
+    s = score(v, np.asarray(paper.fault)[keep], np.asarray(paper.magnitude)[keep])
+    assert len(s["events"]) == len(FAULTS)
+    for ev in s["events"]:
+        assert ev["detected"] and ev["isolation"] > 0.5, ev
+    assert s["far_settled"] == 0.0
+
+
+def test_a_gap_longer_than_the_limit_restarts_with_warm_up(diag, healthy):
+    n_max = diag.max_gap_samples
+    keep = np.ones(len(healthy), dtype=bool)
+    keep[400 : 400 + n_max + 1] = False  # n_max + 1 samples missing: restart
+    keep[1000 : 1000 + n_max] = False  # n_max missing: bridged
+    a = _arrays(healthy, keep)
+    v = diag.run(a)
+    w = diag.warmup_samples
+    assert v.warming_up[400 : 400 + w].all() and not v.warming_up[400 + w :].any()
+    assert not v.detected.any()
+    diag.reset()
+    vs = [diag.step(s) for s in _samples(a)[: 1000 + w]]
+    assert vs[400].warming_up and not vs[399].warming_up
+    assert not any(x.warming_up for x in vs[400 + w :])
+
+
+def test_non_finite_signals_are_skipped_and_do_not_poison_the_model(diag, healthy):
+    a = _arrays(healthy, np.ones(len(healthy), dtype=bool))
+    clean = diag.run(a)
+    b = {f: v.copy() for f, v in a.items()}
+    b["map_kpa"][300] = np.nan
+    b["fuel_gps"][301] = -np.inf
+    b["speed_rpm"][302] = 1e308 * 10
+    v = _agree(diag, b)
+    assert v.warming_up[300:303].all() and not v.detected[300:303].any()
+    assert np.isfinite(v.residuals).all()
+    # the model bridged the three skipped samples as missing ones (inputs held, not the true
+    # ones: a small difference) and carries on as before
+    assert np.abs(v.predicted[303:] - clean.predicted[303:]).max() < 1e-3
+    assert not v.detected.any()
+    diag.reset()
+    odd = Sample(math.nan, 0, math.nan, 20.0, 1000.0, "x", None)  # a library user's garbage
+    assert diag.step(odd).warming_up
+
+
+def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
+    """A stream replayed or generated 20x faster, pausing now and then (the demo, a busy bus):
+    its time stamps say nothing about missing samples; the alive counter does."""
+    a = _arrays(healthy, np.ones(len(healthy), dtype=bool))
+    t = 0.001 * np.arange(len(a["time_s"]))
+    t[2000:] += 0.5  # a pause that, in time, looks like 24 missing samples
+    t[4000:] += 0.03
+    a["time_s"] = t
+    v = _agree(diag, a)
+    assert not v.detected.any() and not v.warming_up[diag.warmup_samples :].any()
+    # and with real samples missing, the counter shows them however fast the stream runs
+    keep = _keep_bursts(len(healthy), 40, 21)
+    b = _arrays(healthy, keep)
+    b["time_s"] = 0.001 * np.arange(len(b["time_s"]))
+    w = diag.run(b)
+    assert not w.detected.any()

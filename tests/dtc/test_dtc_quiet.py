@@ -1,0 +1,61 @@
+"""The DTC manager's quiet fast path changes nothing: same records as the full path, always."""
+
+from __future__ import annotations
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from diagd.dtc.manager import DtcManager
+from diagd.schema import FAULTS, NO_FAULT, Verdict
+
+op = st.one_of(
+    st.tuples(st.just("ok"), st.integers(1, 120)),
+    st.tuples(st.just("fault"), st.sampled_from(FAULTS), st.integers(1, 40)),
+    st.tuples(st.just("unisolated"), st.integers(1, 10)),
+    st.tuples(st.just("warm"), st.integers(1, 10)),
+    st.tuples(st.sampled_from(["cycle", "clear", "lost", "restored"])),
+)
+
+
+def _verdict(k, detected=False, fault=NO_FAULT, warm=False):
+    return Verdict(k, k * 0.02, (0.0, 0.0, 0.0), 0.0, detected, fault, 0.9 if detected else 0.0,
+                   warming_up=warm)  # fmt: skip
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(op, min_size=1, max_size=25))
+def test_quiet_fast_path_equals_full_path(ops):
+    fast, full = DtcManager(), DtcManager()
+    full._compute_quiet = lambda: False  # never quiet: every sample takes the full path
+    k = 0
+    for m in (fast, full):
+        m.start_operation_cycle(0.0)
+    for o in ops:
+        for m in (fast, full):
+            kk = k
+            if o[0] == "ok":
+                for _ in range(o[1]):
+                    m.update(_verdict(kk))
+                    kk += 1
+            elif o[0] == "fault":
+                for _ in range(o[2]):
+                    m.update(_verdict(kk, True, o[1]))
+                    kk += 1
+            elif o[0] == "unisolated":
+                for _ in range(o[1]):
+                    m.update(_verdict(kk, True, NO_FAULT))
+                    kk += 1
+            elif o[0] == "warm":
+                for _ in range(o[1]):
+                    m.update(_verdict(kk, warm=True))
+                    kk += 1
+            elif o[0] == "cycle":
+                m.start_operation_cycle(kk * 0.02)
+            elif o[0] == "clear":
+                m.clear()
+            elif o[0] == "lost":
+                m.communication_lost(kk * 0.02)
+            else:
+                m.communication_restored(kk * 0.02)
+        k = kk
+        assert fast.records() == full.records()
