@@ -71,9 +71,9 @@ def _imports(path: Path, name: str) -> set[str]:
 def _layer(mod: str) -> int:
     best = None
     for prefix, layer in LAYERS.items():
-        if mod == prefix or mod.startswith(prefix + "."):
-            if best is None or len(prefix) > len(best[0]):
-                best = (prefix, layer)
+        inside = mod == prefix or mod.startswith(prefix + ".")
+        if inside and (best is None or len(prefix) > len(best[0])):
+            best = (prefix, layer)
     assert best is not None, f"{mod} is in no layer: add its package to LAYERS"
     return best[1]
 
@@ -91,7 +91,7 @@ def test_layers_import_only_downwards():
         f"{mod} (layer {_layer(mod)}) imports {dep} (layer {_layer(dep)})"
         for mod, deps in GRAPH.items()
         for dep in deps
-        if _layer(dep) > _layer(mod) and not dep == "diagd"
+        if _layer(dep) > _layer(mod) and dep != "diagd"
     ]
     assert not bad, "\n".join(bad)
 

@@ -11,7 +11,6 @@ from diagd.diagnosis.pipeline import Diagnoser
 from diagd.resources import default_model_path
 
 load_diagnoser = Diagnoser.from_file
-from diagd.diagnosis.pipeline import Diagnoser
 
 
 @pytest.fixture(scope="module")
