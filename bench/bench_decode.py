@@ -7,7 +7,7 @@ DIAG_Residuals frame per sample as a live bus has) and times, on that same file:
 - ``can.LogReader`` alone (python-can's parser, no decoding);
 - ``diagd.can.logs.iter_log_frames`` (checked line by line, ``can.Message`` out);
 - ``iter_log_frames`` + ``FrameDecoder.feed`` (the per-frame path the live daemon uses);
-- ``diagd.can.logs.read_samples`` (the numpy batch path);
+- ``diagd.can.bulk.read_samples`` (the numpy batch path);
 - per-call costs: table CRC vs cantools' profile 2 CRC, struct decode vs ``db.decode_message``.
 
 Usage: ``.venv/bin/python bench/bench_decode.py [--samples N] [--repeat R]``. Prints lines/s and
@@ -31,9 +31,11 @@ from pathlib import Path
 import can
 from cantools.autosar.end_to_end import compute_profile2_crc
 
+from diagd.can.bulk import read_samples
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, default_dbc_path, e2e_profiles, load_database
-from diagd.can.decoder import FrameDecoder, profile2_crc
-from diagd.can.logs import iter_log_frames, read_samples
+from diagd.can.decoder import FrameDecoder
+from diagd.can.e2e import profile2_crc
+from diagd.can.logs import iter_log_frames
 
 
 def write_log(path: Path, n_samples: int, seed: int = 1) -> int:

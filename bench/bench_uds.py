@@ -25,11 +25,14 @@ from pathlib import Path
 import can
 import udsoncan.exceptions
 
-from diagd.dtc.manager import DtcManager, encode_dtc
+from diagd.dtc.manager import DtcManager
 from diagd.dtc.store import DtcStore
+from diagd.dtc.table import encode_dtc
 from diagd.schema import NO_FAULT, Verdict
+from diagd.uds.config import UdsConfig
 from diagd.uds.security import SecurityConfig
-from diagd.uds.server import UdsConfig, UdsServer, UdsTester
+from diagd.uds.server import UdsServer
+from diagd.uds.tester import UdsTester
 
 SECRET = b"bench-secret-0123"
 

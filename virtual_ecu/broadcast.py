@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import can
 
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
+from diagd.errors import DiagdError
 from virtual_ecu.frames import FrameEncoder, iter_payloads
 from virtual_ecu.scenario import Scenario
 from virtual_ecu.simulate import simulate
@@ -41,7 +42,7 @@ class BroadcastStats:
     last_error: str = field(default="", repr=False)
 
 
-class BroadcastError(Exception):
+class BroadcastError(DiagdError):
     """The bus keeps refusing frames."""
 
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import can
 
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
+from diagd.errors import DiagdError
 from diagd.schema import TRUTH_COLUMNS
 from virtual_ecu.frames import (
     ACTUATION_OFFSET_S,
@@ -36,7 +37,7 @@ from virtual_ecu.scenario import Scenario
 from virtual_ecu.simulate import SimResult, simulate
 
 
-class RecordError(Exception):
+class RecordError(DiagdError):
     """The output could not be written (message names the file)."""
 
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from diagd.errors import DiagdError
 from diagd.schema import FAULTS, SAMPLE_TIME_S
 
 if sys.version_info >= (3, 11):
@@ -40,7 +41,7 @@ MAGNITUDE_RANGE: dict[str, tuple[float, float]] = {
 }
 
 
-class ScenarioError(ValueError):
+class ScenarioError(DiagdError, ValueError):
     """A scenario is invalid; the message names the key (and the file, when there is one)."""
 
 

@@ -18,6 +18,8 @@ from typing import Any
 import can
 import can.util
 
+from diagd.errors import DiagdError
+
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "vcan0"
 # Interface-local scope (ff11::/16): never routed off the host.
@@ -26,7 +28,7 @@ UDP_MULTICAST_DEFAULT_PORT = 43113
 UDP_MULTICAST_RCVBUF = 4 << 20
 
 
-class BusOpenError(Exception):
+class BusOpenError(DiagdError):
     """The bus could not be opened; the message says why and what to try instead."""
 
 

@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from diagd import __version__
+from diagd.errors import DiagdError
 
 # Subcommand modules, in the order --help lists them.
 SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor")
@@ -53,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except DiagdError as exc:
+        # Every error diagd raises on purpose ends here, once: one line, exit 2.
+        print(f"diagd: error: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         # A file we were told to read or write (events, trace, store, output folder).
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""

@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
 
     from diagd.can.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID
     from diagd.cli.live import build_components, make_session
+    from diagd.dtc.status import STATUS_REPORTED
     from diagd.runtime.daemon import Daemon
     from diagd.runtime.events import EventLog
     from diagd.runtime.trace import TraceWriter
@@ -176,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write("\r\033[K")
     if ecu_error:
         print(f"diagd demo: the virtual ECU failed: {ecu_error[0]}", file=sys.stderr)
-    records = [r for r in parts["dtc"].records() if r.status & 0x2C]
+    records = [r for r in parts["dtc"].records() if r.status & STATUS_REPORTED]
     st = parts["decoder"].stats
     print(
         f"\n{session.stats.samples} samples diagnosed in {wall:.1f} s "

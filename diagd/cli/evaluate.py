@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from diagd.errors import DiagdError
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRUTH_COLUMNS
 
 # A time gap longer than this between samples restarts the model, as the daemon does after a
@@ -23,7 +24,7 @@ from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRUTH_COLUMNS
 RESTART_GAP_S = 0.5
 
 
-class TruthError(Exception):
+class TruthError(DiagdError):
     """A truth CSV is missing, malformed or does not match the log."""
 
 
@@ -127,9 +128,9 @@ def gap_restarts(time_s: np.ndarray, gap_s: float = RESTART_GAP_S) -> list[int]:
 
 
 def load_log(paths, dbc=None):
-    """Decode logs with diagd.can.logs; raises diagd.can.logs.LogError."""
+    """Decode logs with diagd.can.bulk; raises diagd.can.logerrors.LogError."""
+    from diagd.can.bulk import read_samples
     from diagd.can.dbc import load_database
-    from diagd.can.logs import read_samples
 
     db = load_database(dbc) if dbc is not None else None
     arrays, stats = read_samples([str(p) for p in paths], db)
@@ -156,7 +157,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from diagd.can.dbc import DbcError
-    from diagd.can.logs import LogError
+    from diagd.can.logerrors import LogError
     from diagd.diagnosis.metrics import format_report, score
     from diagd.diagnosis.modelfile import ModelFileError
     from diagd.diagnosis.pipeline import Diagnoser

@@ -243,8 +243,9 @@ def _start_uds(args, daemon, parts, applier, events) -> Any:
     import os
 
     from diagd.resources import default_model_path
+    from diagd.uds.config import UdsConfig
     from diagd.uds.security import SecurityConfig
-    from diagd.uds.server import UdsConfig, UdsServer
+    from diagd.uds.server import UdsServer
 
     secret = None
     if args.uds_secret_file is not None:

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from diagd.dtc.manager import status_names
+from diagd.dtc.status import STATUS_REPORTED, status_names
 from diagd.views.status_text import STATUS_LEGEND, status_short
 
 EPILOG = """\
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diagd.can.logs import LogError, LogLineError
+    from diagd.can.logerrors import LogError, LogLineError
     from diagd.cli.live import build_components, make_session
     from diagd.runtime.events import EventLog
     from diagd.runtime.replay import replay, replay_batch
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         return rc
     wall = time.perf_counter() - t0
     records = [
-        r for r in parts["dtc"].records() if r.status & 0x2C
+        r for r in parts["dtc"].records() if r.status & STATUS_REPORTED
     ]  # pending/confirmed/failed-since
     if args.json:
         out = {

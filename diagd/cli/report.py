@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from diagd.errors import DiagdError
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRACE_COLUMNS
 
 EPILOG = """\
@@ -38,7 +39,7 @@ produced the trace.
 MISSING_MATPLOTLIB = "diagd report needs matplotlib: pip install 'diagd[plot]'"
 
 
-class ReportInputError(Exception):
+class ReportInputError(DiagdError):
     """A trace, truth or log file cannot be used; the message names the file and the problem."""
 
 
@@ -175,7 +176,7 @@ def rerun(trace: Trace, log_paths, diagnoser, dbc=None):
     detections and isolations), else a short description of what differs.
     """
     from diagd.can.dbc import DbcError
-    from diagd.can.logs import LogError
+    from diagd.can.logerrors import LogError
     from diagd.cli.evaluate import gap_restarts, load_log
 
     try:

@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from diagd.can.dbc import DbcError
-    from diagd.can.logs import LogError
+    from diagd.can.logerrors import LogError
     from diagd.cli.evaluate import TruthError, align_truth, load_log, read_truth
     from diagd.diagnosis.train import train_diagnoser
 

@@ -442,7 +442,7 @@ class Diagnoser:
     def run(self, arrays, restarts=None) -> VerdictArrays:
         """Verdicts for a whole run, as if ``step`` saw every sample of a freshly reset diagnoser.
 
-        arrays: anything with the sample fields as arrays (``diagd.can.logs.SampleArrays``, a dict, a
+        arrays: anything with the sample fields as arrays (``diagd.can.arrays.SampleArrays``, a dict, a
         simulation result). restarts: sample indices where the model is restarted, as the daemon
         does after a communication loss (``reset()`` before that sample). Time gaps and
         non-finite samples are handled as ``step`` does.

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from diagd.errors import DiagdError
+
 SCHEMA_VERSION = 1
 APPLICATION_ID = 0x44544344  # "DTCD": marks the file as a diagd DTC store
 APPLICATION_NAME = "diagd-dtc-store"
@@ -61,7 +63,7 @@ CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 _TABLES = {"meta", "dtc", "state", "settings"}
 
 
-class StoreError(Exception):
+class StoreError(DiagdError):
     """The DTC store cannot be used; the message names the file and what is wrong."""
 
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from diagd.can.logs import BadLine, iter_log_frames
+from diagd.can.logerrors import BadLine
+from diagd.can.logs import iter_log_frames
 from diagd.runtime.events import EventLog
 from diagd.runtime.session import DiagSession
 from diagd.runtime.trace import TraceWriter
@@ -42,7 +43,7 @@ def replay(
     on_bad: Callable[[BadLine], None] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> ReplaySummary:
-    """Replay logs through ``session``; raises ``diagd.can.logs.LogLineError`` in strict mode."""
+    """Replay logs through ``session``; raises ``diagd.can.logerrors.LogLineError`` in strict mode."""
     summary = ReplaySummary()
     events: EventLog = session.events
     if trace is not None:
@@ -113,8 +114,8 @@ def replay_batch(
     """
     import numpy as np
 
-    from diagd.can.decoder import DROP_REASONS, OUTCOMES
-    from diagd.can.logs import read_frames
+    from diagd.can.bulk import read_frames
+    from diagd.can.checks import DROP_REASONS, OUTCOMES
     from diagd.runtime.session import FrameCounts
 
     summary = ReplaySummary()
@@ -240,13 +241,13 @@ def replay_batch(
                 ti += 1
             next_tick = ticks[ti] if ti < n_ticks else n
         if not detected[j] and session.quiet:
-            session._quiet_sample(ts_l[j])
+            session.count_quiet_sample(ts_l[j])
             last_quiet = j
         else:
             last_quiet = -1
             s = samples.sample(j)
             v = verdicts.verdict(j)
-            session._on_sample(s, v)
+            session.on_sample(s, v)
             if saved_on_verdict is not None:
                 saved_on_verdict(s, v)
         if progress is not None and not j & 1023:

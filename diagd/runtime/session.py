@@ -11,13 +11,21 @@ for a silent bus. Events are stamped in frame time either way.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import can
 
+from diagd.dtc.status import Status
 from diagd.runtime.events import EventLog
+from diagd.runtime.ports import (
+    DiagFrames,
+    DtcChangeView,
+    DtcRecordView,
+    DtcSink,
+    OnlineDiagnoser,
+    SampleSource,
+)
 from diagd.schema import NO_FAULT, Sample, Verdict
 
 COMM_TIMEOUT_S = 0.5  # U0100: no complete sample for longer than this
@@ -51,11 +59,11 @@ class DiagSession:
     def __init__(
         self,
         *,
-        decoder: Any,
-        diagnoser: Any,
-        dtc: Any,
+        decoder: SampleSource,
+        diagnoser: OnlineDiagnoser,
+        dtc: DtcSink,
         events: EventLog | None = None,
-        tx: Any = None,
+        tx: DiagFrames | None = None,
         send: Callable[[can.Message], None] | None = None,
         on_verdict: Callable[[Sample, Verdict], None] | None = None,
         comm_timeout_s: float | None = None,
@@ -72,7 +80,7 @@ class DiagSession:
         self.on_verdict = on_verdict
         # U0100's timeout lives in the DTC table; COMM_TIMEOUT_S only if the table has none.
         if comm_timeout_s is None:
-            comm_timeout_s = getattr(dtc, "comm_timeout_s", COMM_TIMEOUT_S)
+            comm_timeout_s = dtc.comm_timeout_s
             if comm_timeout_s == float("inf"):
                 comm_timeout_s = COMM_TIMEOUT_S
         self.comm_timeout_s = comm_timeout_s
@@ -101,9 +109,9 @@ class DiagSession:
             sample = self.decoder.feed(msg)
             if sample is None:
                 return None
-            return self._on_sample(sample)
+            return self.on_sample(sample)
 
-    def _on_sample(self, sample: Sample, verdict: Verdict | None = None) -> Verdict:
+    def on_sample(self, sample: Sample, verdict: Verdict | None = None) -> Verdict:
         """One complete sample; ``verdict`` given (batch replay) means the diagnoser already
         produced it, restarts included, so only the bookkeeping after it runs here."""
         t = sample.time_s
@@ -148,10 +156,10 @@ class DiagSession:
             and self._isolated == NO_FAULT
             and self.on_verdict is None
             and self.tx is None
-            and bool(getattr(self.dtc, "quiet", False))
+            and self.dtc.quiet
         )
 
-    def _quiet_sample(self, t: float) -> None:
+    def count_quiet_sample(self, t: float) -> None:
         """Bookkeeping of a sample known to change nothing (``quiet`` held, not detected)."""
         self.last_sample_time = t
         self._last_sample_clock = t
@@ -224,7 +232,7 @@ class DiagSession:
             )
             self._rejected_reported = rejected
         if self.tx is not None and self.send is not None:
-            active = [r for r in self.dtc.records() if r.status & 0x01]
+            active = [r for r in self.dtc.records() if r.status & Status.TEST_FAILED]
             self._send(
                 self.tx.status(self.state, len(active), accepted, rejected, self.stats.samples, now)
             )
@@ -232,7 +240,7 @@ class DiagSession:
                 self._send(self._dtc_frame(r, now))
 
     # -- DTCs -------------------------------------------------------------------------------
-    def _apply(self, changes: list[Any] | None, t: float) -> None:
+    def _apply(self, changes: Sequence[DtcChangeView] | None, t: float) -> None:
         for ch in changes or ():
             rec = ch.to_dict()
             rec.pop("event")
@@ -251,7 +259,7 @@ class DiagSession:
                     )
                 )
 
-    def _dtc_frame(self, rec: Any, t: float) -> can.Message:
+    def _dtc_frame(self, rec: DtcRecordView, t: float) -> can.Message:
         return self.tx.dtc(
             rec.dtc, rec.status, rec.fault_class, rec.confidence, rec.occurrence, rec.fdc, t
         )

@@ -4,47 +4,18 @@ Keys (as persisted in the DTC store's settings table, see docs/uds.md):
 ``detection.threshold_scale`` (factor on the model file's per-channel thresholds),
 ``detection.combined_threshold``, ``detection.filter_x`` (eq. 8 constant) and
 ``isolation.threshold``. Values always apply to the model file's own settings, so a scale
-written twice does not compound. Unknown keys and out-of-range values are refused.
+written twice does not compound. Unknown keys and out-of-range values are refused: keys and
+ranges are ``diagd.diagnosis.calibration``'s, the same table the UDS DIDs are checked with.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any
 
+from diagd.diagnosis.calibration import RANGES, SettingError, check
 from diagd.diagnosis.detect import DetectorConfig
-
-KEYS = (
-    "detection.threshold_scale",
-    "detection.combined_threshold",
-    "detection.filter_x",
-    "isolation.threshold",
-)
-RANGES = {
-    "detection.threshold_scale": (0.1, 10.0),
-    "detection.combined_threshold": (1e-4, 100.0),
-    "detection.filter_x": (0.0, 0.999),
-    "isolation.threshold": (0.05, 1.0),
-}
-
-
-class SettingError(ValueError):
-    """A setting key or value is not acceptable."""
-
-
-def check(key: str, value: Any) -> float:
-    if key not in RANGES:
-        raise SettingError(f"unknown setting {key!r} (known: {', '.join(KEYS)})")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise SettingError(f"setting {key}: not a number: {value!r}") from None
-    lo, hi = RANGES[key]
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise SettingError(f"setting {key}={v} outside {lo}..{hi}")
-    return v
 
 
 class SettingsApplier:

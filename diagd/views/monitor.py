@@ -26,8 +26,9 @@ from diagd.can.dbc import (
     STATUS_ID,
     e2e_profiles,
 )
-from diagd.dtc.manager import DEFAULT_TABLE, STATUS_BIT_NAMES, decode_dtc
-from diagd.views.status_text import STATUS_ABBREV, status_short
+from diagd.dtc.status import Status
+from diagd.dtc.table import DEFAULT_TABLE, decode_dtc
+from diagd.views.status_text import status_short
 
 RESIDUAL_NAMES = ("speed", "pressure", "temperature")
 RESIDUAL_SIGNALS = ("ResSpeed", "ResPressure", "ResTemperature")
@@ -379,13 +380,11 @@ def _dtcs(p: _Page, st: MonitorState, now_s: float, width: int) -> None:
         if meaning and width - len(line) >= 24:
             line += "  " + meaning
         # testFailed: failing now (red); pending or confirmed but passing: yellow.
-        p.add(line, _RED if r.status & 0x01 else _YELLOW if r.status & 0x0C else None)
+        failing = r.status & Status.TEST_FAILED
+        remembered = r.status & (Status.PENDING_DTC | Status.CONFIRMED_DTC)
+        p.add(line, _RED if failing else _YELLOW if remembered else None)
         used |= r.status
-    legend = [
-        f"{a} {n}"
-        for i, (a, n) in enumerate(zip(STATUS_ABBREV, STATUS_BIT_NAMES, strict=True))
-        if used >> i & 1
-    ]
+    legend = [f"{b.abbrev} {b.iso_name}" for b in Status if used & b]
     for line in _wrap("bits: " + ", ".join(legend), width - 1, "  "):
         p.add(line)
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from diagd.diagnosis.metrics import fault_events
+from diagd.errors import DiagdError
 from diagd.schema import CHANNELS, FAULTS, NO_FAULT, SAMPLE_TIME_S
 
 INSTALL_HINT = "pip install 'diagd[plot]'"
@@ -53,7 +54,7 @@ LINE_COLOUR = "#222222"
 DPI = 100
 
 
-class PlotUnavailable(RuntimeError):
+class PlotUnavailable(DiagdError, RuntimeError):
     """matplotlib is not installed."""
 
 

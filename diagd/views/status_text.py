@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-# ISO 14229-1 status bit abbreviations, bit 0 first.
-STATUS_ABBREV = ("TF", "TFTOC", "PDTC", "CDTC", "TNCSLC", "TFSLC", "TNCTOC", "WIR")
+from diagd.dtc.status import status_bits
 
 
 def status_short(status: int) -> str:
-    """``0x2E`` -> ``TFTOC PDTC CDTC TFSLC``."""
-    return " ".join(a for i, a in enumerate(STATUS_ABBREV) if status >> i & 1) or "-"
+    """``0x2E`` -> ``TFTOC PDTC CDTC TFSLC`` (`Status.abbrev` of each bit set, bit 0 first)."""
+    return " ".join(b.abbrev for b in status_bits(status)) or "-"
 
 
 STATUS_LEGEND = (

@@ -13,22 +13,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from diagd.can.decoder import FrameDecoder, SampleArrays
-from diagd.can.logs import (
-    SUPPORTED_EXTENSIONS,
-    BadLine,
-    LogFileError,
-    LogFormatError,
-    LogLineError,
-    LogStats,
-    iter_log_frames,
-    iter_sample_arrays,
-    log_format,
-    parse_candump_line,
-    read_frames,
-    read_samples,
-)
-from tests.can.test_decoder import good_stream, messy_stream
+from diagd.can.arrays import SampleArrays
+from diagd.can.bulk import iter_sample_arrays, read_frames, read_samples
+from diagd.can.candump import parse_candump_line
+from diagd.can.decoder import FrameDecoder
+from diagd.can.logerrors import BadLine, LogFileError, LogFormatError, LogLineError, LogStats
+from diagd.can.logs import SUPPORTED_EXTENSIONS, iter_log_frames, log_format
+from tests.can.test_batch_decode import messy_stream
+from tests.can.test_decoder import good_stream
 
 
 def write_log(path, msgs):

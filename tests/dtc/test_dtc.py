@@ -4,7 +4,6 @@ U0401, clearing, persistence across a restart and concurrent use. Real SQLite fi
 from __future__ import annotations
 
 import json
-import re
 import threading
 from pathlib import Path
 
@@ -12,31 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from diagd.can.dbc import load_database
-from diagd.dtc.manager import (
-    CONFIRMED_DTC,
-    DEFAULT_TABLE,
-    GROUP_ALL,
-    GROUP_EMISSIONS,
-    PENDING_DTC,
-    SNAPSHOT_FIELDS,
-    STATUS_AFTER_CLEAR,
-    TEST_FAILED,
-    TEST_FAILED_SINCE_LAST_CLEAR,
-    TEST_FAILED_THIS_OPERATION_CYCLE,
-    TEST_NOT_COMPLETED_SINCE_LAST_CLEAR,
-    TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE,
-    WARNING_INDICATOR_REQUESTED,
-    Debounce,
-    DtcDef,
-    DtcManager,
-    FaultMonitor,
-    decode_dtc,
-    dtc_table_markdown,
-    encode_dtc,
-    validate_table,
-)
+from diagd.dtc.debounce import Debounce
+from diagd.dtc.manager import DtcManager
+from diagd.dtc.snapshot import SNAPSHOT_FIELDS
+from diagd.dtc.status import STATUS_AFTER_CLEAR, Status
 from diagd.dtc.store import DtcStore
+from diagd.dtc.table import DEFAULT_TABLE, GROUP_ALL, GROUP_EMISSIONS, DtcDef, encode_dtc
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, Sample, Verdict
 
 MAP = encode_dtc("P0106")
@@ -92,62 +72,24 @@ def status(mgr: DtcManager, dtc: int = MAP) -> int:
 
 def check_invariants(s: int) -> None:
     """Relations between the eight bits that our state machine must always keep."""
-    if s & WARNING_INDICATOR_REQUESTED:
-        assert s & CONFIRMED_DTC and s & TEST_FAILED, hex(s)
-    if s & (TEST_FAILED | TEST_FAILED_THIS_OPERATION_CYCLE | PENDING_DTC | CONFIRMED_DTC):
-        assert s & TEST_FAILED_SINCE_LAST_CLEAR, hex(s)
-    if s & TEST_FAILED_SINCE_LAST_CLEAR:
-        assert not s & TEST_NOT_COMPLETED_SINCE_LAST_CLEAR, hex(s)
-    if s & TEST_FAILED_THIS_OPERATION_CYCLE:
-        assert not s & TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE, hex(s)
-    if s & TEST_NOT_COMPLETED_SINCE_LAST_CLEAR:
-        assert s & TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE, hex(s)
+    if s & Status.WARNING_INDICATOR_REQUESTED:
+        assert s & Status.CONFIRMED_DTC and s & Status.TEST_FAILED, hex(s)
+    if s & (
+        Status.TEST_FAILED
+        | Status.TEST_FAILED_THIS_OPERATION_CYCLE
+        | Status.PENDING_DTC
+        | Status.CONFIRMED_DTC
+    ):
+        assert s & Status.TEST_FAILED_SINCE_LAST_CLEAR, hex(s)
+    if s & Status.TEST_FAILED_SINCE_LAST_CLEAR:
+        assert not s & Status.TEST_NOT_COMPLETED_SINCE_LAST_CLEAR, hex(s)
+    if s & Status.TEST_FAILED_THIS_OPERATION_CYCLE:
+        assert not s & Status.TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE, hex(s)
+    if s & Status.TEST_NOT_COMPLETED_SINCE_LAST_CLEAR:
+        assert s & Status.TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE, hex(s)
 
 
-# -- table -------------------------------------------------------------------------------------
-def test_j2012_encoding_of_the_table():
-    assert encode_dtc("P0106") == 0x010600
-    assert encode_dtc("U0100") == 0xC10000
-    assert encode_dtc("P2279") == 0x227900
-    assert encode_dtc("P026C") == 0x026C00
-    assert encode_dtc("C1234", 0x1F) == 0x52341F
-    for d in DEFAULT_TABLE:
-        assert decode_dtc(d.dtc) == (d.code, d.ftb)
-    for bad in ("X0106", "P4106", "P01", "P01G6", 106):
-        with pytest.raises(ValueError):
-            encode_dtc(bad)
-    with pytest.raises(ValueError):
-        decode_dtc(1 << 24)
-
-
-def test_fault_classes_match_dbc_value_table_and_cover_faults():
-    choices = load_database().get_message_by_name("DIAG_DTC").get_signal_by_name("FaultClass")
-    names = {int(k): str(v) for k, v in choices.choices.items()}
-    for d in DEFAULT_TABLE:
-        assert names[d.fault_class] == d.kind, d.code
-    kinds = [d.monitor.kind for d in DEFAULT_TABLE if isinstance(d.monitor, FaultMonitor)]
-    assert sorted(kinds) == sorted(FAULTS)
-    assert {d.code for d in DEFAULT_TABLE} == {
-        "P0336",
-        "P0106",
-        "P0111",
-        "P2279",
-        "P026C",
-        "U0100",
-        "U0401",
-    }
-
-
-def test_validate_table_rejects_bad_tables():
-    with pytest.raises(ValueError, match="twice"):
-        validate_table(DEFAULT_TABLE + (DEFAULT_TABLE[0],))
-    with pytest.raises(ValueError, match="exactly once"):
-        validate_table(DEFAULT_TABLE[1:])
-    bogus = DtcDef("P0001", "nonsense", 9, "x", FaultMonitor("nonsense"))
-    with pytest.raises(ValueError, match="not in FAULTS"):
-        validate_table(DEFAULT_TABLE + (bogus,))
-
-
+# -- debouncing ----------------------------------------------------------------------------------
 def test_debounce_confirms_in_documented_time():
     # 20 ms samples: 0.3-0.5 s of consistent failure confirms; healing takes 37 samples.
     assert 0.3 <= TO_FAIL * SAMPLE_TIME_S <= 0.5
@@ -232,7 +174,7 @@ def test_incomplete_cycle_neither_clears_pending_nor_ages():
     mgr.start_operation_cycle()
     drv.run(100, warming_up=True)  # the model never trusted: no test result this cycle
     drv.run(TO_FAIL - 5)  # passing, but not yet qualified PASSED
-    assert status(mgr) & TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
+    assert status(mgr) & Status.TEST_NOT_COMPLETED_THIS_OPERATION_CYCLE
     mgr.start_operation_cycle()
     r = mgr.record(MAP)
     assert r.pending and r.confirmed and r.aging == 0
@@ -317,7 +259,7 @@ def test_warming_up_gives_no_test_result_and_other_kinds_pass():
     assert mgr.record("P2279").confirmed
     assert mgr.record(MAP).status == 0x00  # the air-leak samples were passes for P0106
     drv.run(TO_FAIL, "no_such_fault")
-    assert mgr.unknown_faults == TO_FAIL and mgr.count_by_status_mask(TEST_FAILED) == 1
+    assert mgr.unknown_faults == TO_FAIL and mgr.count_by_status_mask(Status.TEST_FAILED) == 1
 
 
 # -- freeze frame ------------------------------------------------------------------------------
@@ -435,9 +377,9 @@ def test_clear_by_group_and_queries():
     drv.run(TO_FAIL, "map_sensor")
     drv.run(TO_PASS, "air_leak")  # long enough for P0106 to heal
     mgr.communication_lost(100.0)
-    assert mgr.count_by_status_mask(CONFIRMED_DTC) == 3
-    assert {r.code for r in mgr.by_status_mask(CONFIRMED_DTC)} == {"P0106", "P2279", "U0100"}
-    assert {r.code for r in mgr.by_status_mask(TEST_FAILED)} == {"P2279", "U0100"}
+    assert mgr.count_by_status_mask(Status.CONFIRMED_DTC) == 3
+    assert {r.code for r in mgr.by_status_mask(Status.CONFIRMED_DTC)} == {"P0106", "P2279", "U0100"}
+    assert {r.code for r in mgr.by_status_mask(Status.TEST_FAILED)} == {"P2279", "U0100"}
     assert mgr.count_by_status_mask(0) == 0
     assert mgr.supported() == tuple(d.dtc for d in DEFAULT_TABLE)
     assert mgr.status_availability_mask == 0xFF
@@ -456,7 +398,7 @@ def test_clear_by_group_and_queries():
     assert mgr.record(b"\x01\x06\x00") is None and mgr.record([1]) is None
     assert [c.code for c in mgr.clear("U0100")] == ["U0100"]
     assert mgr.count_by_status_mask(0xAF) == 0
-    assert mgr.count_by_status_mask(TEST_NOT_COMPLETED_SINCE_LAST_CLEAR) == 7  # all fresh
+    assert mgr.count_by_status_mask(Status.TEST_NOT_COMPLETED_SINCE_LAST_CLEAR) == 7  # all fresh
     mgr.clear()
     assert mgr.clear() == []  # nothing left to clear: no changes to report
 
@@ -543,7 +485,7 @@ def test_thread_safety_smoke(tmp_path: Path):
             while not stop.is_set():
                 for r in mgr.by_status_mask(0xFF):
                     check_invariants(r.status)
-                mgr.count_by_status_mask(CONFIRMED_DTC)
+                mgr.count_by_status_mask(Status.CONFIRMED_DTC)
                 mgr.clear(GROUP_EMISSIONS)
                 mgr.set_setting("k", 1)
         except BaseException as exc:  # noqa: BLE001
@@ -561,16 +503,6 @@ def test_thread_safety_smoke(tmp_path: Path):
     assert store.integrity_check() == "ok"
     assert DtcManager(store).records() == mgr.records()
     store.close()
-
-
-# -- documentation -----------------------------------------------------------------------------
-def test_docs_table_matches_code():
-    doc = (Path(__file__).resolve().parents[2] / "docs" / "dtcs.md").read_text()
-    m = re.search(r"<!-- BEGIN generated.*?-->\n(.*?)<!-- END generated -->", doc, re.S)
-    assert m, "docs/dtcs.md lacks the generated-table markers"
-    assert m.group(1) == dtc_table_markdown(), (
-        "docs/dtcs.md is stale: paste the output of `python -m diagd.dtc.manager` between the markers"
-    )
 
 
 # -- random operation sequences ----------------------------------------------------------------

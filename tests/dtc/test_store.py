@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from diagd.dtc.manager import DEFAULT_TABLE, DtcManager
+from diagd.dtc.manager import DtcManager
 from diagd.dtc.store import (
     APPLICATION_ID,
     SCHEMA_VERSION,
@@ -27,6 +27,7 @@ from diagd.dtc.store import (
     default_store_path,
     move_aside,
 )
+from diagd.dtc.table import DEFAULT_TABLE
 
 DTCS = [d.dtc for d in DEFAULT_TABLE]
 

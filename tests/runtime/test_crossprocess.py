@@ -107,7 +107,7 @@ def test_two_processes_over_udp_multicast_then_sigterm(tmp_path):
     store = DtcStore(store_path)
     try:
         stored = store.load_dtcs()
-        from diagd.dtc.manager import encode_dtc
+        from diagd.dtc.table import encode_dtc
 
         assert stored[encode_dtc("P0106")].status & 0x08
         assert store.integrity_check() == "ok"
@@ -122,8 +122,8 @@ def test_uds_client_reads_and_clears_the_daemons_dtcs_and_writes_with_the_key(tm
     from udsoncan.exceptions import NegativeResponseException
 
     from diagd.can.busconfig import open_bus, resolve_bus_config
-    from diagd.dtc.manager import encode_dtc
-    from diagd.uds.server import UdsTester
+    from diagd.dtc.table import encode_dtc
+    from diagd.uds.tester import UdsTester
 
     env, group = _bus_env()
     secret = tmp_path / "secret"

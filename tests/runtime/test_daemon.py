@@ -100,7 +100,7 @@ def test_paper_scenario_live_sets_exactly_the_five_dtcs(diagnoser, tmp_path):
             d = db.decode_message(DTC_ID, m.data)
             seen[d["DTC"]] = d
     tester.shutdown()
-    from diagd.dtc.manager import decode_dtc
+    from diagd.dtc.table import decode_dtc
 
     codes_on_bus = {decode_dtc(dtc)[0] for dtc, d in seen.items() if d["DTCStatus"] & 0x08}
     assert codes_on_bus == FAULT_CODES

@@ -21,8 +21,10 @@ from udsoncan.exceptions import NegativeResponseException
 
 from diagd.can.busconfig import open_bus, resolve_bus_config
 from diagd.dtc.store import DtcStore
+from diagd.uds.codecs import SNAPSHOT_DID_OF_FIELD
+from diagd.uds.config import UdsConfig
 from diagd.uds.security import SecurityConfig
-from diagd.uds.server import SNAPSHOT_DID_OF_FIELD, UdsConfig, UdsTester
+from diagd.uds.tester import UdsTester
 
 SECRET = b"multicast-secret-42"
 HERE = Path(__file__).resolve().parent

@@ -18,18 +18,18 @@ from hypothesis import strategies as st
 
 from diagd.dtc.manager import DtcManager
 from diagd.schema import NO_FAULT
-from diagd.uds.security import SecurityConfig
-from diagd.uds.server import (
+from diagd.uds.config import UdsConfig
+from diagd.uds.constants import (
     FUNCTIONAL_SUPPRESSED_NRCS,
     NRC_GENERAL_REJECT,
     NRC_NAMES,
     NRC_RESPONSE_PENDING,
     SUBFUNCTION_SERVICES,
-    UdsConfig,
-    UdsHandler,
-    UdsServer,
-    UdsTester,
 )
+from diagd.uds.handler import UdsHandler
+from diagd.uds.security import SecurityConfig
+from diagd.uds.server import UdsServer
+from diagd.uds.tester import UdsTester
 from tests.uds.test_uds import SECRET, drive, paper_like_memory, verdict
 
 KNOWN_SIDS = [0x01, 0x03, 0x04, 0x07, 0x10, 0x14, 0x19, 0x22, 0x27, 0x2E, 0x3E]

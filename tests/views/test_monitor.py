@@ -21,7 +21,7 @@ import pytest
 from diagd.can.dbc import AIRPATH_ID, DTC_ID, RESIDUALS_ID, load_database
 from diagd.can.txframes import TxEncoder
 from diagd.cli import main
-from diagd.dtc.manager import encode_dtc
+from diagd.dtc.table import encode_dtc
 from diagd.views.monitor import BAR_WIDTH, BusMonitor, Thresholds, render, residual_bar
 from virtual_ecu.frames import messages
 from virtual_ecu.scenario import Scenario

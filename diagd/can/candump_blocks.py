@@ -1,0 +1,238 @@
+"""candump ``-L`` text in blocks of whole lines, parsed with numpy where the lines allow.
+
+Runs of lines with one layout (same length, punctuation, channel, decimal point) are parsed
+byte class by byte class, accepting exactly what :data:`diagd.can.candump.FAST_RE` accepts
+(proven equal to the line-by-line parser in the tests); every other line goes through the
+careful per-line parser (:func:`diagd.can.candump.parse_record`), which names what is wrong.
+A block gives its frames as :class:`diagd.can.arrays.FrameArrays` and its bad lines, in line
+order (:class:`Block`).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagd.can.arrays import FrameArrays
+from diagd.can.candump import FAST_RE, CandumpRecord, LineProblem, parse_record
+from diagd.can.checks import FLAG_EXTENDED
+from diagd.can.logerrors import BadLine, shown_text
+
+# Byte classes and hex values for the vectorized parser.
+_HEX_VALUE = np.full(256, -1, dtype=np.int16)
+for _k, _c in enumerate(b"0123456789abcdef"):
+    _HEX_VALUE[_c] = _k
+for _k, _c in enumerate(b"ABCDEF", 10):
+    _HEX_VALUE[_c] = _k
+_IS_RT = np.zeros(256, dtype=bool)
+_IS_RT[np.frombuffer(b"RrTt", np.uint8)] = True
+_MIN_GROUP = 16  # lines of one length below this go the per-line way
+_MAX_TEMPLATES = 4  # layouts tried per line length
+BLOCK_BYTES = 1 << 20
+
+
+def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Parse same-length lines laid out exactly like ``template`` (a ``FAST_RE`` match).
+
+    ``rows`` is a (k, L) uint8 array of the lines. Returns which rows follow the template
+    byte for byte (same punctuation, channel and timestamp decimal point; digits where it has
+    digits, hex where it has hex) and their fields. The rest go the per-line way, so this is
+    only ever a faster route to what ``FAST_RE`` would accept.
+    """
+    line = template.string.encode("ascii")
+    L = len(line)
+    t0, t1 = template.span(1)
+    std = template.group(3) is not None
+    i0, i1 = template.span(3 if std else 4)
+    d0, d1 = template.span(5)
+    rt = template.start(6) if template.group(6) is not None else -1
+    variable = np.zeros(L, dtype=bool)
+    ts_cols = np.array([c for c in range(t0, t1) if line[c] != 0x2E], dtype=np.int64)
+    variable[ts_cols] = True
+    variable[i0:i1] = True
+    variable[d0:d1] = True
+    if rt >= 0:
+        variable[rt] = True
+    fixed = np.flatnonzero(~variable)
+    ok = (rows[:, fixed] == np.frombuffer(line, np.uint8)[fixed]).all(axis=1)
+    digits = rows[:, ts_cols] - np.uint8(0x30)  # bytes below '0' wrap above 9
+    ok &= digits.max(axis=1) <= 9
+    # timestamp: all digits as one integer, then / 10**decimals; both exact below 2**53, so the
+    # quotient is the correctly rounded value, the same double as float(text)
+    weights = 10 ** np.arange(len(ts_cols) - 1, -1, -1, dtype=np.int64)
+    scaled = digits.astype(np.int64) @ weights
+    ok &= scaled < 2**53
+    id_hex = np.take(_HEX_VALUE, rows[:, i0:i1])
+    ok &= id_hex.min(axis=1) >= 0
+    ok &= (rows[:, i0] <= 0x37) if std else (rows[:, i0] <= 0x31)  # '7' / '1', as FAST_RE
+    nbytes = (d1 - d0) // 2
+    if nbytes:
+        data_hex = np.take(_HEX_VALUE, rows[:, d0:d1])
+        ok &= data_hex.min(axis=1) >= 0
+    if rt >= 0:
+        ok &= _IS_RT[rows[:, rt]]
+    k = int(np.count_nonzero(ok))
+    decimals = (t1 - 1 - line.index(b".", t0, t1)) if b"." in line[t0:t1] else 0
+    ts = scaled[ok].astype(np.float64) / 10.0**decimals
+    ids = id_hex[ok] @ (16 ** np.arange(i1 - i0 - 1, -1, -1, dtype=np.int64))
+    data = np.zeros((k, 8), dtype=np.uint8)
+    if nbytes:
+        dv = data_hex[ok].reshape(k, nbytes, 2)
+        data[:, :nbytes] = dv[:, :, 0] * 16 + dv[:, :, 1]
+    return ok, {
+        "rx": (rows[ok, rt] | 0x20) == 0x72 if rt >= 0 else np.ones(k, dtype=bool),  # r/R
+        "ts": ts,
+        "ids": ids,
+        "flags": np.full(k, 0 if std else FLAG_EXTENDED, dtype=np.int64),
+        "lengths": np.full(k, nbytes, dtype=np.int64),
+        "data": data,
+    }
+
+
+def _ts_digits_ok(template: re.Match) -> bool:
+    # digits must fit an int64 (and the value 2**53, checked per row)
+    return len(template.group(1).replace(".", "")) <= 18
+
+
+@dataclass(slots=True)
+class Block:
+    """What one block of lines holds, in line order."""
+
+    frames: FrameArrays
+    bad: list[BadLine]  # in line order
+    # for the can.Message view: per frame, the careful parser's record (None where the
+    # vectorized route parsed it), and for those the channel and the R/T suffix
+    records: list[CandumpRecord | None]
+    channels: list[str]
+    rx: list[bool]
+    lines: int = 0
+    skipped: int = 0
+    vectorized: int = 0
+
+
+def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index: int) -> Block:
+    """All frames and bad lines of a block of whole lines (``line_no0``: its first line)."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    ends = np.flatnonzero(a == 0x0A)
+    if a.shape[0] and a[-1] != 0x0A:
+        ends = np.append(ends, a.shape[0])
+    n = ends.shape[0]
+    starts = np.empty(n, dtype=np.int64)
+    if n:
+        starts[0] = 0
+        starts[1:] = ends[:-1] + 1
+    cr = np.zeros(n, dtype=bool)
+    nonempty = ends > starts
+    cr[nonempty] = a[ends[nonempty] - 1] == 0x0D
+    stops = ends - cr
+    lens = stops - starts
+    done = np.zeros(n, dtype=bool)
+    ts = np.zeros(n, dtype=np.float64)
+    ids = np.zeros(n, dtype=np.int64)
+    flags = np.zeros(n, dtype=np.int64)
+    lengths = np.zeros(n, dtype=np.int64)
+    data = np.zeros((n, 8), dtype=np.uint8)
+    channel_of: dict[int, str] = {}  # row -> channel, vectorized rows
+    rx = np.ones(n, dtype=bool)
+    vectorized = 0
+    fast = FAST_RE.fullmatch
+    values, counts = np.unique(lens, return_counts=True)
+    for L in values[(counts >= _MIN_GROUP) & (values >= 10)].tolist():
+        rows_idx = np.flatnonzero(lens == L)
+        # row gather through a sliding window: one L-byte copy per line, no index matrix
+        rows = np.lib.stride_tricks.sliding_window_view(a, L)[starts[rows_idx]]
+        for _ in range(_MAX_TEMPLATES):
+            if rows_idx.shape[0] < _MIN_GROUP:
+                break
+            template = None
+            for j in range(min(8, rows_idx.shape[0])):
+                m = fast(rows[j].tobytes().decode("ascii", "replace"))
+                if m is not None and _ts_digits_ok(m):
+                    template = m
+                    break
+            if template is None:
+                break
+            ok, f = _parse_fixed(rows, template)
+            hit = rows_idx[ok]
+            vectorized += hit.shape[0]
+            done[hit] = True
+            channel_of.update(dict.fromkeys(hit.tolist(), template.group(2)))
+            if template.group(6) is not None:
+                rx[hit] = f["rx"]
+            ts[hit] = f["ts"]
+            ids[hit] = f["ids"]
+            flags[hit] = f["flags"]
+            lengths[hit] = f["lengths"]
+            data[hit] = f["data"]
+            if ok.all():
+                break
+            rest = ~ok
+            rest[: j + 1] = False  # rows up to the template: failed FAST_RE, or the template
+            # row itself, parsed or left to the per-line parser (so each round makes progress)
+            rows_idx, rows = rows_idx[rest], rows[rest]
+    keep = done.copy()
+    skipped = 0
+    bad: list[BadLine] = []
+    recs: dict[int, CandumpRecord] = {}
+    for i in np.flatnonzero(~done).tolist():
+        line = buf[starts[i] : stops[i]].decode("utf-8", errors)
+        try:
+            rec = parse_record(line)
+        except LineProblem as exc:
+            bad.append(BadLine(name, line_no0 + i, shown_text(line), str(exc), exc.code))
+            continue
+        if rec is None:
+            skipped += 1
+            continue
+        keep[i] = True
+        recs[i] = rec
+        ts[i] = rec.timestamp
+        ids[i] = rec.frame_id
+        flags[i] = rec.flags
+        lengths[i] = len(rec.data)
+        d = rec.data[:8]
+        data[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+    idx = np.flatnonzero(keep)
+    rows = idx.tolist()
+    frames = FrameArrays(
+        frame_id=ids[idx],
+        data=data[idx],
+        length=lengths[idx],
+        flags=flags[idx],
+        time_s=ts[idx],
+        line_no=idx + line_no0,
+        source=np.full(idx.shape[0], source_index, dtype=np.int64),
+    )
+    block = Block(
+        frames=frames,
+        bad=bad,
+        records=[recs.get(i) for i in rows],
+        channels=[channel_of.get(i, "") for i in rows],
+        rx=rx[idx].tolist(),
+    )
+    block.lines, block.skipped, block.vectorized = n, skipped, vectorized
+    return block
+
+
+def byte_blocks(read: Callable[[int], bytes]) -> Iterator[bytes]:
+    """Whole-line blocks from ``read(n)`` until it gives nothing (the last may lack a newline)."""
+    rest = b""
+    while True:
+        chunk = read(BLOCK_BYTES)
+        if not chunk:
+            if rest:
+                yield rest
+            return
+        chunk = rest + chunk
+        cut = chunk.rfind(b"\n") + 1
+        if cut == 0:
+            rest = chunk
+            continue
+        rest = chunk[cut:]
+        yield chunk[:cut]
+
+
+__all__ = ["BLOCK_BYTES", "Block", "byte_blocks", "parse_block"]
