@@ -76,7 +76,7 @@ def main() -> int:
         from diagd.can.decoder import FrameDecoder
         from diagd.cli.replay import register  # noqa: F401  (import cost outside timing)
         from diagd.dtc.manager import DtcManager
-        from diagd.runtime.replay import replay_batch
+        from diagd.runtime.bulk_replay import replay_batch
         from diagd.runtime.session import DiagSession
         from diagd.runtime.trace import TraceWriter
 

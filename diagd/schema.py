@@ -40,6 +40,13 @@ TRACE_COLUMNS: tuple[str, ...] = (
     "fault",
     "confidence",
 )
+# Columns after TRACE_COLUMNS (added later, so older readers that take the first nine still
+# work): seconds since the log's first frame (the truth CSV's base) and the filtered residuals
+# in physical units (rpm, kPa, K).
+TRACE_EXTRA_COLUMNS: tuple[str, ...] = ("elapsed_s", "res_speed_rpm", "res_map_kpa", "res_mat_k")
+TRACE_HEADER: tuple[str, ...] = TRACE_COLUMNS + TRACE_EXTRA_COLUMNS
+# Physical unit of each residual channel (CHANNELS order): a temperature difference is in K.
+RESIDUAL_UNITS: tuple[str, ...] = ("rpm", "kPa", "K")
 
 SAMPLE_TIME_S = 0.02
 

@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from diagd import __version__
+from diagd.cli.options import HelpFormatter, Parser, exit_codes
 from diagd.errors import DiagdError
 
 # Subcommand modules, in the order --help lists them.
@@ -21,7 +22,7 @@ SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor")
 def build_parser() -> argparse.ArgumentParser:
     from diagd.cli import live
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="diagd",
         description=(
             "Engine air-path fault diagnosis on the CAN bus. Without a subcommand, diagd runs as a "
@@ -29,8 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
             "independent RBF engine model, detects and isolates faults, keeps DTCs and answers UDS."
         ),
         epilog=live.LIVE_EPILOG
+        + "\n"
+        + exit_codes()
         + "\nStart with `diagd demo` (no setup needed). `diagd SUBCOMMAND --help` for details.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"diagd {__version__}")
     live.add_arguments(parser)
@@ -53,7 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
+        print("diagd: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `diagd ... | head`: the reader left; nothing to report, and no error on exit.
+        _silence_stdout()
+        return 0
     except DiagdError as exc:
         # Every error diagd raises on purpose ends here, once: one line, exit 2.
         print(f"diagd: error: {exc}", file=sys.stderr)
@@ -63,6 +71,15 @@ def main(argv: list[str] | None = None) -> int:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
         print(f"diagd: error: cannot use{where}: {exc.strerror or exc}", file=sys.stderr)
         return 1
+
+
+def _silence_stdout() -> None:
+    import os
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from diagd.cli.options import HelpFormatter
+
 EPILOG = """\
 What happens: the virtual ECU runs the paper's scenario (6000 samples of 20 ms: five faults in
 turn, Table 1 of the paper) on python-can's in-process virtual bus; diagd decodes every frame,
@@ -26,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run the virtual ECU and the daemon together on an embedded bus (start here)",
         description="Run the paper's fault scenario end to end, faster than real time.",
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument(
         "--scenario", default="paper", help="built-in name or TOML file (default: paper)"

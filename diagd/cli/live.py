@@ -10,6 +10,7 @@ from typing import Any
 
 from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
 from diagd.can.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID, DbcError, load_database
+from diagd.cli.options import add_bus_options, add_duration, bus_args
 from diagd.runtime.settings import SettingsApplier
 
 LIVE_EPILOG = """\
@@ -21,15 +22,7 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    bus = parser.add_argument_group(
-        "bus (python-can; also CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE and ~/.canrc)"
-    )
-    bus.add_argument("--interface", "-i", help="python-can interface (default: socketcan)")
-    bus.add_argument("--channel", "-c", help="channel (default: vcan0 for socketcan)")
-    bus.add_argument("--bitrate", type=int, help="bit rate in bit/s, for interfaces that set it")
-    bus.add_argument(
-        "--port", type=int, help="udp_multicast port (default 43113; give each bench its own)"
-    )
+    add_bus_options(parser)
     live = parser.add_argument_group("daemon")
     live.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
     live.add_argument("--model", type=Path, help="model file (default: the shipped model)")
@@ -60,13 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="SecurityAccess secret (>= 8 bytes, file contents); without it 0x27 and writes "
         "(0x2E) are refused. Also $DIAGD_UDS_SECRET",
     )
+    add_duration(live, "until SIGINT/SIGTERM (scripted runs: stop after S seconds)")
     live.add_argument(
-        "--max-runtime",
-        type=float,
-        metavar="S",
-        help="stop by itself after S seconds (scripted runs); default: until SIGINT/SIGTERM",
+        "-q", "--quiet", action="store_true", help="print only errors, not each DTC change"
     )
-    live.add_argument("--quiet", "-q", action="store_true", help="print only errors")
 
 
 def _can_id(text: str) -> int:
@@ -145,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from diagd.runtime.events import EventLog
 
     try:
-        cfg = resolve_bus_config(args.interface, args.channel, args.bitrate, port=args.port)
+        cfg = resolve_bus_config(**bus_args(args))
     except BusOpenError as exc:
         return _err(str(exc))
     parts = build_components(args)
@@ -209,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     try:
-        daemon.run(duration_s=args.max_runtime)
+        daemon.run(duration_s=args.duration)
     finally:
         if uds is not None:
             uds.stop()

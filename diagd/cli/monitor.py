@@ -20,6 +20,8 @@ from typing import TextIO
 
 import can
 
+from diagd.cli.options import HelpFormatter, add_bus_options, add_duration, bus_args
+
 BUS_ERROR_BACKOFF_S = 0.5  # between receive attempts while the bus raises errors
 REFRESH_S = 0.25  # 4 redraws a second: readable, and cheap next to 150 frames/s
 ONCE_DEFAULT_S = 2.0  # long enough to catch a DIAG_Status heartbeat (1/s)
@@ -48,13 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "--once, it listens quietly and prints one plain snapshot at the end."
         ),
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
-    bus = p.add_argument_group("bus (python-can; also CAN_INTERFACE/CAN_CHANNEL and ~/.canrc)")
-    bus.add_argument("--interface", "-i", help="python-can interface (default: socketcan)")
-    bus.add_argument("--channel", "-c", help="channel (default: vcan0 for socketcan)")
-    bus.add_argument("--bitrate", type=int, help="bit rate in bit/s, for interfaces that set it")
-    bus.add_argument("--port", type=int, help="udp_multicast port (default 43113)")
+    add_bus_options(p, suppress=True)
     p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
     p.add_argument("--model", type=Path, help="model file for the thresholds (default: shipped)")
     p.add_argument(
@@ -62,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help=f"listen --duration seconds (default {ONCE_DEFAULT_S:g}), print one snapshot, exit",
     )
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    add_duration(p, "until Ctrl-C")
     p.add_argument("--no-color", action="store_true", help="no ANSI colours (also NO_COLOR)")
     p.set_defaults(func=run)
 
@@ -162,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     if thresholds is None and args.model is not None:
         return _err(why)
     try:
-        cfg = resolve_bus_config(args.interface, args.channel, args.bitrate, port=args.port)
+        cfg = resolve_bus_config(**bus_args(args))
         bus = open_bus(cfg)
     except BusOpenError as exc:
         return _err(str(exc))

@@ -7,7 +7,9 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
+from diagd.cli.options import HelpFormatter, exit_codes
 from diagd.dtc.status import STATUS_REPORTED, status_names
 from diagd.views.status_text import STATUS_LEGEND, status_short
 
@@ -19,7 +21,13 @@ examples:
 
 Formats: candump -L (.log, or '-' for stdin), parsed line by line; .asc .blf .csv .trc .mf4 .db
 (and .gz) through python-can. Replay keeps DTCs in memory unless --store is given.
-"""
+
+Several logs, or one log whose time stamps go back (`cat a.log b.log`), are several drives:
+each file and each backward jump starts a new operation cycle (the model restarts from the
+measurements, the DTC memory carries over, one line on stderr says where). Bulk (the default
+for files) and --stream give the same DTCs, trace and events.
+
+""" + exit_codes()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,12 +36,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="diagnose recorded CAN logs (candump -L and python-can formats)",
         description="Run the full diagnosis (decoder, model, detector, classifier, DTCs) on logs.",
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("logs", nargs="+", metavar="LOG", help="log file(s), or - for standard input")
     p.add_argument("--trace", help="write one CSV row per sample here ('-': stdout)")
     p.add_argument("--events", help="append events as JSON lines here ('-': stdout)")
     p.add_argument("--strict", action="store_true", help="stop at the first bad line, exit 2")
+    p.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="a file that is not a CAN log is a warning, not an error: go on with the others",
+    )
     p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
     p.add_argument("--model", type=Path, help="model file (default: the shipped model)")
     p.add_argument("--store", type=Path, help="persist DTCs to this SQLite file (default: memory)")
@@ -44,45 +57,62 @@ def register(sub: argparse._SubParsersAction) -> None:
         "processed in bulk, same results, several times faster)",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    p.add_argument("--quiet", "-q", action="store_true", help="no summary, only errors")
+    p.add_argument("-q", "--quiet", action="store_true", help="no summary, only errors")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from diagd.can.logerrors import LogError, LogLineError
     from diagd.cli.live import build_components, make_session
+    from diagd.runtime.bulk_replay import replay_batch
     from diagd.runtime.events import EventLog
-    from diagd.runtime.replay import replay, replay_batch
+    from diagd.runtime.replay import ReplayInterrupted, replay
     from diagd.runtime.trace import TraceWriter
     from diagd.views.progress import Progress
 
     parts = build_components(args, store_default=False)
+    spans = parts["diagnoser"].model.scaling_.y_span
+    trace = TraceWriter(args.trace, spans=spans) if args.trace else None
     events = EventLog(args.events)
-    trace = TraceWriter(args.trace) if args.trace else None
     session = make_session(parts, events)
     parts["dtc"].start_operation_cycle()
     t0 = time.perf_counter()
     rc = 0
+    summary = None
+
+    def on_cycle(info: dict[str, Any]) -> None:
+        if not args.quiet:
+            print(
+                f"diagd: {info['file']}: new operation cycle at {info['time_s']:.6f} s "
+                f"({info['reason']}; model restarted, DTC memory kept)",
+                file=sys.stderr,
+            )
+
     try:
         bulk = not args.stream and "-" not in args.logs
         with Progress(
             None, "replay", unit="frames", enabled=None if not args.quiet else False
         ) as bar:
+            kw = dict(trace=trace, strict=args.strict, on_cycle=on_cycle)
             if bulk:
-                summary = replay_batch(
-                    args.logs, session, trace=trace, strict=args.strict, progress=bar
-                )
+                summary = replay_batch(args.logs, session, progress=bar, **kw)
             else:
-                summary = replay(
-                    args.logs, session, trace=trace, strict=args.strict, progress=bar.update
-                )
+                summary = replay(args.logs, session, progress=bar.update, **kw)
     except LogLineError as exc:
-        print(f"diagd replay: {exc}", file=sys.stderr)
+        print(f"diagd: error: {exc}", file=sys.stderr)
         rc = 2
-        summary = None
     except LogError as exc:
-        print(f"diagd replay: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"diagd: error: {exc}", file=sys.stderr)
+        rc = 2
+    except ReplayInterrupted as exc:
+        s = exc.summary
+        kept = f"; trace {args.trace} holds all {trace.rows} rows" if trace is not None else ""
+        print(
+            f"diagd: interrupted after {s.frames} frames ({s.samples} samples diagnosed){kept}"
+            f"; DTC memory {'saved' if parts['store'] is not None else 'in memory only'}",
+            file=sys.stderr,
+        )
+        rc = 130
     finally:
         if trace is not None:
             trace.close()
@@ -92,16 +122,19 @@ def run(args: argparse.Namespace) -> int:
         events.close()
     if summary is None:
         return rc
+    problem = _input_problem(summary, parts["db"], keep_going=args.keep_going)
+    if problem:
+        print(f"diagd: error: {problem}", file=sys.stderr)
+        return 2
     wall = time.perf_counter() - t0
-    records = [
-        r for r in parts["dtc"].records() if r.status & STATUS_REPORTED
-    ]  # pending/confirmed/failed-since
+    records = [r for r in parts["dtc"].records() if r.status & STATUS_REPORTED]
     if args.json:
         out = {
             "files": summary.files,
             "frames": summary.frames,
             "samples": summary.samples,
             "bad_lines": summary.bad_lines,
+            "cycles": 1 + len(summary.cycles),
             "decoder": summary.decoder,
             "wall_s": round(wall, 3),
             "dtcs": [
@@ -120,12 +153,47 @@ def run(args: argparse.Namespace) -> int:
     return rc
 
 
+def _input_problem(summary, db, *, keep_going: bool) -> str | None:
+    """Why the input cannot be diagnosed (one line), or None. A file with bad lines and no
+    frame at all is not a CAN log; logs without one complete sample hold no engine frames."""
+    for fs in summary.per_file:
+        if fs.frames == 0 and fs.bad_lines:
+            msg = (
+                f"{fs.path}: not a CAN log (no frame read; {fs.bad_lines} unreadable "
+                f"record(s), from {fs.first_bad} on; logs are candump -L text or a python-can "
+                "format: .asc .blf .csv .trc .mf4 .db)"
+            )
+            if not keep_going:
+                return msg
+            print(f"diagd: warning: {msg}; going on (--keep-going)", file=sys.stderr)
+    if summary.samples:
+        return None
+    from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
+
+    want = ", ".join(
+        f"{db.get_message_by_frame_id(i).name} (0x{i:03X})" for i in (AIRPATH_ID, ACTUATION_ID)
+    )
+    if not summary.frames:
+        held = "no frames at all"
+    else:
+        top = summary.frame_ids.most_common(8)
+        held = f"{summary.frames} frames with IDs " + ", ".join(f"0x{i:X}" for i, _ in top)
+        if len(summary.frame_ids) > len(top):
+            held += f" and {len(summary.frame_ids) - len(top)} more"
+    return (
+        f"no complete engine sample in {', '.join(summary.files)}: it holds {held}; the DBC "
+        f"expects {want} (wrong DBC (--dbc), wrong bus, or wrong file?)"
+    )
+
+
 def _print_summary(summary, records, wall: float) -> None:
     dec = summary.decoder
     rate = summary.frames / wall if wall > 0 else float("inf")
+    cycles = 1 + len(summary.cycles)
     print(
         f"replayed {summary.frames} frames ({summary.samples} samples) from "
-        f"{len(summary.files)} file(s) in {wall:.2f} s ({rate:,.0f} frames/s)"
+        f"{len(summary.files)} file(s), {cycles} operation cycle(s), in {wall:.2f} s "
+        f"({rate:,.0f} frames/s)"
     )
     print(
         f"frames accepted {dec.get('accepted', 0)}, rejected {dec.get('rejected', 0)}, "

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from diagd.cli.options import HelpFormatter
 from diagd.errors import DiagdError
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRACE_COLUMNS
 
@@ -55,6 +56,7 @@ class Trace:
     detected: np.ndarray  # bool (N,)
     fault: np.ndarray  # object (N,)
     confidence: np.ndarray  # (N,)
+    elapsed_s: np.ndarray  # (N,) s since the log's first frame (the truth CSV's base)
 
     def __len__(self) -> int:
         return len(self.sample)
@@ -73,6 +75,7 @@ def read_trace(path: str | Path) -> Trace:
         raise ReportInputError(f"cannot read trace file {p}: {exc.strerror or exc}") from None
     valid_faults = {*FAULTS, NO_FAULT}
     cols: list[list] = [[] for _ in TRACE_COLUMNS]
+    elapsed: list[float] = []
     with fh:
         reader = csv.reader(fh)
         try:
@@ -80,7 +83,9 @@ def read_trace(path: str | Path) -> Trace:
             if header is None:
                 raise ReportInputError(f"trace file {p} is empty (want a diagd --trace CSV)")
             got = tuple(h.strip() for h in header)
-            if got != TRACE_COLUMNS:
+            ncols = len(got)  # traces from before elapsed_s and the physical columns: nine
+            el_col = got.index("elapsed_s") if "elapsed_s" in got else None
+            if got[: len(TRACE_COLUMNS)] != TRACE_COLUMNS:
                 missing = [c for c in TRACE_COLUMNS if c not in got]
                 what = f"missing {', '.join(missing)}" if missing else "columns out of order"
                 raise ReportInputError(
@@ -90,10 +95,8 @@ def read_trace(path: str | Path) -> Trace:
             for line, row in enumerate(reader, start=2):
                 if not row:
                     continue
-                if len(row) != len(TRACE_COLUMNS):
-                    raise ReportInputError(
-                        f"{p}:{line}: expected {len(TRACE_COLUMNS)} columns, got {len(row)}"
-                    )
+                if len(row) != ncols:
+                    raise ReportInputError(f"{p}:{line}: expected {ncols} columns, got {len(row)}")
                 try:
                     vals = (
                         int(row[0]),
@@ -116,6 +119,11 @@ def read_trace(path: str | Path) -> Trace:
                     raise ReportInputError(f"{p}:{line}: detected must be 0 or 1")
                 for c, v in zip(cols, vals, strict=True):
                     c.append(v)
+                if el_col is not None:
+                    try:
+                        elapsed.append(float(row[el_col]))
+                    except ValueError:
+                        raise ReportInputError(f"{p}:{line}: elapsed_s is not a number") from None
         except (csv.Error, UnicodeDecodeError) as exc:
             raise ReportInputError(f"{p}: not a readable CSV file ({exc})") from None
     if not cols[0]:
@@ -133,6 +141,7 @@ def read_trace(path: str | Path) -> Trace:
         detected=np.array(cols[6], dtype=bool),
         fault=np.array(cols[7], dtype=object),
         confidence=np.array(cols[8]),
+        elapsed_s=np.array(elapsed) if elapsed else np.array(cols[1]) - cols[1][0],
     )
 
 
@@ -213,7 +222,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Needs matplotlib: pip install 'diagd[plot]'."
         ),
         epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument(
         "trace", type=Path, metavar="TRACE.csv", help="a --trace CSV (diagd replay/demo)"

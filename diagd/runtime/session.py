@@ -47,6 +47,7 @@ class SessionStats:
     samples: int = 0  # samples diagnosed
     tx_errors: int = 0  # DIAG frames the bus refused (dropped, counted)
     frames_seen: int = 0  # frames handed to on_frame
+    cycles: int = 1  # operation cycles (a new log file or time going back starts one)
 
 
 class DiagSession:
@@ -100,10 +101,33 @@ class DiagSession:
         self.last_verdict: Verdict | None = None
         self.last_sample: Sample | None = None
 
+    # -- operation cycles ---------------------------------------------------------------------
+    def start_cycle(self, t: float, *, reason: str, **fields: object) -> None:
+        """A new operation cycle at frame time ``t`` (s): the next log file, or time stamps that
+        went back (two recordings in one file). The model and the decoder restart from the
+        next measurements, the timers start afresh, the DTC memory carries over (its
+        per-cycle bits roll over, as at an ignition cycle). Emits ``operation_cycle``."""
+        with self.lock:
+            self.diagnoser.reset()
+            self.decoder.reset()
+            self.last_sample_time = None
+            self._last_sample_clock = None
+            self.comm_lost = False
+            self._next_period = None
+            self._detected = False
+            self._isolated = NO_FAULT
+            self.state = "starting"
+            self.stats.cycles += 1
+            self.events.set_origin(t)
+            self.events.emit("operation_cycle", t, reason=reason, cycle=self.stats.cycles, **fields)
+            self._apply(self.dtc.start_operation_cycle(t), t)
+
     # -- frames -----------------------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> Verdict | None:
         with self.lock:
             self.stats.frames_seen += 1
+            if self.events.origin_s is None:
+                self.events.set_origin(msg.timestamp)
             if self.clock is None:
                 self.tick(msg.timestamp)
             sample = self.decoder.feed(msg)

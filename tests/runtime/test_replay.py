@@ -14,11 +14,12 @@ import pytest
 from diagd.can.decoder import FrameDecoder
 from diagd.diagnosis.pipeline import Diagnoser
 from diagd.dtc.manager import DtcManager
+from diagd.runtime.bulk_replay import replay_batch
 from diagd.runtime.events import EventLog
-from diagd.runtime.replay import replay, replay_batch
+from diagd.runtime.replay import replay
 from diagd.runtime.session import DiagSession
 from diagd.runtime.trace import TraceWriter
-from diagd.schema import TRACE_COLUMNS
+from diagd.schema import TRACE_COLUMNS, TRACE_HEADER
 from virtual_ecu.record import record
 from virtual_ecu.scenario import load_scenario
 
@@ -78,7 +79,7 @@ def _run(fn, log, tmp_path, tag):
     s = DiagSession(decoder=FrameDecoder(), diagnoser=d, dtc=DtcManager(), events=events)
     s.dtc.start_operation_cycle(0.0)
     tw = TraceWriter(tmp_path / f"{tag}.csv")
-    summary = fn([log], s, trace=tw)
+    summary = fn(log if isinstance(log, list) else [log], s, trace=tw)
     tw.close()
     events.close()
     recs = [(r.code, r.status, r.occurrence, r.fdc, _rounded(r.snapshot)) for r in s.dtc.records()]
@@ -116,7 +117,9 @@ def test_replay_cli_paper_sets_the_five_dtcs_and_writes_the_trace(paper_log, tmp
     confirmed = {d["code"] for d in out["dtcs"] if d["status"] & 0x08}
     assert confirmed == FAULT_CODES
     rows = list(csv.reader(trace.open()))
-    assert tuple(rows[0]) == TRACE_COLUMNS
+    # The contract's nine columns first, in order; the later ones after them.
+    assert tuple(rows[0][: len(TRACE_COLUMNS)]) == TRACE_COLUMNS
+    assert tuple(rows[0]) == TRACE_HEADER
     assert len(rows) == 6001 and rows[1][0] == "0" and rows[-1][0] == "5999"
     assert {row[7] for row in rows[1:]} <= {"none", *(k for k in (
         "speed_sensor", "map_sensor", "mat_sensor", "injector", "air_leak"))}  # fmt: skip

@@ -1,0 +1,125 @@
+"""One option convention for every `diagd` and `virtual-ecu` command: bus options, durations,
+exit codes and help that shows each default (after python-can's and cantools' CLIs).
+
+Bus options are the same everywhere: ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``,
+``--port`` (udp_multicast). For the daemon they come before any subcommand (``diagd -c vcan0``);
+commands that open a bus of their own accept them after the subcommand too, and either place
+works (``diagd -c vcan0 monitor`` = ``diagd monitor -c vcan0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_CODES = """\
+exit status:
+  0    ok (faults found included; the daemon stopped by SIGTERM too)
+  1    a runtime failure (the bus failed for good, a write failed){demo}
+  2    usage or input error (bad option, unreadable or foreign file, log without engine frames)
+  130  interrupted (Ctrl-C); what was kept is said on stderr
+"""
+
+
+def exit_codes(demo: bool = False) -> str:
+    extra = "; for demo also: an expected fault was missed" if demo else ""
+    return EXIT_CODES.format(demo=extra)
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps epilog layout and adds ``(default: X)`` to every option that has a default and
+    does not already say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or default in (None, False, argparse.SUPPRESS)
+            or isinstance(action, (argparse._HelpAction, argparse._VersionAction))
+            or not action.option_strings
+        ):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors carry the one prefix of all diagd errors."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        prog = self.prog.split()[0]
+        self.exit(2, f"{prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def add_bus_options(
+    parser: argparse.ArgumentParser,
+    *,
+    env: str = "CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE",
+    suppress: bool = False,
+) -> None:
+    """``-i/-c/-b/--port``. ``suppress``: leave unset values out of the namespace, so that a
+    subcommand's copy does not overwrite the same option given before the subcommand."""
+    d = {"default": argparse.SUPPRESS} if suppress else {}
+    bus = parser.add_argument_group(f"bus (python-can; also {env} and ~/.canrc)")
+    bus.add_argument(
+        "-i", "--interface", help="python-can interface (default: socketcan, or the configured)",
+        **d,
+    )  # fmt: skip
+    bus.add_argument("-c", "--channel", help="channel (default: vcan0 for socketcan)", **d)
+    bus.add_argument(
+        "-b", "--bitrate", type=int, help="bit rate in bit/s, for interfaces that set it", **d
+    )
+    bus.add_argument(
+        "--port",
+        type=int,
+        help="udp_multicast port (default 43113; give each bench its own port)",
+        **d,
+    )
+
+
+def bus_args(args: argparse.Namespace) -> dict:
+    """The bus options of ``args`` (absent ones as None), for ``resolve_bus_config``."""
+    return {k: getattr(args, k, None) for k in ("interface", "channel", "bitrate", "port")}
+
+
+def add_duration(parser: argparse.ArgumentParser, what: str, *, suppress: bool = False) -> None:
+    """``--duration S`` (alias ``--max-runtime``): stop by itself after S seconds."""
+    d = {"default": argparse.SUPPRESS} if suppress else {}
+    parser.add_argument(
+        "--duration",
+        "--max-runtime",
+        dest="duration",
+        type=_positive_seconds,
+        metavar="S",
+        help=f"stop by itself after S seconds; default: {what}",
+        **d,
+    )
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0 seconds: {text!r}")
+    return v
+
+
+def speed(text: str) -> float | None:
+    """``realtime`` (1), ``max`` (None: as fast as possible) or K times real time (K > 0)."""
+    t = text.strip().lower()
+    if t == "realtime":
+        return 1.0
+    if t == "max":
+        return None
+    try:
+        v = float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--speed takes realtime, max or a factor > 0, not {text!r}"
+        ) from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"--speed must be > 0, not {text!r}")
+    return v
