@@ -184,7 +184,7 @@ def main(argv=None) -> int:
             f"({t_ct / t_us:.1f}x)"
         )
         dec = FrameDecoder()
-        unpack = dec._airpath.unpack
+        unpack = dec.airpath.unpack
         t_db = min(
             timeit.repeat(lambda: db.decode_message(AIRPATH_ID, payload), number=n, repeat=3)
         )

@@ -71,10 +71,14 @@ class FrameEncoder:
         self.airpath_data_id = prof[AIRPATH_ID].data_id
         self.actuation_data_id = prof[ACTUATION_ID].data_id
         self.clipped = 0  # values clipped into their DBC range
-        self._ap = [_codec(self.airpath, SIGNAL_OF_FIELD[f]) for f in AIRPATH_FIELDS]
-        self._ac = [_codec(self.actuation, SIGNAL_OF_FIELD[f]) for f in ACTUATION_FIELDS]
+        ap = [_codec(self.airpath, SIGNAL_OF_FIELD[f]) for f in AIRPATH_FIELDS]
+        ac = [_codec(self.actuation, SIGNAL_OF_FIELD[f]) for f in ACTUATION_FIELDS]
+        # the fast path's codecs (it is taken only when every signal has one)
+        self._ap = [c for c in ap if c is not None]
+        self._ac = [c for c in ac if c is not None]
         self.fast = (
-            all(c is not None for c in self._ap + self._ac)
+            len(self._ap) == len(ap)
+            and len(self._ac) == len(ac)
             and [c.byte for c in self._ap] == [2, 4, 6]
             and [c.byte for c in self._ac] == [2, 4]
             and self.airpath.length == 8
@@ -140,12 +144,15 @@ class FrameEncoder:
 
     def _clip_phys(self, msg: cantools.database.can.Message, name: str, v: float) -> float:
         s = msg.get_signal_by_name(name)
+        lo, hi = s.minimum, s.maximum
+        if lo is None or hi is None:
+            raise ValueError(f"{msg.name}.{name} has no minimum and maximum in the DBC to clip to")
         if v != v:
             self.clipped += 1
-            return s.minimum
-        if v < s.minimum or v > s.maximum:
+            return lo
+        if v < lo or v > hi:
             self.clipped += 1
-        return min(max(v, s.minimum), s.maximum)
+        return min(max(v, lo), hi)
 
     def _ap_values(self, ctr, map_kpa, mat_degc, speed_rpm):
         m = self.airpath

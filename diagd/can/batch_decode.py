@@ -12,8 +12,10 @@ steps, each over the whole batch:
 6. :func:`_record_last_rejection`: ``last_rejection`` as feed() would have left it;
 7. :func:`_carry_pending`: a trailing ECM_AirPath stays pending for the next batch.
 
-The steps read and update the decoder's counters and pairing state (its ``_stats``,
-``_pending``, ``_last_counter``), so batches and frame-by-frame feeding can be mixed.
+The steps read and update the decoder's counters and pairing state (its ``state``, a
+:class:`diagd.can.checks.DecoderState`), so batches and frame-by-frame feeding can be mixed; they
+count for the whole batch themselves and set ``last_rejection`` / ``last_counter_jump`` with the
+decoder's ``record_*`` and ``explain_rejection`` methods, which count nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from diagd.can.checks import (
     FLAG_REMOTE,
     OUTCOMES,
     DecoderStats,
+    PendingAirPath,
     unpaired_actuation_detail,
 )
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
@@ -66,7 +69,7 @@ class _Valid:
     ctr: np.ndarray  # alive counter
     t: np.ndarray  # time, s
     off: int
-    pending: tuple | None  # the decoder's pending ECM_AirPath at the start of the batch
+    pending: PendingAirPath | None  # the decoder's pending ECM_AirPath at the batch's start
     pair: np.ndarray  # pair[k]: element k (AirPath) pairs with k + 1
     unpaired_ap: np.ndarray
     unpaired_act: np.ndarray
@@ -91,7 +94,7 @@ def decode_arrays(
     """:meth:`diagd.can.decoder.FrameDecoder.decode_arrays` of ``dec`` (see there)."""
     ids, data, t, lengths, flags = _as_arrays(ids, data, timestamps, lengths, flags)
     n = ids.shape[0]
-    stats = dec._stats
+    stats = dec.state.stats
     base = stats.frames if first_index is None else int(first_index)
     stats.frames += n
     checked = _check_frames(dec, ids, data, lengths, flags)
@@ -129,7 +132,7 @@ def _as_arrays(ids, data, timestamps, lengths, flags):
 def _check_frames(dec, ids, data, lengths, flags) -> _Checked:
     """Steps 1-6 of the decoder's checks on every frame; counts ignored and rejected frames."""
     n = ids.shape[0]
-    stats = dec._stats
+    stats = dec.state.stats
     is_error = (flags & FLAG_ERROR) != 0
     std = (flags & FLAG_EXTENDED) == 0
     is_ap = std & (ids == AIRPATH_ID) & ~is_error
@@ -144,7 +147,7 @@ def _check_frames(dec, ids, data, lengths, flags) -> _Checked:
     bad_crc = np.zeros(n, dtype=bool)
     bad_range = np.zeros(n, dtype=bool)
     values: dict[str, np.ndarray] = {}
-    for layout, sel in ((dec._airpath, is_ap), (dec._actuation, is_act)):
+    for layout, sel in ((dec.airpath, is_ap), (dec.actuation, is_act)):
         rows = np.flatnonzero(ok & sel)
         d = data[rows]
         crc = profile2_crc_array(d, layout.data_id)
@@ -167,8 +170,9 @@ def _check_frames(dec, ids, data, lengths, flags) -> _Checked:
         "crc": int(np.count_nonzero(bad_crc)),
         "range": int(np.count_nonzero(bad_range)),
     }
+    reasons = dec.state.reasons
     for r, c in counts.items():
-        dec._reasons[r] += c
+        reasons[r] += c
     return _Checked(is_ap, ok, bad_kind, bad_len, bad_crc, bad_range, values)
 
 
@@ -178,7 +182,7 @@ def _pair_valid(dec, checked: _Checked, data, t) -> _Valid:
     v_ap = checked.is_ap[v_idx]
     v_ctr = (data[v_idx, 1] & 0x0F).astype(np.int64)
     v_t = t[v_idx]
-    pend = dec._pending
+    pend = dec.state.pending
     off = 0
     if pend is not None:
         off = 1
@@ -201,7 +205,9 @@ def _pair_valid(dec, checked: _Checked, data, t) -> _Valid:
     if trailing_pending:
         unpaired_ap[-1] = False
     unpaired_act = ~v_ap & ~paired_act
-    dec._reasons["unpaired"] += int(np.count_nonzero(unpaired_ap) + np.count_nonzero(unpaired_act))
+    dec.state.reasons["unpaired"] += int(
+        np.count_nonzero(unpaired_ap) + np.count_nonzero(unpaired_act)
+    )
     return _Valid(
         v_idx, v_ap, v_ctr, v_t, off, pend, pair, unpaired_ap, unpaired_act, trailing_pending
     )
@@ -210,10 +216,10 @@ def _pair_valid(dec, checked: _Checked, data, t) -> _Valid:
 def _counter_continuity(dec, valid: _Valid, t) -> np.ndarray:
     """Alive-counter jumps over the valid AirPaths (after the last one seen before, if any).
 
-    Counts them, records the last in ``dec.last_counter_jump``, moves ``dec._last_counter`` on,
-    and returns per element of the valid sequence whether it is an AirPath that jumped.
+    Counts them, records the last in ``dec.last_counter_jump``, moves ``dec.state.last_counter``
+    on, and returns per element of the valid sequence whether it is an AirPath that jumped.
     """
-    reasons = dec._reasons
+    st = dec.state
     off = valid.off
     ap_pos = np.flatnonzero(valid.ap)
     ap_ctr = valid.ctr[ap_pos]
@@ -224,22 +230,21 @@ def _counter_continuity(dec, valid: _Valid, t) -> np.ndarray:
         if off:  # the pending AirPath was already checked when it arrived
             jump[1:] = ap_ctr[1:] != (prev[1:] + 1) & 0x0F
         else:
-            if dec._last_counter is not None:
-                prev[0] = dec._last_counter
+            if st.last_counter is not None:
+                prev[0] = st.last_counter
                 jump[0] = ap_ctr[0] != (prev[0] + 1) & 0x0F
             jump[1:] = ap_ctr[1:] != (prev[1:] + 1) & 0x0F
     n_jumps = int(np.count_nonzero(jump))  # the pending AirPath's jump was counted before
-    reasons[COUNTER_JUMP] += n_jumps
+    st.reasons[COUNTER_JUMP] += n_jumps
     if n_jumps:
         k = int(np.flatnonzero(jump)[-1])
         pos = int(ap_pos[k]) - off
-        dec._counter_jump(AIRPATH_ID, float(t[valid.idx[pos]]), int(prev[k]), int(ap_ctr[k]))
-        reasons[COUNTER_JUMP] -= 1  # _counter_jump counted it again
+        dec.record_counter_jump(AIRPATH_ID, float(t[valid.idx[pos]]), int(prev[k]), int(ap_ctr[k]))
     if ap_ctr.shape[0] and (ap_ctr.shape[0] > 1 or not off):
-        dec._last_counter = int(ap_ctr[-1])
+        st.last_counter = int(ap_ctr[-1])
     jump_at = np.zeros(valid.m, dtype=bool)
     jump_at[ap_pos] = jump
-    if off:
+    if valid.pending is not None:  # off == 1: element 0 is the pending AirPath
         jump_at[0] = valid.pending[4]
     return jump_at
 
@@ -247,7 +252,7 @@ def _counter_continuity(dec, valid: _Valid, t) -> np.ndarray:
 def _make_samples(valid: _Valid, checked: _Checked, t, jump_at, base: int):
     """The samples of the pairs, and the rows of their ECM_Actuation and ECM_AirPath frames
     (``from_pending``: the AirPath is the pending one, which has no row here)."""
-    off, v_idx, values = valid.off, valid.idx, checked.values
+    off, v_idx, values, pend = valid.off, valid.idx, checked.values, valid.pending
     ap_k = np.flatnonzero(valid.pair)  # positions in the valid sequence
     act_rows = v_idx[ap_k + 1 - off]
     ap_rows = v_idx[np.maximum(ap_k - off, 0)]  # row of AirPath when not the pending one
@@ -263,8 +268,8 @@ def _make_samples(valid: _Valid, checked: _Checked, t, jump_at, base: int):
     }
     for j, f in enumerate(_AIRPATH_FIELDS):
         col = values[f][ap_rows]
-        if n_s and from_pending[0]:
-            col[0] = valid.pending[2][j]
+        if pend is not None and n_s and from_pending[0]:
+            col[0] = pend[2][j]
         out[f] = col
     return SampleArrays(**out), act_rows, ap_rows, from_pending
 
@@ -293,10 +298,9 @@ def _fill_outcome(n: int, checked: _Checked, valid: _Valid, act_rows, ap_rows, f
 
 def _record_last_rejection(dec, checked: _Checked, valid: _Valid, ids, data, t, lengths, flags):
     """``dec.last_rejection`` as feed() would have left it: the batch's last rejection in the
-    order feed() records them (an unpaired AirPath when the next valid frame arrives)."""
-    reasons = dec._reasons
+    order feed() records them (an unpaired AirPath when the next valid frame arrives). Counts
+    nothing: the batch counted already."""
     off, v_idx = valid.off, valid.idx
-    counted = dict(reasons)  # the helpers below count; the batch counted already
     best_key, best = (-1, -1), None
     check_bad = checked.bad_rows()
     if check_bad.shape[0]:
@@ -317,39 +321,38 @@ def _record_last_rejection(dec, checked: _Checked, valid: _Valid, ids, data, t, 
     if best is not None:
         kind, k = best
         if kind == "check":
-            dec._explain_check(ids[k], data[k], t[k], int(lengths[k]), int(flags[k]))
+            dec.explain_rejection(ids[k], data[k], t[k], int(lengths[k]), int(flags[k]))
         elif kind == "ap":
-            dec._unpaired_airpath((float(valid.t[k]), int(valid.ctr[k]), (), -1, False))
+            dec.record_unpaired_airpath(float(valid.t[k]), int(valid.ctr[k]))
         else:
-            dec._reject(
+            dec.record_rejection(
                 "unpaired",
                 ACTUATION_ID,
                 float(valid.t[k]),
                 unpaired_actuation_detail(int(valid.ctr[k]), dec.max_pair_gap_s),
             )
-    reasons.update(counted)
 
 
 def _carry_pending(dec, valid: _Valid, t, values, jump_at, base: int) -> None:
     """Keep a trailing ECM_AirPath pending for the next batch (or clear the pending one)."""
-    stats = dec._stats
+    st = dec.state
     off, m = valid.off, valid.m
     if valid.trailing_pending:
         if off and m == 1:
             pass  # still the same pending AirPath
         else:
             r = int(valid.idx[m - 1 - off])
-            dec._pending = (
+            st.pending = (
                 float(t[r]),
                 int(valid.ctr[m - 1]),
                 tuple(float(values[f][r]) for f in _AIRPATH_FIELDS),
                 r + base,
                 bool(jump_at[m - 1]),
             )
-        stats.pending = 1
+        st.stats.pending = 1
     else:
-        dec._pending = None
-        stats.pending = 0
+        st.pending = None
+        st.stats.pending = 0
 
 
 __all__ = ["decode_arrays"]

@@ -2,7 +2,8 @@
 
 The reasons a frame is dropped, the outcome codes of the batch path, the frame flag bits,
 the plausibility limits and their validation, the rejection record (:class:`FrameIssue`), the
-counters (:class:`DecoderStats`) and the rejection texts both paths must word identically.
+counters (:class:`DecoderStats`), the state carried from frame to frame (:class:`DecoderState`)
+and the rejection texts both paths must word identically.
 """
 
 from __future__ import annotations
@@ -142,6 +143,31 @@ class DecoderStats:
         )
 
 
+# A valid ECM_AirPath waiting for its ECM_Actuation: (time_s, alive counter, (map_kpa, mat_degc,
+# speed_rpm), frame index, whether its alive counter jumped).
+PendingAirPath = tuple[float, int, tuple[float, ...], int, bool]
+
+
+@dataclass(slots=True, eq=False)
+class DecoderState:
+    """What a decoder carries from one frame (or batch) to the next.
+
+    Its counters (``stats``), the pending ECM_AirPath and the alive counter of the last valid
+    ECM_AirPath (None before the first one, or after ``reset``). The streaming decoder and
+    its batch path (:mod:`diagd.can.batch_decode`) both read and update it, so they can be
+    mixed.
+    """
+
+    stats: DecoderStats = field(default_factory=DecoderStats)
+    pending: PendingAirPath | None = None
+    last_counter: int | None = None
+
+    @property
+    def reasons(self) -> dict[str, int]:
+        """The counters by reason (``stats.rejected_by_reason``, the same dict)."""
+        return self.stats.rejected_by_reason
+
+
 __all__ = [
     "COUNTER_JUMP",
     "DEFAULT_LIMITS",
@@ -153,7 +179,9 @@ __all__ = [
     "FLAG_REMOTE",
     "OUTCOMES",
     "REASONS",
+    "DecoderState",
     "DecoderStats",
     "FrameIssue",
+    "PendingAirPath",
     "merge_limits",
 ]

@@ -30,7 +30,10 @@ STATUS_ID = 0x6F2
 
 @lru_cache(maxsize=8)
 def _load_cached(path: str) -> cantools.database.can.Database:
-    return cantools.database.load_file(path, strict=True)
+    db = cantools.database.load_file(path, strict=True)
+    if not isinstance(db, cantools.database.can.Database):  # e.g. a .cdd diagnostics file
+        raise ValueError(f"not a CAN database but a {type(db).__module__}.{type(db).__name__}")
+    return db
 
 
 def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
@@ -102,7 +105,8 @@ def frame_table_markdown(db: cantools.database.can.Database | None = None) -> st
         for sig in msg.signals:
             order = "LE" if sig.byte_order == "little_endian" else "BE"
             kind = "signed" if sig.is_signed else "unsigned"
-            rng = f"{_g(sig.minimum)} .. {_g(sig.maximum)}" if sig.minimum is not None else ""
+            lo, hi = sig.minimum, sig.maximum
+            rng = f"{_g(lo)} .. {_g(hi)}" if lo is not None and hi is not None else ""
             comment = (sig.comment or "").replace("|", "/")
             if sig.choices:
                 comment = (

@@ -46,8 +46,10 @@ from diagd.can.checks import (
     FLAG_EXTENDED,
     FLAG_FD,
     FLAG_REMOTE,
+    DecoderState,
     DecoderStats,
     FrameIssue,
+    PendingAirPath,
     counter_jump_detail,
     fmt_value,
     merge_limits,
@@ -111,6 +113,12 @@ class FrameDecoder:
         largest time between a sample's two frames, s.
 
     Never raises on an input frame: anything unexpected is counted as ``decode``.
+
+    The batch path (:mod:`diagd.can.batch_decode`) works on the public parts: the frame
+    layouts (``layouts`` by ID, ``airpath``, ``actuation``), the counters and pairing state
+    (``state``, a :class:`DecoderState`) and the ``record_*`` / ``explain_rejection`` methods,
+    which set ``last_rejection`` / ``last_counter_jump`` as :meth:`feed` would, without
+    counting.
     """
 
     def __init__(
@@ -123,15 +131,12 @@ class FrameDecoder:
         self.db = db if db is not None else load_database()
         self.limits = merge_limits(limits)
         self.max_pair_gap_s = float(max_pair_gap_s)
-        layouts = compile_layouts(self.db, self.limits)
-        self._airpath: FrameLayout = layouts[AIRPATH_ID]
-        self._actuation: FrameLayout = layouts[ACTUATION_ID]
-        self._layouts = layouts
-        self._stats = DecoderStats()
-        self._reasons = self._stats.rejected_by_reason
+        self.layouts: dict[int, FrameLayout] = compile_layouts(self.db, self.limits)
+        self.airpath: FrameLayout = self.layouts[AIRPATH_ID]
+        self.actuation: FrameLayout = self.layouts[ACTUATION_ID]
+        self.state = DecoderState()
         self.last_rejection: FrameIssue | None = None
         self.last_counter_jump: FrameIssue | None = None
-        self.reset()
 
     # ------------------------------------------------------------------ state
 
@@ -140,30 +145,30 @@ class FrameDecoder:
 
         A pending ECM_AirPath is dropped and counted as ``unpaired``.
         """
-        if getattr(self, "_pending", None) is not None:
-            self._unpaired_airpath(self._pending)
-        # pending ECM_AirPath: (time_s, counter, values, frame_index, counter jumped) or None
-        self._pending: tuple[float, int, tuple[float, ...], int, bool] | None = None
-        self._last_counter: int | None = None
-        self._stats.pending = 0
+        st = self.state
+        if st.pending is not None:
+            self._unpaired_airpath(st.pending)
+        st.pending = None
+        st.last_counter = None
+        st.stats.pending = 0
 
     @property
     def stats(self) -> DecoderStats:
         """A snapshot of the counters."""
-        return self._stats.snapshot()
+        return self.state.stats.snapshot()
 
     def consumes(self, frame_id: int, is_extended: bool = False) -> bool:
         """True for the (standard) IDs this decoder checks; others are ignored."""
-        return not is_extended and frame_id in self._layouts
+        return not is_extended and frame_id in self.layouts
 
     # ------------------------------------------------------------------ one frame
 
     def feed(self, msg) -> Sample | None:
         """Check one ``can.Message``; return a Sample when it completes one, else None."""
-        stats = self._stats
+        stats = self.state.stats
         stats.frames += 1
         try:
-            layout = self._layouts.get(msg.arbitration_id)
+            layout = self.layouts.get(msg.arbitration_id)
             if layout is None:
                 if not msg.is_error_frame:
                     stats.ignored += 1  # the common case on a busy bus, kept short
@@ -191,7 +196,8 @@ class FrameDecoder:
                 msg.is_fd,
             )
         except Exception as exc:  # untrusted input must never stop the daemon
-            return self._reject_decode(msg, exc)
+            self._reject_decode(msg, exc)
+            return None
 
     def feed_frame(
         self,
@@ -206,7 +212,7 @@ class FrameDecoder:
         dlc: int | None = None,
     ) -> Sample | None:
         """Like :meth:`feed`, from the frame's fields (no ``can.Message`` needed)."""
-        self._stats.frames += 1
+        self.state.stats.frames += 1
         try:
             return self._feed(
                 arbitration_id,
@@ -219,7 +225,8 @@ class FrameDecoder:
                 is_fd,
             )
         except Exception as exc:
-            return self._reject_decode(None, exc, arbitration_id, timestamp)
+            self._reject_decode(None, exc, arbitration_id, timestamp)
+            return None
 
     def _reject_decode(self, msg, exc, frame_id=None, t=None) -> None:
         try:
@@ -229,73 +236,80 @@ class FrameDecoder:
             t = float(t)
         except Exception:
             frame_id, t = -1, math.nan
-        self._reasons["decode"] += 1
+        self.state.reasons["decode"] += 1
         self.last_rejection = FrameIssue("decode", frame_id, t, f"cannot decode: {exc!r}"[:200])
         logger.debug("%s", self.last_rejection)
-        return None
 
     def _feed(self, fid, data, t, dlc, is_ext, is_remote, is_error, is_fd) -> Sample | None:
-        stats = self._stats
-        layout = None if is_ext else self._layouts.get(fid)
+        stats = self.state.stats
+        layout = None if is_ext else self.layouts.get(fid)
         if is_error:
-            return self._reject("kind", fid, t, "error frame")
+            self._reject("kind", fid, t, "error frame")
+            return None
         if layout is None:
             stats.ignored += 1
             return None
         if is_remote or is_fd:
-            return self._reject(
-                "kind", fid, t, f"{'remote' if is_remote else 'CAN FD'} {layout.name} frame"
-            )
+            kind = "remote" if is_remote else "CAN FD"
+            self._reject("kind", fid, t, f"{kind} {layout.name} frame")
+            return None
         n = len(data)
         if n != layout.length or dlc != n:
-            return self._reject(
+            self._reject(
                 "length",
                 fid,
                 t,
                 f"{layout.name} has {n} data bytes (dlc {dlc}), the DBC says {layout.length}",
             )
+            return None
         crc = profile2_crc(data, layout.data_id)
         if crc != data[0]:
-            return self._reject(
+            self._reject(
                 "crc",
                 fid,
                 t,
                 f"{layout.name} E2E CRC 0x{data[0]:02X}, expected 0x{crc:02X} "
                 f"(data ID 0x{layout.data_id:02X})",
             )
-        values = []
+            return None
+        values: list[float] = []
         for (scale, offset, low, high), raw in zip(layout.conv, layout.unpack(data), strict=False):
             v = raw * scale + offset
             if not low <= v <= high:
                 s = layout.signals[len(values)]
-                return self._reject(
+                self._reject(
                     "range",
                     fid,
                     t,
                     f"{layout.name}.{s.name} = {fmt_value(v)} {s.unit} outside "
                     f"{fmt_value(s.low)}..{fmt_value(s.high)}",
                 )
+                return None
             values.append(v)
         return self._pair(layout, data[1] & 0x0F, tuple(values), float(t))
 
-    def _pair(self, layout: FrameLayout, counter: int, values: tuple, t: float) -> Sample | None:
+    def _pair(
+        self, layout: FrameLayout, counter: int, values: tuple[float, ...], t: float
+    ) -> Sample | None:
         """Pairing and counter continuity of a frame that passed every check."""
-        stats = self._stats
-        if layout is self._airpath:
-            if self._pending is not None:
-                self._unpaired_airpath(self._pending)
-            last = self._last_counter
-            jumped = last is not None and counter != (last + 1) & 0x0F
-            if jumped:
+        st = self.state
+        stats = st.stats
+        if layout is self.airpath:
+            if st.pending is not None:
+                self._unpaired_airpath(st.pending)
+            last = st.last_counter
+            jumped = False
+            if last is not None and counter != (last + 1) & 0x0F:
+                jumped = True
                 self._counter_jump(layout.frame_id, t, last, counter)
-            self._last_counter = counter
-            self._pending = (t, counter, values, stats.frames - 1, jumped)
+            st.last_counter = counter
+            st.pending = (t, counter, values, stats.frames - 1, jumped)
             stats.pending = 1
             return None
         # ECM_Actuation
-        pend = self._pending
+        pend = st.pending
         if pend is not None:
-            self._pending = None
+            st.pending = None
             stats.pending = 0
             if pend[1] == counter and abs(t - pend[0]) <= self.max_pair_gap_s:
                 stats.accepted += 2
@@ -303,32 +317,49 @@ class FrameDecoder:
                 m, a, sp = pend[2]
                 return _make_sample(t, counter, m, a, sp, values[0], values[1])
             self._unpaired_airpath(pend)
-        return self._reject(
+        self._reject(
             "unpaired",
             layout.frame_id,
             t,
             unpaired_actuation_detail(counter, self.max_pair_gap_s),
         )
+        return None
+
+    # Counting (feed's own) and recording; the batch path counts for a whole batch itself and
+    # only records, with the public methods below.
 
     def _reject(self, reason: str, fid: int, t, detail: str) -> None:
-        self._reasons[reason] += 1
+        self.state.reasons[reason] += 1
+        self.record_rejection(reason, fid, t, detail)
+
+    def _unpaired_airpath(self, pend: PendingAirPath) -> None:
+        self.state.reasons["unpaired"] += 1
+        self.record_unpaired_airpath(pend[0], pend[1])
+
+    def _counter_jump(self, fid: int, t: float, last: int, counter: int) -> None:
+        self.state.reasons[COUNTER_JUMP] += 1
+        self.record_counter_jump(fid, t, last, counter)
+
+    # ------------------------------------------------------------------ recording
+
+    def record_rejection(self, reason: str, frame_id: int, t, detail: str) -> None:
+        """Set ``last_rejection`` (t: anything float() takes, else NaN); counts nothing."""
         try:
             t = float(t)
         except Exception:
             t = math.nan
-        self.last_rejection = FrameIssue(reason, int(fid), t, detail)
-        return None
+        self.last_rejection = FrameIssue(reason, int(frame_id), t, detail)
 
-    def _unpaired_airpath(self, pend) -> None:
-        self._reasons["unpaired"] += 1
+    def record_unpaired_airpath(self, t: float, counter: int) -> None:
+        """Set ``last_rejection`` for an ECM_AirPath at t (s) left without its partner."""
         self.last_rejection = FrameIssue(
-            "unpaired", AIRPATH_ID, pend[0], unpaired_airpath_detail(pend[1])
+            "unpaired", AIRPATH_ID, t, unpaired_airpath_detail(counter)
         )
 
-    def _counter_jump(self, fid: int, t: float, last: int, counter: int) -> None:
-        self._reasons[COUNTER_JUMP] += 1
+    def record_counter_jump(self, frame_id: int, t: float, last: int, counter: int) -> None:
+        """Set ``last_counter_jump`` for an alive counter ``last`` -> ``counter``; counts nothing."""
         self.last_counter_jump = FrameIssue(
-            COUNTER_JUMP, fid, t, counter_jump_detail(last, counter)
+            COUNTER_JUMP, frame_id, t, counter_jump_detail(last, counter)
         )
 
     # ------------------------------------------------------------------ batch
@@ -375,12 +406,17 @@ class FrameDecoder:
             outcome=outcome,
         )
 
-    def _explain_check(self, fid, row, t, length, flags) -> None:
-        """Record last_rejection for a frame the batch checks refused (same text as feed)."""
-        saved = (self._pending, self._last_counter, self.last_counter_jump)
-        before = dict(self._reasons)
+    def explain_rejection(self, frame_id, row, t, length: int, flags: int) -> None:
+        """Set ``last_rejection`` for a frame the batch checks refused, with feed()'s text.
+
+        ``row``: its 8 data bytes (zero-padded), ``length`` its true length, ``flags`` its
+        FLAG_* bits. Counters and pairing state are left as they were.
+        """
+        st = self.state
+        saved = (st.pending, st.last_counter, self.last_counter_jump)
+        before = dict(st.reasons)
         self._feed(
-            int(fid),
+            int(frame_id),
             bytes(row[:length]) if length <= 8 else bytes(row) + bytes(length - 8),
             float(t),
             length,
@@ -389,9 +425,9 @@ class FrameDecoder:
             bool(flags & FLAG_ERROR),
             bool(flags & FLAG_FD),
         )
-        self._reasons.clear()
-        self._reasons.update(before)
-        self._pending, self._last_counter, self.last_counter_jump = saved
+        st.reasons.clear()
+        st.reasons.update(before)
+        st.pending, st.last_counter, self.last_counter_jump = saved
 
 
 __all__ = ["FrameDecoder"]

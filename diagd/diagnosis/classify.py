@@ -15,6 +15,9 @@ direction of a residual that is mostly noise says nothing.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 
 from diagd.diagnosis.rbf import RBFNetwork
@@ -43,7 +46,7 @@ class FaultClassifier:
         w0: float = 1e-6,
         solver: str = "rls",
         bias: bool = False,
-        input_scale: tuple[float, float, float] | None = None,
+        input_scale: tuple[float, ...] | None = None,  # one per residual channel
         threshold: float = 0.5,
         inputs: str = "residuals",
         min_norm: float = 1.0,
@@ -90,7 +93,7 @@ class FaultClassifier:
                 raise ValueError("no faulty sample with a residual above min_norm to train on")
             e, labels = np.asarray(e)[keep], labels[keep]
         T = target_matrix(labels)
-        self.net_ = RBFNetwork(
+        net = RBFNetwork(
             n_centres=self.n_centres,
             p=self.p,
             width_scale=self.width_scale,
@@ -103,6 +106,16 @@ class FaultClassifier:
             seed=self.seed,
             min_width=self.min_width,
         ).fit(self._inputs(e), T)
+        return self.set_network(net)
+
+    def set_network(self, net: RBFNetwork) -> FaultClassifier:
+        """Use the fitted network ``net`` (from :meth:`fit` or a model file); returns self.
+
+        ValueError unless it has one output per fault (FAULTS order).
+        """
+        if net.W_.shape[1] != len(FAULTS):
+            raise ValueError(f"classifier has {net.W_.shape[1]} outputs, expected {len(FAULTS)}")
+        self.net_ = net
         self._compile()
         return self
 
@@ -125,6 +138,12 @@ class FaultClassifier:
         self._Gt = np.ascontiguousarray(net.W_[:k].T)
         self._b = net.W_[k].copy() if net.bias else np.zeros(len(FAULTS))
 
+    @property
+    def compiled_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The compiled prediction matrices (M, Gt, b) (read them, e.g. to check they are
+        finite; do not write them)."""
+        return self._M, self._Gt, self._b
+
     def predict_raw(self, e: np.ndarray) -> np.ndarray:
         """Unfiltered outputs (N, 5) for filtered residuals e (N, 3)."""
         e = np.atleast_2d(np.asarray(e, dtype=float))
@@ -136,6 +155,39 @@ class FaultClassifier:
     def predict_one_raw(self, e: np.ndarray) -> np.ndarray:
         """Unfiltered outputs (5,) for one filtered residual triple e (3,)."""
         return self.predict_raw(np.asarray(e, dtype=float)[None, :])[0]
+
+    def sample_predictor(self) -> Callable[[float, float, float], np.ndarray]:
+        """The per-sample path: a function ``(e0, e1, e2) -> unfiltered outputs (5,)``.
+
+        For the Diagnoser's step (50 Hz): floats in, the inputs normalised with scalar math,
+        two small matrix-vector products. It agrees with :meth:`predict_one_raw` up to rounding
+        (the products are grouped differently). The function owns a work buffer, so make one
+        per user (thread); it reflects the network as it is now (call again after a refit).
+        """
+        M, Gt, b = self._M, self._Gt, self._b
+        w = np.ones(7)  # [x*x, x, 1]
+        exp = np.exp
+
+        if self.inputs != "direction":  # the normalisation is folded into M (_compile)
+
+            def raw(e0: float, e1: float, e2: float) -> np.ndarray:
+                w[0], w[1], w[2], w[3], w[4], w[5] = e0 * e0, e1 * e1, e2 * e2, e0, e1, e2
+                return Gt @ exp(M @ w) + b
+
+            return raw
+
+        # multiply by the reciprocal, as _normalised does
+        i0, i1, i2 = (1.0 / v for v in (self.input_scale or (1.0, 1.0, 1.0)))
+        sqrt = math.sqrt
+
+        def raw_direction(e0: float, e1: float, e2: float) -> np.ndarray:
+            s0, s1, s2 = e0 * i0, e1 * i1, e2 * i2
+            nrm = max(sqrt(s0 * s0 + s1 * s1 + s2 * s2), 1e-12)
+            x0, x1, x2 = s0 / nrm, s1 / nrm, s2 / nrm
+            w[0], w[1], w[2], w[3], w[4], w[5] = x0 * x0, x1 * x1, x2 * x2, x0, x1, x2
+            return Gt @ exp(M @ w) + b
+
+        return raw_direction
 
     def get_state(self) -> dict[str, np.ndarray]:
         return {f"classifier.{k}": v for k, v in self.net_.get_state().items()}
@@ -164,15 +216,10 @@ class FaultClassifier:
         if s.get("input_scale") is not None:
             s["input_scale"] = tuple(float(v) for v in s["input_scale"])
         clf = cls(**s)
-        clf.net_ = RBFNetwork(n_centres=clf.n_centres, bias=clf.bias).set_state(
+        net = RBFNetwork(n_centres=clf.n_centres, bias=clf.bias).set_state(
             {k: arrays[f"classifier.{k}"] for k in ("centres", "widths", "W")}
         )
-        if clf.net_.W_.shape[1] != len(FAULTS):
-            raise ValueError(
-                f"classifier has {clf.net_.W_.shape[1]} outputs, expected {len(FAULTS)}"
-            )
-        clf._compile()
-        return clf
+        return clf.set_network(net)
 
 
 def isolate(outputs: np.ndarray, detected: np.ndarray, threshold: float):

@@ -27,11 +27,12 @@ _LFILTER_MIN_VALUES = 1_000_000
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """Filter constant and thresholds (scaled units). hi/lo are positive magnitudes, CHANNELS order."""
+    """Filter constant and thresholds (scaled units). hi/lo are positive magnitudes, one per
+    channel, CHANNELS order."""
 
     filter_x: float
-    hi: tuple[float, float, float]
-    lo: tuple[float, float, float]
+    hi: tuple[float, ...]
+    lo: tuple[float, ...]
     combined: float
 
     def to_dict(self) -> dict:

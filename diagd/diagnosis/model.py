@@ -37,12 +37,15 @@ CLIP_SCALED = (-1.0, 2.0)
 
 @dataclass(frozen=True)
 class Scaling:
-    """Min-max scaling of the five signals: inputs (throttle_deg, fuel_gps), outputs CHANNELS."""
+    """Min-max scaling of the five signals: inputs (throttle_deg, fuel_gps), outputs CHANNELS.
 
-    u_lo: tuple[float, float]
-    u_hi: tuple[float, float]
-    y_lo: tuple[float, float, float]
-    y_hi: tuple[float, float, float]
+    The u tuples hold one value per input (2), the y tuples one per channel (3).
+    """
+
+    u_lo: tuple[float, ...]
+    u_hi: tuple[float, ...]
+    y_lo: tuple[float, ...]
+    y_hi: tuple[float, ...]
 
     @classmethod
     def from_data(cls, u: np.ndarray, y: np.ndarray) -> Scaling:
@@ -123,7 +126,7 @@ class ModelConfig:
         return cls(**d)
 
 
-def _regressor_layout(cfg: ModelConfig):
+def regressor_layout(cfg: ModelConfig):
     """Union regressor z(k) = [u_j(k-l), l = 0..Lu] + [y_i(k-l), l = 1..Ly] and each channel's columns.
 
     The union holds every lag up to the deepest one (unused terms get zero weights) so that
@@ -151,9 +154,13 @@ def _regressor_layout(cfg: ModelConfig):
     return terms, cols, lu, ly
 
 
+# The old name: diagd/diagnosis/modelfile.py (uncommitted work elsewhere) still imports it.
+_regressor_layout = regressor_layout
+
+
 def build_regressors(cfg: ModelConfig, us: np.ndarray, ys: np.ndarray) -> np.ndarray:
     """Series-parallel regressors Z (N - L, D) from scaled inputs us (N, 2) and outputs ys (N, 3)."""
-    terms, _, lu, ly = _regressor_layout(cfg)
+    terms, _, lu, ly = regressor_layout(cfg)
     L = max(lu, ly)
     n = len(us)
     Z = np.empty((n - L, len(terms)))
@@ -219,17 +226,24 @@ class EngineModel:
         self.config = config or ModelConfig()
 
     # -- training -------------------------------------------------------------------------------
-    def fit(self, u: np.ndarray, y: np.ndarray, scaling: Scaling | None = None) -> EngineModel:
+    def fit(
+        self,
+        u: np.ndarray | list[np.ndarray],
+        y: np.ndarray | list[np.ndarray],
+        scaling: Scaling | None = None,
+    ) -> EngineModel:
         """Fit on physical inputs u (N, 2: throttle_deg, fuel_gps), outputs y (N, 3: CHANNELS).
 
         u and y may also be lists of such arrays (several runs, no regressor across a seam).
         """
         cfg = self.config
-        runs = list(zip(u, y, strict=True)) if isinstance(u, list) else [(u, y)]
+        runs: list[tuple[np.ndarray, np.ndarray]] = (
+            list(zip(u, y, strict=True)) if isinstance(u, list) else [(u, np.asarray(y))]
+        )
         self.scaling_ = scaling or Scaling.from_data(
             np.vstack([r[0] for r in runs]), np.vstack([r[1] for r in runs])
         )
-        terms, cols, lu, ly = _regressor_layout(cfg)
+        terms, cols, lu, ly = regressor_layout(cfg)
         L = max(lu, ly)
         Zs, Ts = [], []
         for ur, yr in runs:
@@ -256,12 +270,17 @@ class EngineModel:
             )
             net.fit(Z[:, idx], T[:, g])
             nets.append(net)
+        return self.set_networks(nets)
+
+    def set_networks(self, nets: list[RBFNetwork]) -> EngineModel:
+        """Use the fitted networks ``nets`` (from :meth:`fit` or a model file: one shared, else
+        one per channel), with ``scaling_`` already set; returns self."""
         self.nets_ = nets
         self._compile()
         return self
 
     def _compile(self) -> None:
-        terms, cols, lu, ly = _regressor_layout(self.config)
+        terms, cols, lu, ly = regressor_layout(self.config)
         self.terms_ = terms
         self.cols_ = cols
         self.u_depth_ = lu + 1  # inputs u(k)..u(k-lu)
@@ -292,15 +311,14 @@ class EngineModel:
         m = cls(config)
         m.scaling_ = scaling
         n_nets = 1 if config.shared else len(CHANNELS)
-        m.nets_ = []
+        nets = []
         for n in range(n_nets):
             net = RBFNetwork(
                 n_centres=config.n_centres, p=config.p, linear=config.linear, bias=config.bias
             )
             net.set_state({k: arrays[f"model.net{n}.{k}"] for k in ("centres", "widths", "W")})
-            m.nets_.append(net)
-        m._compile()
-        return m
+            nets.append(net)
+        return m.set_networks(nets)
 
     # -- free-running simulation ----------------------------------------------------------------
     def runner(self) -> FreeRunner:

@@ -74,10 +74,11 @@ class VerdictArrays:
         return len(self.sample)
 
     def verdict(self, k: int) -> Verdict:
+        r = self.residuals[k]
         return Verdict(
             sample=int(self.sample[k]),
             time_s=float(self.time_s[k]),
-            residuals=tuple(float(v) for v in self.residuals[k]),
+            residuals=(float(r[0]), float(r[1]), float(r[2])),
             combined=float(self.combined[k]),
             detected=bool(self.detected[k]),
             fault=str(self.fault[k]),
@@ -120,6 +121,8 @@ def _reconcile(n_time: int, n_ctr: int, max_gap: int) -> int:
 def _counter_of(sample) -> int | None:
     """The sample's alive counter 0..15, or None when it has none (e.g. a simulation row)."""
     c = getattr(sample, "counter", None)
+    if c is None:
+        return None
     try:
         c = int(c)
     except (TypeError, ValueError):
@@ -207,12 +210,8 @@ class Diagnoser:
         self._count = 0
         self._runner = model.runner()
         self._det = ResidualDetector(detector)
-        if classifier is not None:
-            self._cM, self._cGt, self._cb = classifier._M, classifier._Gt, classifier._b
-            self._cw = np.ones(7)
-            self._cdir = classifier.inputs == "direction"
-            sc = classifier.input_scale or (1.0, 1.0, 1.0)
-            self._cinv = tuple(1.0 / v for v in sc)
+        # the classifier's per-sample path, unfiltered outputs for (e0, e1, e2)
+        self._class_raw = None if classifier is None else classifier.sample_predictor()
         self.reset()
 
     # -- files ----------------------------------------------------------------------------------
@@ -245,7 +244,7 @@ class Diagnoser:
         self._co = np.zeros(len(FAULTS))
         self._last_t: float | None = None  # latest finite time since the (re)start
         self._last_c: int | None = None  # alive counter of the last diagnosed sample
-        self._last_us = None  # scaled inputs of the last diagnosed sample
+        self._last_us: np.ndarray | None = None  # scaled inputs of the last diagnosed sample
         self._hold_left = 0  # samples the filters still hold after an input step in a gap
 
     def _scaled(self, s: Sample):
@@ -326,6 +325,7 @@ class Diagnoser:
                 self.reset()  # too long to bridge: restart from this sample
             elif missing:
                 held = self._last_us
+                assert held is not None  # set by every diagnosed sample since the start
                 for j in range(1, missing + 1):
                     runner.step(held if 2 * j <= missing + 1 else us)
                 if max(abs(us[0] - held[0]), abs(us[1] - held[1])) > self.gap_step_tol:
@@ -353,20 +353,13 @@ class Diagnoser:
         warming = self._since_start < self.warmup_samples
         self._since_start += 1
         detected = alarm and not warming
-        if self.classifier is not None and not feed:
+        class_raw = self._class_raw
+        if class_raw is not None and not feed:
             outs = tuple(self._co.tolist())
             conf = max(outs)
             best = outs.index(conf)
-        elif self.classifier is not None:
-            w = self._cw
-            if self._cdir:
-                s0, s1, s2 = e0 * self._cinv[0], e1 * self._cinv[1], e2 * self._cinv[2]
-                nrm = max(math.sqrt(s0 * s0 + s1 * s1 + s2 * s2), 1e-12)
-                x0, x1, x2 = s0 / nrm, s1 / nrm, s2 / nrm
-            else:
-                x0, x1, x2 = e0, e1, e2
-            w[0], w[1], w[2], w[3], w[4], w[5] = x0 * x0, x1 * x1, x2 * x2, x0, x1, x2
-            raw = self._cGt @ np.exp(self._cM @ w) + self._cb
+        elif class_raw is not None:
+            raw = class_raw(e0, e1, e2)
             x = self.class_filter_x
             co = self._co = (1.0 - x) * raw + x * self._co
             outs = tuple(co.tolist())

@@ -80,7 +80,7 @@ class TrainReport:
     validation_samples: int
     fault_samples: int
     seconds: float
-    validation_mae: tuple[float, float, float] | None = None
+    validation_mae: tuple[float, ...] = ()  # free-running model, per channel (CHANNELS order)
     notes: list[str] = field(default_factory=list)
 
 

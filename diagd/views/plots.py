@@ -19,6 +19,9 @@ from diagd.diagnosis.metrics import fault_events
 from diagd.errors import DiagdError
 from diagd.schema import CHANNELS, FAULTS, NO_FAULT, SAMPLE_TIME_S
 
+# Per-sample fault names ("none" or a FAULTS member): a sequence or a (object) array of them.
+Labels = Sequence[str] | np.ndarray
+
 INSTALL_HINT = "pip install 'diagd[plot]'"
 
 # Human names for figure text (FAULTS order), with the DTC each fault sets.
@@ -82,26 +85,26 @@ def _figure(width_in: float, height_in: float):
 # -- numerics (no drawing) ----------------------------------------------------------------------
 
 
-def confusion_counts(truth: Sequence[str], diagnosed: Sequence[str]) -> np.ndarray:
+def confusion_counts(truth: Labels, diagnosed: Labels) -> np.ndarray:
     """Per-sample confusion over fault-present samples: (5, 6) counts.
 
     Rows: injected fault (FAULTS order). Columns: diagnosed fault (FAULTS order) then "none"
     (not detected, or detected but not isolated). Fault-free samples are not counted.
     """
-    truth = np.asarray(truth, dtype=object)
-    diagnosed = np.asarray(diagnosed, dtype=object)
-    if truth.shape != diagnosed.shape:
-        raise ValueError(f"{len(truth)} truth labels but {len(diagnosed)} diagnoses")
+    t = np.asarray(truth, dtype=object)
+    d = np.asarray(diagnosed, dtype=object)
+    if t.shape != d.shape:
+        raise ValueError(f"{len(t)} truth labels but {len(d)} diagnoses")
     cols = (*FAULTS, NO_FAULT)
     out = np.zeros((len(FAULTS), len(cols)), dtype=int)
     for i, f in enumerate(FAULTS):
-        rows = truth == f
+        rows = t == f
         for j, g in enumerate(cols):
-            out[i, j] = int((rows & (diagnosed == g)).sum())
+            out[i, j] = int((rows & (d == g)).sum())
     return out
 
 
-def fault_windows(truth: Sequence[str] | None) -> list[tuple[str, int, int]]:
+def fault_windows(truth: Labels | None) -> list[tuple[str, int, int]]:
     """(kind, first index, stop index) of each run of one injected fault, in array positions."""
     if truth is None:
         return []
@@ -194,7 +197,7 @@ def residuals_figure(
     residuals: np.ndarray,
     hi: Sequence[float] | None,
     lo: Sequence[float] | None,
-    truth: Sequence[str] | None = None,
+    truth: Labels | None = None,
     *,
     filtered: bool = True,
     subtitle: str = "",
@@ -259,7 +262,7 @@ def combined_figure(
     sample: np.ndarray,
     combined: np.ndarray,
     threshold: float,
-    truth: Sequence[str] | None = None,
+    truth: Labels | None = None,
     detected: np.ndarray | None = None,
     *,
     subtitle: str = "",
@@ -321,8 +324,8 @@ def classifier_figure(
     sample: np.ndarray,
     outputs: np.ndarray | None,
     threshold: float,
-    truth: Sequence[str] | None = None,
-    isolated: Sequence[str] | None = None,
+    truth: Labels | None = None,
+    isolated: Labels | None = None,
     confidence: np.ndarray | None = None,
     *,
     subtitle: str = "",

@@ -113,7 +113,7 @@ def test_struct_layout_matches_cantools_decode_on_random_payloads():
     names = {"ECM_AirPath": AIRPATH_ID, "ECM_Actuation": ACTUATION_ID}
     for _ in range(2000):
         fid = rng.choice(list(names.values()))
-        layout = dec._layouts[fid]
+        layout = dec.layouts[fid]
         payload = bytes(rng.randrange(256) for _ in range(8))
         want = DB.decode_message(fid, payload, decode_choices=False)
         got = layout.unpack(payload)
