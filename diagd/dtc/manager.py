@@ -122,6 +122,7 @@ class DtcManager:
         self.persist_errors = 0
         self.last_persist_error: str | None = None
         self.unknown_faults = 0  # verdicts naming a fault kind not in the table
+        self.status_updates = True  # False: ControlDTCSetting off (set_status_updates)
         self.load_problems: list[str] = []
         if store is not None:
             stored = store.load_dtcs()
@@ -269,6 +270,8 @@ class DtcManager:
 
     def _report(self, e: DtcEntry, result: str, time_s: float, conf: float) -> DtcChange | None:
         """Apply one test result to one DTC (lock held). Returns a change if the status did."""
+        if not self.status_updates:
+            return None  # ControlDTCSetting off: the result changes nothing
         self._quiet = False
         deb = e.defn.debounce
         failing = result in (PREFAILED, FAILED)
@@ -433,6 +436,12 @@ class DtcManager:
                 changes.append(e.change(old, time_s, ["cleared"]))
             self._persist()
             return changes
+
+    def set_status_updates(self, enabled: bool) -> None:
+        """UDS ControlDTCSetting (0x85): while off, test results change no DTC (status, FDC,
+        counters, freeze frame); clearing and operation cycles still work."""
+        with self._lock:
+            self.status_updates = bool(enabled)
 
     # -- queries (for UDS and the daemon) --------------------------------------------------------
     @property

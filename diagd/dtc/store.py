@@ -332,6 +332,41 @@ class DtcStore:
                 self.note_problem(f"{table} {key!r} is not JSON")
         return out
 
+    # -- UDS SecurityAccess state (diagd.uds.security) -----------------------------------------
+    # One row: the wrong-key counter and the end of the delay timer (unix s), so a restart or a
+    # kill -9 does not reset a lockout. The table is created on first use (older files lack it).
+    _SECURITY_TABLE = (
+        "CREATE TABLE IF NOT EXISTS security_access (key TEXT PRIMARY KEY, "
+        "failed_attempts INTEGER NOT NULL, delay_until_unix_s REAL, updated_unix_s REAL NOT NULL)"
+    )
+
+    def load_security_state(self) -> tuple[int, float | None]:
+        """``(failed_attempts, delay_until_unix_s or None)``; ``(0, None)`` if never saved."""
+        with self._transaction() as c:
+            c.execute(self._SECURITY_TABLE)
+            row = c.execute(
+                "SELECT failed_attempts, delay_until_unix_s FROM security_access WHERE key = 'uds'"
+            ).fetchone()
+        if row is None:
+            return 0, None
+        attempts, until = row
+        if not isinstance(attempts, int) or attempts < 0:
+            self.note_problem(f"security_access failed_attempts={attempts!r} ignored")
+            attempts = 0
+        if until is not None and not (isinstance(until, (int, float)) and math.isfinite(until)):
+            self.note_problem(f"security_access delay_until_unix_s={until!r} ignored")
+            until = None
+        return attempts, None if until is None else float(until)
+
+    def save_security_state(self, failed_attempts: int, delay_until_unix_s: float | None) -> None:
+        """Persist the SecurityAccess counter and delay end in one transaction."""
+        with self._transaction() as c:
+            c.execute(self._SECURITY_TABLE)
+            c.execute(
+                "INSERT OR REPLACE INTO security_access VALUES ('uds', ?, ?, ?)",
+                (int(failed_attempts), delay_until_unix_s, time.time()),
+            )
+
     def note_problem(self, what: str) -> None:
         """Record a problem found while reading the store (kept in ``load_problems``)."""
         msg = f"DTC store {self.path}: {what}"

@@ -202,7 +202,8 @@ DIDS: tuple[DidDef, ...] = (
         ScaledCodec("B"),
         "session",
         "server",
-        "ISO 14229-1 ActiveDiagnosticSessionDataIdentifier: 0x01 default, 0x03 extended",
+        "ISO 14229-1 ActiveDiagnosticSessionDataIdentifier: 0x01 default, 0x02 programming, "
+        "0x03 extended",
     ),
     DidDef(
         0xF195,
@@ -262,6 +263,22 @@ DIDS: tuple[DidDef, ...] = (
         EnumCodec(STATE_NAMES),
         "state",
         doc="0 starting, 1 running, 2 no_communication, 3 stopping",
+    ),
+    DidDef(
+        0xFD14,
+        "dtc_setting",
+        ScaledCodec("B"),
+        "dtc_setting_on",
+        "server",
+        "1: DTC status updates on, 0: off by ControlDTCSetting (0x85 02)",
+    ),
+    DidDef(
+        0xFD15,
+        "diag_transmission",
+        ScaledCodec("B"),
+        "diag_tx_on",
+        "server",
+        "1: diagd sends its DIAG frames, 0: off by CommunicationControl (0x28 01)",
     ),
     DidDef(
         0xFD20,

@@ -1,13 +1,14 @@
 """What configures the diagnostic server and what its handler answers and counts: `UdsConfig`
-(addresses, timing, security, setting defaults), `Reply` and `HandlerStats`."""
+(addresses, timing, security, setting defaults, self-test), `Reply` and `HandlerStats`."""
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import diagd
+from diagd.diagnosis.detectability import MAGNITUDES
 from diagd.uds.constants import NEGATIVE_RESPONSE
 from diagd.uds.security import SecurityConfig
 
@@ -33,6 +34,8 @@ class UdsConfig:
     system_name: str = "diagd air-path"
     setting_defaults: Mapping[str, float] = field(default_factory=dict)
     refuse_writes_while_detected: bool = True  # NRC 0x22: no threshold change mid-fault
+    self_test_window_s: float = 300.0  # routine 0xF000 estimates over the last 5 minutes
+    self_test_magnitudes: tuple[float, ...] = MAGNITUDES  # sensor faults it tries, x (1 + m)
 
     def __post_init__(self) -> None:
         for name in ("physical_rxid", "physical_txid", "functional_rxid"):
@@ -45,6 +48,10 @@ class UdsConfig:
             raise ValueError("UdsConfig: need 0 < pending_after_ms < p2_ms <= 65535")
         if not 0 < self.p2_star_ms <= 0xFFFF * 10:
             raise ValueError("UdsConfig: p2_star_ms outside 10..655350")
+        if not self.self_test_window_s > 0 or not all(
+            0 < m <= 2.5 for m in self.self_test_magnitudes
+        ):
+            raise ValueError("UdsConfig: self_test_window_s > 0, magnitudes in (0, 2.5]")
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +61,8 @@ class Reply:
 
     payload: bytes | None
     suppressed: bool = False
+    # Run once the response is sent (or would have been): ECUReset's reset.
+    after: Callable[[], None] | None = None
 
     @property
     def nrc(self) -> int | None:
@@ -70,5 +79,7 @@ class HandlerStats:
     ignored: int = 0  # empty payloads (ISO-TP cannot produce them)
     internal_errors: int = 0  # a bug answered with NRC 0x10; see last_error
     settings_written: int = 0
+    resets: int = 0  # ECUResets carried out
+    hook_errors: int = 0  # an EcuControl effect that failed after its positive answer
     last_error: str = ""
     last_negative: str = ""  # e.g. "22 12 34 -> NRC 0x31 requestOutOfRange", for event logs

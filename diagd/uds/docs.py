@@ -1,13 +1,18 @@
-"""The generated part of docs/uds.md: the DID table as Markdown, from `diagd.uds.codecs.DIDS`.
+"""The generated parts of docs/uds.md: the DID table as Markdown, from `diagd.uds.codecs.DIDS`,
+and the services x sessions x security table, from `diagd.uds.access`.
 
-``python -m diagd.uds.docs`` prints it; ``tests/uds/test_uds.py`` checks docs/uds.md holds it.
+``python -m diagd.uds.docs`` prints the DID table (``--access``: the other one); the tests
+check docs/uds.md holds both.
 """
 
 from __future__ import annotations
 
 from udsoncan import DidCodec
 
+from diagd.uds.access import access_table_markdown
 from diagd.uds.codecs import DIDS, EnumCodec, HexCodec, ScaledCodec, TextCodec, VectorCodec
+
+__all__ = ["access_table_markdown", "did_table_markdown"]
 
 
 def _codec_text(c: DidCodec) -> str:
@@ -41,5 +46,7 @@ def did_table_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
-if __name__ == "__main__":  # python -m diagd.uds.docs: print the generated DID table
-    print(did_table_markdown(), end="")
+if __name__ == "__main__":  # python -m diagd.uds.docs [--access]: print a generated table
+    import sys
+
+    print(access_table_markdown() if "--access" in sys.argv else did_table_markdown(), end="")

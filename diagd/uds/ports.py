@@ -1,22 +1,25 @@
 """What the diagnostic server uses of the rest of diagd, as `typing.Protocol` s naming exactly the
-members it touches: the DTC memory and its records, the settings store, and (for
+members it touches: the DTC memory and its records, the settings store, the SecurityAccess state
+store, the effects of ECUReset / CommunicationControl / routine 0xF001 (`EcuControl`), and (for
 `diagd.uds.server.UdsServer.for_daemon`) the daemon, its session and its diagnoser.
 
 `diagd.dtc.manager.DtcManager` is a `DtcMemory` (and a `SettingsStore`), `diagd.dtc.store.DtcStore`
-a `SettingsStore`, `diagd.runtime.daemon.Daemon` a `DaemonPort`, its `DiagSession` a
-`LiveSession` and `diagd.diagnosis.pipeline.Diagnoser` a `RunningDiagnoser`; nothing here
-imports them (the runtime is above this layer).
+a `SettingsStore` and a `SecurityStateStore`, `diagd.runtime.daemon.Daemon` a `DaemonPort` (and
+so an `EcuControl`), its `DiagSession` a `LiveSession` and `diagd.diagnosis.pipeline.Diagnoser`
+a `RunningDiagnoser`; nothing here imports them (the runtime is above this layer).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
     import can
 
+    from diagd.diagnosis.detect import DetectorConfig
+    from diagd.diagnosis.model import EngineModel
     from diagd.schema import Sample, Verdict
 
 
@@ -80,6 +83,33 @@ class DtcMemory(SettingsStore, Protocol):
 
     def clear(self, group: int) -> object: ...  # ValueError for an unknown group
 
+    def set_status_updates(self, enabled: bool) -> None: ...  # ControlDTCSetting (0x85)
+
+
+# -- SecurityAccess state that survives a restart (diagd.uds.security) --------------------------
+class SecurityStateStore(Protocol):
+    """Where the SecurityAccess attempt counter and delay timer persist (`DtcStore`'s table)."""
+
+    def load_security_state(self) -> tuple[int, float | None]: ...  # attempts, delay end (unix s)
+
+    def save_security_state(
+        self, failed_attempts: int, delay_until_unix_s: float | None
+    ) -> None: ...
+
+
+# -- effects outside the handler (0x11, 0x28, routine 0xF001) -----------------------------------
+class EcuControl(Protocol):
+    """What ECUReset, CommunicationControl and routine 0xF001 do to the daemon around the server.
+
+    Called from the server's thread; each returns quickly. ``ecu_reset`` runs after the positive
+    response has been sent."""
+
+    def ecu_reset(self, kind: str) -> None: ...  # "hard" | "soft"
+
+    def set_diag_transmission(self, enabled: bool) -> None: ...  # diagd's own DIAG frames
+
+    def restart_model(self) -> None: ...
+
 
 # -- the daemon (UdsServer.for_daemon, session_live_data, diagnoser_setting_defaults) ----------
 class DetectorSettings(Protocol):
@@ -96,13 +126,23 @@ class ClassifierSettings(Protocol):
 
 
 class RunningDiagnoser(Protocol):
-    """The diagnoser whose values the setting DIDs read before any write."""
+    """The diagnoser whose values the setting DIDs read before any write, and whose model and
+    thresholds the self-test (routine 0xF000) uses."""
 
     @property
-    def detector(self) -> DetectorSettings: ...
+    def detector(self) -> DetectorSettings | DetectorConfig: ...
 
     @property
     def classifier(self) -> ClassifierSettings | None: ...  # None: detection only
+
+    @property
+    def model(self) -> EngineModel: ...
+
+    @property
+    def warmup_samples(self) -> int: ...
+
+    @property
+    def sample_time_s(self) -> float: ...
 
 
 class DecoderCounters(Protocol):
@@ -150,9 +190,13 @@ class LiveSession(Protocol):
     @property
     def dtc(self) -> DtcMemory: ...
 
+    # Sees every (sample, verdict); for_daemon chains the self-test's sample history onto it.
+    on_verdict: Callable[[Sample, Verdict], None] | None
 
-class DaemonPort(Protocol):
-    """The daemon the server joins: its bus, its notifier and its session."""
+
+class DaemonPort(EcuControl, Protocol):
+    """The daemon the server joins: its bus, its notifier, its session, and the `EcuControl`
+    effects."""
 
     @property
     def bus(self) -> can.BusABC: ...

@@ -15,8 +15,15 @@ monotonic clock (seconds), so tests can step through the delay timer without sle
   seed; the ``max_attempts``-th wrong key in a row gets NRC 0x36 (exceededNumberOfAttempts) and
   starts the delay timer (``delay_s``). Once it expires the counter starts again from zero.
 - A right key unlocks the level and resets the attempt counter. `lock` (session change, S3
-  timeout) locks everything again but keeps the counter and the timer, so that switching
-  sessions is no way around them.
+  timeout, ECU reset) locks everything again but keeps the counter and the timer, so that
+  switching sessions is no way around them.
+- With a ``store`` (a `diagd.uds.ports.SecurityStateStore`, the daemon's `DtcStore`) the counter
+  and the end of the delay timer (wall-clock seconds) are written before each answer that
+  changes them and read back at start, so restarting the daemon (even ``kill -9``) is no way
+  around them either. A timer read back is capped at ``delay_s`` (a clock set back cannot
+  stretch it).
+
+`load_secret_file` reads the secret, refusing a file that group or others may read.
 """
 
 from __future__ import annotations
@@ -24,9 +31,17 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
+import stat
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from diagd.errors import DiagdError
+
+if TYPE_CHECKING:
+    from diagd.uds.ports import SecurityStateStore
 
 # Negative response codes used here (ISO 14229-1 Table A.1).
 NRC_CONDITIONS_NOT_CORRECT = 0x22
@@ -46,6 +61,26 @@ def compute_key(secret: bytes, seed: bytes, level: int = 1, key_len: int = 16) -
         level -= 1
     mac = hmac.new(bytes(secret), bytes([level & 0x7F]) + bytes(seed), hashlib.sha256)
     return mac.digest()[:key_len]
+
+
+class SecretFileError(DiagdError, ValueError):
+    """The SecurityAccess secret file cannot be used; the message is one line naming it."""
+
+
+def load_secret_file(path: str | Path) -> bytes:
+    """The secret in ``path`` (surrounding whitespace stripped). Refused (`SecretFileError`)
+    when group or others have any permission on it: it must be ``chmod 600``."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise SecretFileError(
+                f"UDS secret file {p} is accessible by group/others "
+                f"(mode {stat.S_IMODE(mode):04o}): run chmod 600 {p}"
+            )
+        return p.read_bytes().strip()
+    except OSError as exc:
+        raise SecretFileError(f"UDS secret file {p}: {exc.strerror or exc}") from None
 
 
 def udsoncan_security_algo(level: int, seed: bytes, params: dict) -> bytes:
@@ -85,14 +120,69 @@ class SecurityAccess:
         *,
         clock: Callable[[], float] = time.monotonic,
         rng: Callable[[int], bytes] = os.urandom,
+        store: SecurityStateStore | None = None,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         self.config = config
         self.clock = clock
         self.rng = rng
+        self.store = store
+        self.wall_clock = wall_clock
         self.unlocked: int | None = None  # the unlocked level (requestSeed sub-function)
         self.failed_attempts = 0
+        self.persist_errors = 0
+        self.last_persist_error = ""
         self._seed: tuple[int, bytes] | None = None  # (level, seed) awaiting its key
-        self._delay_until = clock() + config.boot_delay_s if config.boot_delay_s else None
+        self._delay_until: float | None = None  # on `clock`
+        self.boot()
+        self._load()
+
+    def boot(self) -> None:
+        """What a (re)start does: locked, no seed; ``boot_delay_s`` arms the delay timer."""
+        self.lock()
+        if self.config.boot_delay_s:
+            self._arm(self.config.boot_delay_s, persist=False)
+
+    # -- persistence -------------------------------------------------------------------------
+    def _load(self) -> None:
+        if self.store is None:
+            return
+        try:
+            attempts, until_unix = self.store.load_security_state()
+        except Exception as exc:  # unreadable: start strict (as if the delay were running)
+            self._persist_failed("load", exc)
+            self._arm(self.config.delay_s, persist=False)
+            return
+        self.failed_attempts = max(0, min(int(attempts), self.config.max_attempts))
+        if until_unix is not None:
+            left = float(until_unix) - self.wall_clock()
+            if left > 0:
+                self._arm(min(left, self.config.delay_s), persist=False)
+            else:  # the delay ran out while we were down: the counter starts again
+                self.failed_attempts = 0
+                self._save()
+
+    def _save(self) -> None:
+        if self.store is None:
+            return
+        until = None
+        if self._delay_until is not None:
+            until = self.wall_clock() + max(0.0, self._delay_until - self.clock())
+        try:
+            self.store.save_security_state(self.failed_attempts, until)
+        except Exception as exc:  # kept in memory; counted for the handler's stats
+            self._persist_failed("save", exc)
+
+    def _persist_failed(self, what: str, exc: Exception) -> None:
+        self.persist_errors += 1
+        self.last_persist_error = f"security state {what}: {type(exc).__name__}: {exc}"
+
+    def _arm(self, seconds: float, *, persist: bool = True) -> None:
+        end = self.clock() + seconds
+        if self._delay_until is None or end > self._delay_until:
+            self._delay_until = end
+        if persist:
+            self._save()
 
     @property
     def available(self) -> bool:
@@ -109,11 +199,14 @@ class SecurityAccess:
         if self.clock() >= self._delay_until:
             self._delay_until = None
             self.failed_attempts = 0
+            self._save()
             return False
         return True
 
     def delay_remaining_s(self) -> float:
-        return max(0.0, self._delay_until - self.clock()) if self.delay_active() else 0.0
+        if not self.delay_active() or self._delay_until is None:
+            return 0.0
+        return max(0.0, self._delay_until - self.clock())
 
     def is_unlocked(self) -> bool:
         return self.unlocked is not None
@@ -149,10 +242,13 @@ class SecurityAccess:
         expected = compute_key(self.config.secret or b"", seed, level, self.config.key_len)
         if hmac.compare_digest(bytes(key), expected):
             self.unlocked = level
-            self.failed_attempts = 0
+            if self.failed_attempts:
+                self.failed_attempts = 0
+                self._save()
             return OK
         self.failed_attempts += 1
         if self.failed_attempts >= self.config.max_attempts:
-            self._delay_until = self.clock() + self.config.delay_s
+            self._arm(self.config.delay_s)  # persisted with the counter, before the answer
             return NRC_EXCEEDED_NUMBER_OF_ATTEMPTS
+        self._save()
         return NRC_INVALID_KEY

@@ -1,12 +1,17 @@
-"""The diagnostic server on a CAN bus: `UdsServer` runs a `diagd.uds.handler.UdsHandler` on two
-ISO-TP stacks sharing the daemon's ``can.Notifier``, and the glue that serves a running daemon.
+"""The diagnostic server on a CAN bus: `UdsServer` runs a `diagd.uds.handler.UdsHandler` on one
+ISO-TP receive path (`diagd.uds.transport.ServerStack`) sharing the daemon's ``can.Notifier``,
+and the glue that serves a running daemon.
 
-Physical requests arrive on 0x7E1, functional ones on 0x7DF; every response leaves from 0x7E9.
-One request is served at a time, and a watchdog thread sends NRC 0x78 (responsePending)
-whenever an answer is not ready ``pending_after_ms`` after the request arrived, repeated until
-it is. `UdsServer.for_daemon` wires it to a `diagd.runtime.daemon.Daemon`: live data from its
-session (`session_live_data`) and the running model's values as setting defaults
-(`diagnoser_setting_defaults`). docs/uds.md documents addresses, timing and threads.
+Physical requests arrive on 0x7E1, functional ones on 0x7DF, through one stack and one reader
+thread, so they are served one at a time in the order they were received; every response
+leaves from 0x7E9. A watchdog thread sends NRC 0x78 (responsePending) whenever an answer is not
+ready ``pending_after_ms`` after the request arrived, repeated until it is. An ECUReset is
+carried out after its positive response has been sent. `UdsServer.for_daemon` wires it to a
+`diagd.runtime.daemon.Daemon`: live data from its session (`session_live_data`), the running
+model's values as setting defaults (`diagnoser_setting_defaults`), the daemon as the
+`EcuControl` (reset, DIAG frames, model restart), its DTC store for the SecurityAccess state,
+and the self-test (routine 0xF000) over the samples the session diagnoses from now on.
+docs/uds.md documents addresses, timing and threads.
 """
 
 from __future__ import annotations
@@ -22,11 +27,13 @@ from typing import Any
 import can
 import isotp
 
+from diagd.diagnosis.detectability import SampleHistory
 from diagd.uds.config import UdsConfig
 from diagd.uds.constants import NEGATIVE_RESPONSE, NRC_RESPONSE_PENDING
 from diagd.uds.handler import UdsHandler
 from diagd.uds.ports import DaemonPort, DtcMemory, LiveSession, RunningDiagnoser
-from diagd.uds.transport import IDLE_POLL_S, IdFilteredStack, isotp_params
+from diagd.uds.routines import DaemonSelfTest
+from diagd.uds.transport import IDLE_POLL_S, FunctionalRequest, ServerStack, isotp_params
 
 
 @dataclass
@@ -46,7 +53,7 @@ class UdsServer:
 
     ``UdsServer(bus, notifier, dtc_manager, live_data=..., settings=..., config=UdsConfig())``
     then `start` / `stop` (or use it as a context manager). Extra keyword arguments go to
-    `UdsHandler`. Threads: two ISO-TP stacks (two each), one reader per stack, one watchdog.
+    `UdsHandler`. Threads: one ISO-TP stack (two threads), one reader, one watchdog.
     """
 
     def __init__(
@@ -64,8 +71,8 @@ class UdsServer:
         self.config = config or (handler.config if handler is not None else UdsConfig())
         self.handler = handler or UdsHandler(dtc, config=self.config, **handler_kwargs)
         self.stats = ServerStats()
-        self._physical: IdFilteredStack | None = None
-        self._functional: IdFilteredStack | None = None
+        self._stack: ServerStack | None = None
+        self._detach: Callable[[], None] | None = None  # undoes for_daemon's history hook
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._serve_lock = threading.Lock()
@@ -85,7 +92,9 @@ class UdsServer:
         **handler_kwargs: Any,
     ) -> UdsServer:
         """The server for a `diagd.runtime.daemon.Daemon`: its bus and notifier, its session's DTC
-        manager (also where settings persist) and live data from the session. Not started."""
+        manager (also where settings and the SecurityAccess state persist), live data from the
+        session, the daemon as the `EcuControl`, and the self-test over a `SampleHistory` of
+        the session's samples (``config.self_test_window_s``). Not started."""
         session = daemon.session
         handler_kwargs.setdefault(
             "live_data",
@@ -96,52 +105,38 @@ class UdsServer:
             config = dataclasses.replace(
                 config, setting_defaults=diagnoser_setting_defaults(session.diagnoser)
             )
-        return cls(daemon.bus, daemon.notifier, session.dtc, config=config, **handler_kwargs)
+        handler_kwargs.setdefault("control", daemon)
+        detach = None
+        if "self_test" not in handler_kwargs:
+            history = SampleHistory(config.self_test_window_s, session.diagnoser.sample_time_s)
+            detach = record_samples(session, history)
+            handler_kwargs["self_test"] = DaemonSelfTest(session, history, config)
+        server = cls(daemon.bus, daemon.notifier, session.dtc, config=config, **handler_kwargs)
+        server._detach = detach
+        return server
 
     def start(self) -> UdsServer:
         if self._threads:
             raise RuntimeError("UdsServer already started")
         cfg = self.config
-        params = isotp_params(cfg)
-        self._physical = IdFilteredStack(
+        # One stack for both request IDs: one receive path, requests in bus order. Functional
+        # requests are single frames (ISO 15765-2); all answers go out physically.
+        self._stack = ServerStack(
             self.bus,
             self.notifier,
             cfg.physical_rxid,
+            cfg.functional_rxid,
             address=isotp.Address(
                 isotp.AddressingMode.Normal_11bits, txid=cfg.physical_txid, rxid=cfg.physical_rxid
             ),
-            params=params,
-            error_handler=self._isotp_error,
-            read_timeout=IDLE_POLL_S,
-        )
-        # Functional requests are single frames (ISO 15765-2); answers go out physically.
-        self._functional = IdFilteredStack(
-            self.bus,
-            self.notifier,
-            cfg.functional_rxid,
-            address=isotp.Address(
-                isotp.AddressingMode.Normal_11bits, txid=cfg.physical_txid, rxid=cfg.functional_rxid
-            ),
-            params=params,
+            params=isotp_params(cfg),
             error_handler=self._isotp_error,
             read_timeout=IDLE_POLL_S,
         )
         self._stop.clear()
-        self._physical.start()
-        self._functional.start()
+        self._stack.start()
         self._threads = [
-            threading.Thread(
-                target=self._serve_loop,
-                args=(self._physical, False),
-                name="uds-physical",
-                daemon=True,
-            ),
-            threading.Thread(
-                target=self._serve_loop,
-                args=(self._functional, True),
-                name="uds-functional",
-                daemon=True,
-            ),
+            threading.Thread(target=self._serve_loop, name="uds-serve", daemon=True),
             threading.Thread(target=self._watchdog, name="uds-pending", daemon=True),
         ]
         for t in self._threads:
@@ -152,19 +147,20 @@ class UdsServer:
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
-        for stack in (self._physical, self._functional):
-            if stack is not None:
-                stack.wake_reader()
+        if self._stack is not None:
+            self._stack.wake_reader()
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
-        for stack in (self._physical, self._functional):
-            if stack is not None:
-                try:
-                    stack.stop()
-                except Exception:
-                    pass
-        self._physical = self._functional = None
+        if self._stack is not None:
+            try:
+                self._stack.stop()
+            except Exception:
+                pass
+        self._stack = None
+        if self._detach is not None:
+            self._detach()
+            self._detach = None
 
     def __enter__(self) -> UdsServer:
         return self.start()
@@ -179,13 +175,15 @@ class UdsServer:
 
     def _send(self, payload: bytes) -> None:
         try:
-            assert self._physical is not None
-            self._physical.send(payload)
+            assert self._stack is not None
+            self._stack.send(payload)
         except Exception as exc:  # counted; the tester will time out and retry
             self.stats.tx_errors += 1
             self.stats.last_error = f"TX: {type(exc).__name__}: {exc}"
 
-    def _serve_loop(self, stack: isotp.NotifierBasedCanStack, functional: bool) -> None:
+    def _serve_loop(self) -> None:
+        stack = self._stack
+        assert stack is not None
         while not self._stop.is_set():
             try:
                 payload = stack.recv(block=True, timeout=IDLE_POLL_S)
@@ -193,8 +191,9 @@ class UdsServer:
                 self._isotp_error(exc)
                 continue
             if payload is None or self._stop.is_set():
+                self.handler.tick()  # idle: S3 runs out without a request too
                 continue
-            self._serve(bytes(payload), functional)
+            self._serve(bytes(payload), isinstance(payload, FunctionalRequest))
 
     def _serve(self, payload: bytes, functional: bool) -> None:
         with self._serve_lock:  # one request at a time, as an ECU does
@@ -217,6 +216,16 @@ class UdsServer:
                     self.stats.responses += 1
                 else:
                     self.stats.suppressed += 1
+            if reply.after is not None:  # ECUReset: the answer is on its way, now reset
+                self._wait_sent()
+                reply.after()
+
+    def _wait_sent(self, timeout_s: float = 1.0) -> None:
+        """Until the stack has sent the answer (a multi-frame one waits for flow control)."""
+        stack = self._stack
+        deadline = time.monotonic() + timeout_s
+        while stack is not None and stack.transmitting() and time.monotonic() < deadline:
+            time.sleep(0.001)
 
     def _watchdog(self) -> None:
         """Sends 7F SID 78 whenever the running request passes its deadline."""
@@ -237,6 +246,27 @@ class UdsServer:
 
 
 # -- live data from the daemon's session ----------------------------------------------------------
+def record_samples(session: LiveSession, history: SampleHistory) -> Callable[[], None]:
+    """Append every sample the session diagnoses to ``history`` (chained onto its
+    ``on_verdict``); returns the function that unchains it again."""
+    previous = session.on_verdict
+
+    def on_verdict(sample: Any, verdict: Any) -> None:
+        history.append(sample)
+        if previous is not None:
+            previous(sample, verdict)
+
+    with session.lock:
+        session.on_verdict = on_verdict
+
+    def detach() -> None:
+        with session.lock:
+            if session.on_verdict is on_verdict:
+                session.on_verdict = previous
+
+    return detach
+
+
 def diagnoser_setting_defaults(diagnoser: RunningDiagnoser) -> dict[str, float]:
     """What the writable DIDs read before any write: the running model's own values
     (``diagd.diagnosis.pipeline.Diagnoser``: detector filter_x and combined threshold, classifier

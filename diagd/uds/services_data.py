@@ -15,17 +15,17 @@ from typing import Any
 
 from diagd.diagnosis.calibration import SettingError, check
 from diagd.dtc.status import Status
+from diagd.uds.access import SERVICE_BY_SID
 from diagd.uds.codecs import DID_BY_NUMBER, DidDef
 from diagd.uds.config import HandlerStats, UdsConfig
 from diagd.uds.constants import (
-    DEFAULT_SESSION,
     NRC_CONDITIONS_NOT_CORRECT,
     NRC_GENERAL_PROGRAMMING_FAILURE,
     NRC_INCORRECT_MESSAGE_LENGTH,
     NRC_REQUEST_OUT_OF_RANGE,
     NRC_SECURITY_ACCESS_DENIED,
-    NRC_SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION,
     NRC_SUBFUNCTION_NOT_SUPPORTED,
+    SID_WRITE_DATA_BY_IDENTIFIER,
     Nrc,
 )
 from diagd.uds.ports import DtcMemory, SettingsStore
@@ -75,6 +75,8 @@ class DataServices:
         if d.kind == "server":
             if d.source == "session":
                 return self.session
+            if d.source in ("dtc_setting_on", "diag_tx_on"):  # the handler's switches
+                return int(bool(getattr(self, d.source)))
             return getattr(self.config, d.source)
         if d.kind == "setting":
             try:
@@ -111,8 +113,7 @@ class DataServices:
         return bytes(out)
 
     def _write_data_by_identifier(self, p: bytes) -> bytes:
-        if self.session == DEFAULT_SESSION:
-            raise Nrc(NRC_SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION)
+        # Sessions: diagd.uds.access (checked by the handler, NRC 0x7F).
         if len(p) < 4:
             raise Nrc(NRC_INCORRECT_MESSAGE_LENGTH)
         did = (p[1] << 8) | p[2]
@@ -122,7 +123,7 @@ class DataServices:
         data = p[3:]
         if len(data) != len(d.codec):
             raise Nrc(NRC_INCORRECT_MESSAGE_LENGTH)
-        if not self.security.is_unlocked():
+        if SERVICE_BY_SID[SID_WRITE_DATA_BY_IDENTIFIER].unlock and not self.security.is_unlocked():
             raise Nrc(NRC_SECURITY_ACCESS_DENIED)
         if self.config.refuse_writes_while_detected and self._live().get("detected"):
             raise Nrc(NRC_CONDITIONS_NOT_CORRECT)

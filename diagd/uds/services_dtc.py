@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+from typing import ClassVar
 
 from diagd.dtc.snapshot import SNAPSHOT_FIELDS
 from diagd.dtc.status import Status
@@ -59,7 +60,7 @@ class DtcServices:
         if len(p) < 2:
             raise Nrc(NRC_INCORRECT_MESSAGE_LENGTH)
         sub = p[1] & 0x7F
-        entry = DTC_SUBFUNCTIONS.get(sub)
+        entry = self.DTC_SUBFUNCTIONS.get(sub)
         if entry is None:
             raise Nrc(NRC_SUBFUNCTION_NOT_SUPPORTED)
         n_params, fn = entry
@@ -181,14 +182,13 @@ class DtcServices:
         self._do_clear(GROUP_EMISSIONS)
         return b"\x44"
 
-
-# ReadDTCInformation sub-function -> (parameter bytes after it, service).
-DTC_SUBFUNCTIONS: dict[int, tuple[int, Callable[[DtcServices, bytes], bytes]]] = {
-    0x01: (1, DtcServices._dtc_count_by_mask),
-    0x02: (1, DtcServices._dtc_by_mask),
-    0x03: (0, DtcServices._dtc_snapshot_identification),
-    0x04: (4, DtcServices._dtc_snapshot),
-    0x06: (4, DtcServices._dtc_extended_data),
-    0x0A: (0, DtcServices._dtc_supported),
-    0x14: (0, DtcServices._dtc_fault_detection_counters),
-}
+    # ReadDTCInformation sub-function -> (parameter bytes after it, service).
+    DTC_SUBFUNCTIONS: ClassVar[dict[int, tuple[int, Callable[[DtcServices, bytes], bytes]]]] = {
+        0x01: (1, _dtc_count_by_mask),
+        0x02: (1, _dtc_by_mask),
+        0x03: (0, _dtc_snapshot_identification),
+        0x04: (4, _dtc_snapshot),
+        0x06: (4, _dtc_extended_data),
+        0x0A: (0, _dtc_supported),
+        0x14: (0, _dtc_fault_detection_counters),
+    }

@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import can
 import isotp
@@ -20,10 +20,13 @@ from diagd.uds.constants import NEGATIVE_RESPONSE, NRC_RESPONSE_PENDING
 from diagd.uds.security import SecurityConfig, udsoncan_security_algo
 from diagd.uds.transport import IdFilteredStack, isotp_params
 
+if TYPE_CHECKING:
+    from udsoncan.typing import ClientConfig
+
 
 def client_config(
     secret: bytes | None = None, *, key_len: int = SecurityConfig().key_len, **overrides: Any
-) -> dict[str, Any]:
+) -> ClientConfig:
     """A udsoncan client configuration that decodes every diagd DID, the snapshot and the
     extended data, and unlocks SecurityAccess with ``secret`` (keys of ``key_len`` bytes)."""
     cfg: dict[str, Any] = dict(udsoncan.configs.default_client_config)
@@ -32,7 +35,7 @@ def client_config(
     cfg["security_algo"] = udsoncan_security_algo
     cfg["security_algo_params"] = {"secret": secret or b"", "key_len": key_len}
     cfg.update(overrides)
-    return cfg
+    return cast("ClientConfig", cfg)  # udsoncan's defaults with its own keys set
 
 
 class FunctionalConnection(BaseConnection):
@@ -134,7 +137,7 @@ class UdsTester:
         self.functional_connection = FunctionalConnection(
             bus, self.stack, functional_id=cfg.functional_rxid, padding=cfg.tx_padding
         )
-        self.functional = udsoncan.client.Client(self.functional_connection, config=dict(ccfg))
+        self.functional = udsoncan.client.Client(self.functional_connection, config=ccfg.copy())
 
     def open(self) -> UdsTester:
         self.client.open()  # starts the shared ISO-TP stack

@@ -128,6 +128,7 @@ def test_uds_client_reads_and_clears_the_daemons_dtcs_and_writes_with_the_key(tm
     env, group = _bus_env()
     secret = tmp_path / "secret"
     secret.write_bytes(b"bench-secret-1234")
+    secret.chmod(0o600)  # diagd refuses a secret file that group/others may read
     scen = tmp_path / "xproc.toml"
     scen.write_text(SCENARIO)
     ev, store_path = tmp_path / "events.jsonl", tmp_path / "dtc.sqlite3"

@@ -339,7 +339,7 @@ def test_session_control_advertises_timing_and_tester_present_suppression(rig):
     assert resp.service_data.p2_server_max == pytest.approx(rig.config.p2_ms / 1000)
     assert resp.service_data.p2_star_server_max == pytest.approx(rig.config.p2_star_ms / 1000)
     with pytest.raises(NegativeResponseException) as e:
-        rig.client.change_session(0x02)  # programming: not here
+        rig.client.change_session(0x04)  # safetySystemDiagnosticSession: not here
     assert nrc_of(e.value) == 0x12
     sent = rig.server.stats.responses
     with rig.client.suppress_positive_response:
@@ -355,7 +355,7 @@ def test_session_control_advertises_timing_and_tester_present_suppression(rig):
 def test_functional_tester_present_is_silent_and_functional_nrcs_suppressed(rig):
     assert rig.tester.obd(b"\x3e\x80", timeout=0.3) is None
     assert rig.tester.obd(b"\x3e\x00") == b"\x7e\x00"
-    assert rig.tester.obd(b"\x11\x01", timeout=0.3) is None  # 0x11: not on functional
+    assert rig.tester.obd(b"\x23\x01", timeout=0.3) is None  # NRC 0x11: not on functional
     assert rig.tester.obd(b"\x3e\x00\x00") == b"\x7f\x3e\x13"  # 0x13 is not suppressed
     stats = rig.server.handler.stats
     assert stats.negative[0x11] == 1 and stats.negative[0x13] == 1
@@ -514,11 +514,15 @@ def handler():
 @pytest.mark.parametrize(
     "request_hex, nrc",
     [
-        ("11 01", 0x11),  # ECUReset: not supported
-        ("85 02", 0x11),
+        ("23 00", 0x11),  # ReadMemoryByAddress: not supported
+        ("34 00", 0x11),
+        ("85 02", 0x7F),  # ControlDTCSetting: not in the default session
+        ("28 01 01", 0x7F),
+        ("31 01 f0 00", 0x7F),
         ("10", 0x13),
         ("10 01 00", 0x13),
-        ("10 02", 0x12),
+        ("10 02", 0x7E),  # programming only from extended
+        ("10 04", 0x12),
         ("10 40", 0x12),
         ("3e", 0x13),
         ("3e 01", 0x12),

@@ -41,7 +41,7 @@ def serve(args: argparse.Namespace) -> int:
     from diagd.dtc.manager import DtcManager
     from diagd.uds.server import UdsServer
 
-    cfg = UdsConfig(security=SecurityConfig(secret=bytes.fromhex(args.secret)))
+    cfg = UdsConfig(security=SecurityConfig(secret=bytes.fromhex(args.secret), delay_s=args.delay))
     bus = open_bus(bus_config(args.channel, args.port))
     notifier = can.Notifier(bus, [], timeout=0.05)
     store = DtcStore(args.store, synchronous="NORMAL")
@@ -68,48 +68,49 @@ def serve(args: argparse.Namespace) -> int:
     return 0
 
 
-@pytest.fixture
-def server_process(tmp_path):
+def random_group() -> tuple[str, int]:
     channel = f"ff11::{random.randrange(1, 0xFFFF):x}:{random.randrange(1, 0xFFFF):x}"
-    port = random.randrange(40000, 60000)
-    store = tmp_path / "dtc.sqlite3"
+    return channel, random.randrange(40000, 60000)
+
+
+def spawn_server(channel: str, port: int, store, delay_s: float = 10.0) -> subprocess.Popen:
+    """The server process, once it printed READY."""
     env = dict(
         os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])
     )
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            str(HERE / "test_uds_multicast.py"),
-            "serve",
-            "--channel",
-            channel,
-            "--port",
-            str(port),
-            "--store",
-            str(store),
-            "--secret",
-            SECRET.hex(),
-        ],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        [sys.executable, str(HERE / "test_uds_multicast.py"), "serve", "--channel", channel,
+         "--port", str(port), "--store", str(store), "--secret", SECRET.hex(),
+         "--delay", str(delay_s)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=env,
-    )
-    try:
-        line = proc.stdout.readline()
-        if line.strip() != "READY":
+    )  # fmt: skip
+    line = proc.stdout.readline()
+    if line.strip() != "READY":
+        proc.kill()
+        pytest.fail(f"server process did not start: {line!r} {proc.stderr.read()}")
+    return proc
+
+
+def end(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.stdin.close()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
             proc.kill()
-            pytest.fail(f"server process did not start: {line!r} {proc.stderr.read()}")
+            proc.wait()
+
+
+@pytest.fixture
+def server_process(tmp_path):
+    channel, port = random_group()
+    store = tmp_path / "dtc.sqlite3"
+    proc = spawn_server(channel, port, store)
+    try:
         yield channel, port, store, proc
     finally:
-        if proc.poll() is None:
-            proc.stdin.close()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        end(proc)
 
 
 def read_store(path, what):
@@ -164,6 +165,48 @@ def test_udsoncan_client_in_another_process_reads_and_clears(server_process):
     assert stats["requests"] >= 12 and stats["internal"] == 0
 
 
+def test_kill_9_in_the_middle_of_a_lockout_keeps_the_lockout(tmp_path):
+    """Three wrong keys, then SIGKILL (no clean stop, no WAL checkpoint): the next server
+    process on the same store answers requestSeed with NRC 0x37 straight away."""
+    from diagd.uds.security import compute_key
+
+    channel, port = random_group()
+    store = tmp_path / "dtc.sqlite3"
+    cfg = UdsConfig(security=SecurityConfig(secret=SECRET))
+    bus = open_bus(bus_config(channel, port))
+    notifier = can.Notifier(bus, [], timeout=0.05)
+    first = spawn_server(channel, port, store, delay_s=60.0)
+    try:
+        with UdsTester(bus, notifier, config=cfg, secret=SECRET) as t:
+            c = t.client
+            c.change_session(0x03)
+            codes = []
+            for _ in range(3):
+                seed = c.request_seed(1).service_data.seed
+                with pytest.raises(NegativeResponseException) as e:
+                    c.send_key(2, bytes(b ^ 1 for b in compute_key(SECRET, seed)))
+                codes.append(e.value.response.code)
+            assert codes == [0x35, 0x35, 0x36]
+            first.kill()  # SIGKILL right after the answer
+            first.wait(timeout=10)
+            attempts, until = read_store(store, DtcStore.load_security_state)
+            assert attempts == 3 and until is not None
+            second = spawn_server(channel, port, store, delay_s=60.0)
+            try:
+                c.change_session(0x03)
+                with pytest.raises(NegativeResponseException) as e:
+                    c.request_seed(1)
+                assert e.value.response.code == 0x37
+            finally:
+                end(second)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+        notifier.stop()
+        bus.shutdown()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="UDS server process for the udp_multicast test")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -172,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--port", type=int, required=True)
     s.add_argument("--store", required=True)
     s.add_argument("--secret", required=True, help="hex")
+    s.add_argument("--delay", type=float, default=10.0, help="SecurityAccess delay timer, s")
     args = p.parse_args(argv)
     return serve(args)
 
