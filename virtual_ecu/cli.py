@@ -12,7 +12,10 @@ import sys
 import threading
 import time
 
+from diagd import __version__
 from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
+from diagd.cli.options import HelpFormatter, Parser, add_bus_options, bus_args, exit_codes
+from diagd.errors import DiagdError
 from virtual_ecu.frames import DEFAULT_START_TIME
 from virtual_ecu.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 
@@ -99,16 +102,17 @@ def _seed(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog=PROG,
         description=(
             "A virtual engine ECU: a Hendricks mean value engine model (random throttle,\n"
             "feed-forward fuel, optional faults) whose sensor readings are broadcast as CAN\n"
             "frames per dbc/engine.dbc, live on any python-can bus or recorded to a log file."
         ),
-        epilog=EPILOG_MAIN,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=EPILOG_MAIN + "\n" + exit_codes(),
+        formatter_class=HelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     scen_help = (
@@ -120,11 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="broadcast a scenario on a CAN bus",
         description="Broadcast a scenario's frames on a CAN bus, paced in real time by default.",
         epilog=EPILOG_RUN,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
-    run.add_argument("--interface", "-i", help="python-can interface (socketcan, virtual, ...)")
-    run.add_argument("--channel", "-c", help="channel, e.g. vcan0")
-    run.add_argument("--bitrate", type=int, help="bitrate in bit/s, for interfaces that need one")
+    add_bus_options(run)
     run.add_argument("--scenario", "-s", default="paper", help=scen_help)
     run.add_argument("--seed", type=_seed, help="override the scenario's seed")
     run.add_argument(
@@ -148,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate a scenario and write its frames to a log file and its ground truth\n"
         "to CSV (columns sample,time_s,fault,magnitude).",
         epilog=EPILOG_RECORD,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     rec.add_argument("--scenario", "-s", default="paper", help=scen_help)
     rec.add_argument("--seed", type=_seed, help="override the scenario's seed")
@@ -172,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="List the built-in scenarios, or print one (or a file, validated) as TOML.",
         epilog="examples:\n  virtual-ecu scenarios\n  virtual-ecu scenarios --show paper > my.toml\n"
         "  virtual-ecu scenarios --show my.toml      check a file and show it with all defaults",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     sc.add_argument("--show", metavar="SCENARIO", help="print this scenario as TOML")
     sc.set_defaults(func=cmd_scenarios)
@@ -233,7 +235,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from virtual_ecu.broadcast import BroadcastError, broadcast
 
     sc = _load(args)
-    cfg = resolve_bus_config(args.interface, args.channel, args.bitrate)
+    cfg = resolve_bus_config(**bus_args(args))
     bus = open_bus(cfg)
     stop = threading.Event()
 
@@ -282,7 +284,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                 f"{PROG}: sent {stats.frames} frames ({stats.samples} samples) in "
                 f"{time.monotonic() - t:.1f} s"
                 + (f", {stats.send_errors} send errors" if stats.send_errors else "")
-                + (f", {stats.late_samples} late samples" if stats.late_samples else "")
+                + (
+                    f", {stats.late_samples} samples sent more than one period late "
+                    "(the machine was too busy to keep the pace)"
+                    if stats.late_samples
+                    else ""
+                )
                 + (f", {stats.clipped} values clipped to the DBC range" if stats.clipped else "")
                 + (", stopped" if stats.stopped else ""),
                 file=sys.stderr,
@@ -305,8 +312,12 @@ def main(argv: list[str] | None = None) -> int:
     except BusOpenError as exc:
         _err(str(exc))
         return 1
+    except DiagdError as exc:
+        _err(str(exc))
+        return 2
     except KeyboardInterrupt:
-        return 0
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # e.g. `virtual-ecu scenarios --show paper | head`
         return 0
 

@@ -12,6 +12,7 @@ leaves the host and bursts are not dropped. python-can's own defaults would reac
 
 from __future__ import annotations
 
+import os
 import socket
 from typing import Any
 
@@ -82,7 +83,11 @@ def resolve_bus_config(
 
 
 def describe(cfg: dict[str, Any]) -> str:
-    return f"{cfg.get('interface')}:{cfg.get('channel')}"
+    """``interface udp_multicast, channel ff11::..., port 43113``: what a start-up line names."""
+    text = f"interface {cfg.get('interface')}, channel {cfg.get('channel')}"
+    if cfg.get("port") is not None:
+        text += f", port {cfg['port']}"
+    return text
 
 
 def open_bus(cfg: dict[str, Any], **kwargs: Any) -> can.BusABC:
@@ -104,16 +109,40 @@ def open_bus(cfg: dict[str, Any], **kwargs: Any) -> can.BusABC:
     except (can.CanError, ValueError, ImportError, NotImplementedError) as exc:
         raise BusOpenError(f"cannot open bus {describe(params)}: {exc}") from None
     if params.get("interface") == "udp_multicast":
-        _enlarge_rcvbuf(bus)
+        _tune_multicast(bus)
     return bus
 
 
-def _enlarge_rcvbuf(bus: can.BusABC) -> None:
-    """4 MiB receive buffer: the default 208 KiB loses a third of a burst (reference, section 1)."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is None:
+IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)  # Linux, <linux/in6.h>
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+
+
+def _tune_multicast(bus: can.BusABC) -> None:
+    """A 4 MiB receive buffer (the default 208 KiB loses a third of a burst), and only the
+    group this bus joined: python-can binds the port on every address, and Linux delivers
+    to such a socket the datagrams of every group any socket on the host joined
+    (``IPV6_MULTICAST_ALL`` is on by default), so two benches on one port but different
+    groups would hear each other."""
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, OSError, ValueError):
         return
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_MULTICAST_RCVBUF)
+        # family and type come from the descriptor; the dup shares the bus's socket
+        sock = socket.socket(fileno=os.dup(fd))
     except OSError:
-        pass  # capped by net.core.rmem_max; the bus still works
+        return
+    with sock:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_MULTICAST_RCVBUF)
+        except OSError:
+            pass  # capped by net.core.rmem_max; the bus still works
+        level, opt = (
+            (socket.IPPROTO_IPV6, IPV6_MULTICAST_ALL)
+            if sock.family == socket.AF_INET6
+            else (socket.IPPROTO_IP, IP_MULTICAST_ALL)
+        )
+        try:
+            sock.setsockopt(level, opt, 0)
+        except OSError:
+            pass  # not Linux: the kernel separates groups already

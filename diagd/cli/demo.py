@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from diagd.cli.options import HelpFormatter
+from diagd.cli.options import HelpFormatter, exit_codes, speed
 
 EPILOG = """\
 What happens: the virtual ECU runs the paper's scenario (6000 samples of 20 ms: five faults in
@@ -20,6 +20,8 @@ the candump log, so you can replay it afterwards:
 
   diagd demo --out demo && diagd replay demo/bus.log --trace demo/replay-trace.csv
 """
+
+EPILOG += "\n" + exit_codes(demo=True)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,9 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument(
         "--speed",
-        type=float,
+        type=speed,
         default=20.0,
-        help="times real time (default 20: the 120 s scenario in about 6 s)",
+        metavar="realtime|max|K",
+        help="K times real time, realtime or max (default 20: the 120 s scenario in about 6 s)",
     )
     p.add_argument(
         "--out", type=Path, default=Path("diagd-demo"), help="output folder (default ./diagd-demo)"
@@ -58,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from diagd.runtime.daemon import Daemon
     from diagd.runtime.events import EventLog
     from diagd.runtime.trace import TraceWriter
-    from diagd.views.status_text import STATUS_LEGEND, status_short
+    from diagd.views.status_text import STATUS_LEGEND, dtc_change_line, status_short
     from virtual_ecu.broadcast import broadcast
     from virtual_ecu.record import truth_lines
     from virtual_ecu.scenario import ScenarioError, load_scenario
@@ -69,10 +72,7 @@ def run(args: argparse.Namespace) -> int:
         if args.seed is not None:
             scenario = scenario.with_seed(args.seed)
     except ScenarioError as exc:
-        print(f"diagd demo: error: {exc}", file=sys.stderr)
-        return 2
-    if not args.speed > 0:
-        print("diagd demo: error: --speed must be > 0", file=sys.stderr)
+        print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     recorder = can.Notifier(rec_bus, [log_writer], timeout=0.1)
 
     events = EventLog(out / "events.jsonl")
-    trace = TraceWriter(out / "trace.csv")
+    trace = TraceWriter(out / "trace.csv", spans=parts["diagnoser"].model.scaling_.y_span)
     tty = sys.stderr.isatty() and not args.quiet
     total = scenario.samples
     sample_time = scenario.sample_time
@@ -103,15 +103,9 @@ def run(args: argparse.Namespace) -> int:
         return session.stats.samples * sample_time
 
     def show(rec: dict[str, Any]) -> None:
-        if args.quiet or rec["event"] != "dtc_status":
+        line = None if args.quiet else dtc_change_line(rec, engine_time())
+        if line is None:
             return
-        what = [w for w in rec.get("what", []) if w in ("pending", "confirmed", "healed", "aged")]
-        if not what:
-            return
-        line = (
-            f"  t={engine_time():6.2f} s  {rec['code']}  {rec['kind']:<13} {'+'.join(what):<18}"
-            f" status 0x{rec['new_status']:02X}"
-        )
         if tty:
             sys.stderr.write("\r\033[K")
         print(line, file=sys.stderr)
@@ -124,7 +118,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(
             f"diagd demo: scenario {scenario.name!r} ({total} samples, "
-            f"{total * sample_time:.0f} s of engine time) at {args.speed:g}x real time",
+            f"{total * sample_time:.0f} s of engine time) at "
+            f"{'max speed' if args.speed is None else f'{args.speed:g}x real time'}; "
+            "t = engine time, s since the start",
             file=sys.stderr,
         )
     ecu_done = threading.Event()
@@ -140,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
 
     t_wall = time.perf_counter()
     threading.Thread(target=ecu, name="virtual-ecu", daemon=True).start()
-    drain_deadline: list[float] = []
+    drain_deadline: list[float] = []  # [deadline, samples when it was set]
 
     def finished() -> bool:
         if tty:
@@ -155,15 +151,18 @@ def run(args: argparse.Namespace) -> int:
             sys.stderr.flush()
         if not ecu_done.is_set():
             return False
-        if not drain_deadline:
-            drain_deadline.append(time.monotonic() + 0.3)
-        # Stop once everything sent was diagnosed, before the silence would set U0100.
-        return session.stats.samples >= total or time.monotonic() > drain_deadline[0]
+        # Stop once everything sent was diagnosed; while the daemon still catches up (--speed
+        # max sends faster than it diagnoses), wait as long as samples keep coming.
+        n = session.stats.samples
+        if not drain_deadline or n > drain_deadline[1]:
+            drain_deadline[:] = [time.monotonic() + 0.3, n]
+        return n >= total or time.monotonic() > drain_deadline[0]
 
+    interrupted = False
     try:
         daemon.run(until=finished)
     except KeyboardInterrupt:
-        pass
+        interrupted = True
     finally:
         daemon.stop()
         recorder.stop()
@@ -195,8 +194,16 @@ def run(args: argparse.Namespace) -> int:
             f"{r.code:<6} {r.kind:<13} 0x{r.status:02X}   {r.occurrence:>3}  "
             f"{status_short(r.status):<24} {exp}"
         )
+    reached = engine_time()
+    not_reached = set()
     for kind in sorted(expected - seen):
-        print(f"{'-':<6} {kind:<13} {'-':<6} {'-':>3}  {'not set':<24} MISSED")
+        start = min(f.start for f in scenario.faults if f.kind == kind) * sample_time
+        if interrupted and start >= reached:
+            not_reached.add(kind)
+            what = f"not reached (starts at t={start:.1f} s)"
+            print(f"{'-':<6} {kind:<13} {'-':<6} {'-':>3}  {what}")
+        else:
+            print(f"{'-':<6} {kind:<13} {'-':<6} {'-':>3}  {'not set':<24} MISSED")
     if not records and not expected:
         print("(none)")
     print(f"({STATUS_LEGEND})")
@@ -209,5 +216,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"DTC store  {out / 'dtc.sqlite3'}")
     if parts["store"] is not None:
         parts["store"].close()
+    if interrupted:
+        print(
+            f"diagd: interrupted at t={reached:.1f} s of {total * sample_time:.0f} s"
+            + (f", before the {', '.join(sorted(not_reached))} window(s)" if not_reached else "")
+            + f"; kept: the bus log, the trace ({trace.rows} rows), events and DTC store above",
+            file=sys.stderr,
+        )
+        return 130
     ok = not ecu_error and seen == expected
     return 0 if ok else 1

@@ -16,8 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from diagd.cli.options import HelpFormatter, exit_codes
 from diagd.errors import DiagdError
-from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRUTH_COLUMNS
+from diagd.schema import (
+    CHANNELS,
+    FAULTS,
+    NO_FAULT,
+    RESIDUAL_UNITS,
+    SAMPLE_TIME_S,
+    TRUTH_COLUMNS,
+)
 
 # A time gap longer than this between samples restarts the model, as the daemon does after a
 # communication loss.
@@ -142,9 +150,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "evaluate",
         help="score a model on a recorded log against its ground truth",
         description=__doc__.split("\n")[0].split(": ", 1)[1],
+        epilog="examples:\n  diagd evaluate run.log --truth truth.csv\n"
+        "  diagd evaluate run.log --truth truth.csv --model my.npz --json\n\n"
+        "Times are engine time: seconds since the log's first sample (the truth CSV's base).\n\n"
+        + exit_codes(),
+        formatter_class=HelpFormatter,
     )
+    p.add_argument("logs", nargs="*", metavar="LOG", help="candump log(s) of one run")
     p.add_argument(
-        "--log", required=True, nargs="+", metavar="LOG", help="candump log(s) of one run"
+        "--log", nargs="+", metavar="LOG", dest="log_opt", help="the same, as an option (older)"
     )
     p.add_argument(
         "--truth", required=True, metavar="CSV", help="its truth CSV (virtual-ecu record --truth)"
@@ -162,16 +176,20 @@ def run(args: argparse.Namespace) -> int:
     from diagd.diagnosis.modelfile import ModelFileError
     from diagd.diagnosis.pipeline import Diagnoser
 
+    logs = list(args.logs) + list(args.log_opt or [])
+    if not logs:
+        print("diagd: error: evaluate needs a LOG (see diagd evaluate --help)", file=sys.stderr)
+        return 2
     try:
         diag = Diagnoser.from_file(args.model, dbc_path=args.dbc)
-        arrays, stats = load_log(args.log, args.dbc)
+        arrays, stats = load_log(logs, args.dbc)
         if len(arrays) == 0:
-            raise TruthError(f"no valid samples decoded from {', '.join(map(str, args.log))}")
+            raise TruthError(f"no valid samples decoded from {', '.join(map(str, logs))}")
         labels, mags = align_truth(
             arrays.time_s, args.truth, read_truth(args.truth), counter=arrays.counter
         )
     except (ModelFileError, LogError, DbcError, TruthError) as exc:
-        print(f"diagd evaluate: {exc}", file=sys.stderr)
+        print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
     verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))
     # Delays in engine time (sample numbers), right also for a log recorded faster than real time.
@@ -182,9 +200,55 @@ def run(args: argparse.Namespace) -> int:
         "preset": diag.preset,
         "path": str(args.model) if args.model else "(shipped default)",
     }
+    span = diag.model.scaling_.y_span
+    s["units"] = dict(zip(CHANNELS, RESIDUAL_UNITS, strict=True))
+    s["mae_physical"] = {c: s["mae"][c] * float(k) for c, k in zip(CHANNELS, span, strict=True)}
+    s["thresholds_physical"] = {
+        c: {"hi": float(h * k), "lo": float(lo * k)}
+        for c, h, lo, k in zip(CHANNELS, diag.detector.hi, diag.detector.lo, span, strict=True)
+    }
+    for ev in s["events"]:
+        ev["start_s"] = ev["start"] * SAMPLE_TIME_S  # engine time since the first sample
+    warning = truth_mismatch(s, len(arrays), len(read_truth(args.truth)[0]))
+    if warning:
+        s["warning"] = warning
+        print(f"diagd: warning: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(s, indent=2))
     else:
         print(f"model: {s['model']['path']} (preset {diag.preset}); {len(arrays)} samples")
         print(format_report(s))
+        print(
+            "in physical units: free-running MAE "
+            + ", ".join(
+                f"{c} {s['mae_physical'][c]:.3g} {u}"
+                for c, u in zip(CHANNELS, RESIDUAL_UNITS, strict=True)
+            )
+            + "; thresholds "
+            + ", ".join(
+                f"{c} +{t['hi']:.3g}/-{t['lo']:.3g} {u}"
+                for (c, t), u in zip(s["thresholds_physical"].items(), RESIDUAL_UNITS, strict=True)
+            )
+        )
+        for ev in s["events"]:
+            print(f"  {ev['fault']:<13s} starts at t={ev['start_s']:.2f} s")
     return 0
+
+
+def truth_mismatch(s: dict, n_samples: int, n_truth: int) -> str | None:
+    """A warning when the truth CSV does not look like this log's: far more or fewer rows than
+    decoded samples, or faults in the truth that the model never sees while it alarms on the
+    truth's fault-free samples (another run's truth)."""
+    if n_truth and abs(n_truth - n_samples) > max(50, 0.05 * n_truth):
+        return (
+            f"the truth CSV has {n_truth} rows but the log decodes to {n_samples} samples: "
+            "do they belong together?"
+        )
+    far, tdr = s.get("far") or 0.0, s.get("tdr") or 0.0
+    if s["faulty_samples"] and tdr < 0.05:
+        return (
+            f"the model detects {tdr:.1%} of the truth's {s['faulty_samples']} faulty samples "
+            f"(and alarms on {far:.1%} of its fault-free ones): is it the truth of this log, "
+            "and the model of this engine?"
+        )
+    return None

@@ -11,7 +11,9 @@ from typing import Any
 from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
 from diagd.can.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID, DbcError, load_database
 from diagd.cli.options import add_bus_options, add_duration, bus_args
+from diagd.dtc.status import STATUS_REPORTED
 from diagd.runtime.settings import SettingsApplier
+from diagd.views.status_text import dtc_change_line, status_short
 
 LIVE_EPILOG = """\
 examples:
@@ -131,7 +133,7 @@ def make_session(parts: dict[str, Any], events: Any, *, send: Any = None, **kw: 
 
 def run(args: argparse.Namespace) -> int:
     from diagd.can.reconnect import ResilientBus
-    from diagd.runtime.daemon import Daemon
+    from diagd.runtime.daemon import Daemon, OwnFrames
     from diagd.runtime.events import EventLog
 
     try:
@@ -159,6 +161,8 @@ def run(args: argparse.Namespace) -> int:
     ]
     if not args.no_uds:
         wanted += [args.uds_rx, args.uds_functional]
+    watch = frozenset({STATUS_ID})  # another daemon sends DIAG_Status too (OwnFrames)
+    wanted += sorted(watch)
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in wanted]
     try:
         bus = ResilientBus(
@@ -168,10 +172,21 @@ def run(args: argparse.Namespace) -> int:
         )
     except BusOpenError as exc:
         return _err(str(exc))
-    session = make_session(parts, events, send=bus.send, clock=time.time)
+    own = OwnFrames(bus.send, watch, loopback=cfg.get("interface") == "udp_multicast")
+    session = make_session(parts, events, send=own.send, clock=time.time)
+    if not args.quiet:
+        # Each DTC change in the foreground, as `diagd demo` shows it (t: s since the first frame).
+        def show(rec: dict[str, Any]) -> None:
+            line = dtc_change_line(rec, rec.get("elapsed_s", 0.0))
+            if rec["event"] in ("second_daemon", "second_sender"):
+                line = f"diagd: warning: {rec['what']}"
+            if line is not None:
+                print(line, file=sys.stderr, flush=True)
+
+        events.subscribe(show)
     parts["dtc"].start_operation_cycle(time.time())
     own_ids = frozenset({DTC_ID, RESIDUALS_ID, STATUS_ID, args.uds_tx})
-    daemon = Daemon(bus, session, own_ids=own_ids)
+    daemon = Daemon(bus, session, own_ids=own_ids, own=own)
     applier = SettingsApplier(parts["diagnoser"])
     if parts["store"] is not None:
         for problem in applier.apply(parts["store"].settings()):
@@ -225,6 +240,12 @@ def run(args: argparse.Namespace) -> int:
             f"({st.accepted} frames accepted, {st.rejected} rejected)",
             file=sys.stderr,
         )
+        for r in parts["dtc"].records():
+            if r.status & STATUS_REPORTED:
+                print(
+                    f"  {r.code}  {r.kind:<13} status 0x{r.status:02X}  {status_short(r.status)}",
+                    file=sys.stderr,
+                )
     return 0
 
 
@@ -238,8 +259,10 @@ def _start_uds(args, daemon, parts, applier, events) -> Any:
     from diagd.uds.server import UdsServer
 
     secret = None
-    if args.uds_secret_file is not None:
-        secret = args.uds_secret_file.read_bytes().strip()
+    if args.uds_secret_file is not None:  # refused unless chmod 600 (SecretFileError, 1 line)
+        from diagd.uds.security import load_secret_file
+
+        secret = load_secret_file(args.uds_secret_file)
     elif os.environ.get("DIAGD_UDS_SECRET"):
         secret = os.environ["DIAGD_UDS_SECRET"].encode()
     config = UdsConfig(

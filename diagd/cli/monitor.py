@@ -81,7 +81,8 @@ def load_thresholds(model_path: Path | None, dbc_path: Path | None):
     except ModelFileError as exc:
         return None, str(exc)
     name = str(model_path) if model_path is not None else "the shipped model"
-    return Thresholds.from_detector(diag.detector, source=name), None
+    spans = diag.model.scaling_.y_span
+    return Thresholds.from_detector(diag.detector, source=name, spans=spans), None
 
 
 def watch(

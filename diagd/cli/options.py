@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 EXIT_CODES = """\
 exit status:
@@ -46,7 +47,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors carry the one prefix of all diagd errors."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str):
         self.print_usage(sys.stderr)
         prog = self.prog.split()[0]
         self.exit(2, f"{prog}: error: {message} (see {self.prog} --help)\n")
@@ -60,7 +61,7 @@ def add_bus_options(
 ) -> None:
     """``-i/-c/-b/--port``. ``suppress``: leave unset values out of the namespace, so that a
     subcommand's copy does not overwrite the same option given before the subcommand."""
-    d = {"default": argparse.SUPPRESS} if suppress else {}
+    d: dict[str, Any] = {"default": argparse.SUPPRESS} if suppress else {}
     bus = parser.add_argument_group(f"bus (python-can; also {env} and ~/.canrc)")
     bus.add_argument(
         "-i", "--interface", help="python-can interface (default: socketcan, or the configured)",
@@ -83,9 +84,9 @@ def bus_args(args: argparse.Namespace) -> dict:
     return {k: getattr(args, k, None) for k in ("interface", "channel", "bitrate", "port")}
 
 
-def add_duration(parser: argparse.ArgumentParser, what: str, *, suppress: bool = False) -> None:
+def add_duration(parser: argparse._ActionsContainer, what: str, *, suppress: bool = False) -> None:
     """``--duration S`` (alias ``--max-runtime``): stop by itself after S seconds."""
-    d = {"default": argparse.SUPPRESS} if suppress else {}
+    d: dict[str, Any] = {"default": argparse.SUPPRESS} if suppress else {}
     parser.add_argument(
         "--duration",
         "--max-runtime",

@@ -75,6 +75,12 @@ def run(args: argparse.Namespace) -> int:
     trace = TraceWriter(args.trace, spans=spans) if args.trace else None
     events = EventLog(args.events)
     session = make_session(parts, events)
+
+    def warn(rec: dict[str, Any]) -> None:
+        if rec["event"] == "second_sender" and not args.quiet:
+            print(f"diagd: warning: at {rec['time_s']:.3f} s {rec['what']}", file=sys.stderr)
+
+    events.subscribe(warn)
     parts["dtc"].start_operation_cycle()
     t0 = time.perf_counter()
     rc = 0

@@ -18,7 +18,14 @@ import numpy as np
 
 from diagd.cli.options import HelpFormatter
 from diagd.errors import DiagdError
-from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, TRACE_COLUMNS
+from diagd.schema import (
+    CHANNELS,
+    FAULTS,
+    NO_FAULT,
+    RESIDUAL_UNITS,
+    SAMPLE_TIME_S,
+    TRACE_COLUMNS,
+)
 
 EPILOG = """\
 examples:
@@ -143,6 +150,22 @@ def read_trace(path: str | Path) -> Trace:
         confidence=np.array(cols[8]),
         elapsed_s=np.array(elapsed) if elapsed else np.array(cols[1]) - cols[1][0],
     )
+
+
+def warming_up(trace: Trace, warmup_samples: int, gap_s: float = 0.5) -> np.ndarray:
+    """Samples the diagnoser flags as warming up: the first ``warmup_samples`` after the start,
+    after each new operation cycle (``elapsed_s`` back to 0) and after a silence over
+    ``gap_s`` (the model restarts there)."""
+    n = len(trace)
+    starts = [0]
+    if n > 1:
+        back = np.flatnonzero(np.diff(trace.elapsed_s) < 0) + 1
+        gaps = np.flatnonzero(np.diff(trace.time_s) > gap_s) + 1
+        starts += sorted(set(back.tolist()) | set(gaps.tolist()))
+    warm = np.zeros(n, dtype=bool)
+    for a in starts:
+        warm[a : a + max(int(warmup_samples), 0)] = True
+    return warm
 
 
 def truth_for_trace(trace: Trace, truth_path: str | Path) -> tuple[np.ndarray, str]:
@@ -288,8 +311,13 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         notes.append("re-run differs from trace")
-    sub = f"{trace.path.name}; thresholds from {model_name}"
     cfg = diag.detector
+    span = diag.model.scaling_.y_span
+    phys = ", ".join(
+        f"{c} +{h * k:.3g}/-{lo * k:.3g} {u}"
+        for c, h, lo, k, u in zip(CHANNELS, cfg.hi, cfg.lo, span, RESIDUAL_UNITS, strict=True)
+    )
+    sub = f"{trace.path.name}; thresholds from {model_name}: {phys}"
     x = trace.sample
     written: list[Path] = []
 
@@ -343,14 +371,22 @@ def run(args: argparse.Namespace) -> int:
             "classifier.png",
         )
     if labels is not None:
-        counts = plots.confusion_counts(labels, trace.fault)
-        free = labels == NO_FAULT
+        # The samples `diagd evaluate` scores: warm-up after each (re)start left out.
+        scored = ~warming_up(trace, diag.warmup_samples)
+        counts = plots.confusion_counts(labels[scored], trace.fault[scored])
+        free = (labels == NO_FAULT) & scored
         fa = int((trace.detected & free).sum())
         fi = int(((trace.fault != NO_FAULT) & free).sum())
         csub = (
-            f"{trace.path.name}; fault-free samples: {int(free.sum())}, of them detected {fa}, "
-            f"isolated to a fault {fi}"
+            f"{trace.path.name}; fault-free samples after warm-up: {int(free.sum())}, of them "
+            f"detected {fa}, isolated to a fault {fi}"
         )
+        if not args.quiet:
+            print(
+                f"scored {int(scored.sum())} samples (warm-up left out, as diagd evaluate): "
+                f"{int(((labels != NO_FAULT) & scored).sum())} faulty, {int(free.sum())} "
+                f"fault-free, {fa} false-alarm samples"
+            )
         put(plots.confusion_figure(counts, subtitle=csub), "confusion.png")
     elif not args.quiet:
         print("no --truth given: no fault windows and no confusion matrix", file=sys.stderr)

@@ -23,7 +23,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--faults", nargs="+", metavar="LOG", help="labelled fault log(s) for the classifier"
     )
     p.add_argument("--truth", nargs="+", metavar="CSV", help="truth CSV for each --faults log")
-    p.add_argument("--preset", choices=("paper", "default"), default="default")
+    p.add_argument(
+        "--preset",
+        choices=("paper", "default"),
+        default="default",
+        help="'default': the shipped model's form (one network per channel on its own "
+        "increment, lags chosen on validation data); 'paper': the paper's form and settings "
+        "exactly, for comparison (docs/method.md) (default: default)",
+    )
     p.add_argument(
         "--out",
         required=True,

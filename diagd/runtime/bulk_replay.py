@@ -147,12 +147,12 @@ def _segment(
     if m:
         ends = np.append(f[1:], n - 1)
         late = runmax[ends] - ts > timeout
-        for j in np.flatnonzero(late):
-            lo, hi = f[j] + 1, ends[j] + 1
+        for j in np.flatnonzero(late).tolist():
+            lo, hi = int(f[j]) + 1, int(ends[j]) + 1
             i = lo + int(np.argmax(t[lo:hi] - ts[j] > timeout))
             lost_at.append(i)
             if j + 1 < m:
-                restarts.append(j + 1)
+                restarts.append(int(j) + 1)
     if progress is not None:
         progress.update(0, label=f"running the engine model over {m:,} samples")
     verdicts = session.diagnoser.run(samples, restarts=restarts)
@@ -199,7 +199,7 @@ def _segment(
         )
 
     # Merge ticks and samples in frame order; a tick at a frame comes before that frame's sample.
-    ticks = sorted(set(periods) | set(lost_at))
+    ticks: list[int] = sorted(set(periods) | set(lost_at))
     session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
     ti = 0
     # The trace is written in bulk; the session sees every sample, but a sample without a

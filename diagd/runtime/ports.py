@@ -12,7 +12,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
     import can
+    import numpy as np
 
+    from diagd.can.arrays import SampleArrays
+    from diagd.diagnosis.pipeline import VerdictArrays
     from diagd.schema import Sample, Verdict
 
 
@@ -37,6 +40,19 @@ class SampleSource(Protocol):
 
     def reset(self) -> None: ...
 
+    # a batch of frames, as feed() frame by frame (bulk replay)
+    def decode_arrays(
+        self,
+        ids: Any,
+        data: Any,
+        timestamps: Any,
+        *,
+        lengths: Any = None,
+        flags: Any = None,
+        first_index: int | None = None,
+        outcome: np.ndarray | None = None,
+    ) -> tuple[SampleArrays, DecoderCounters]: ...
+
 
 class OnlineDiagnoser(Protocol):
     """One verdict per sample; ``reset`` restarts the free-running model from measurements."""
@@ -44,6 +60,9 @@ class OnlineDiagnoser(Protocol):
     def step(self, sample: Sample) -> Verdict: ...
 
     def reset(self) -> None: ...
+
+    # a whole run at once, as step() sample by sample (bulk replay)
+    def run(self, arrays: Any, restarts: Any = None) -> VerdictArrays: ...
 
 
 class DtcChangeView(Protocol):
@@ -88,6 +107,8 @@ class DtcSink(Protocol):
     ) -> Sequence[DtcChangeView]: ...
 
     def records(self) -> Sequence[DtcRecordView]: ...
+
+    def start_operation_cycle(self, time_s: float | None = None) -> Sequence[DtcChangeView]: ...
 
 
 class DiagFrames(Protocol):

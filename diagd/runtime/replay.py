@@ -179,7 +179,8 @@ def replay(
                     fs.segments = 1
                 elif prev_t is None or starts_segment(ts, prev_t):
                     reason = "next file" if prev_t is None else "time stamps went back"
-                    session.tick(t)  # close the cycle where its last frame left it
+                    if t is not None:
+                        session.tick(t)  # close the cycle where its last frame left it
                     new_cycle(session, trace, summary, ts, file=name, reason=reason,
                               on_cycle=on_cycle)  # fmt: skip
                     fs.segments += 1

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import can
 
-from diagd.dtc.status import Status
+from diagd.dtc.status import STATUS_REPORTED, Status
 from diagd.runtime.events import EventLog
 from diagd.runtime.ports import (
     DiagFrames,
@@ -28,6 +28,9 @@ from diagd.runtime.ports import (
 )
 from diagd.schema import NO_FAULT, Sample, Verdict
 
+_STORED = int(Status.TEST_FAILED | STATUS_REPORTED)
+SECOND_SENDER_SHARE = 0.3  # counter jumps per sample in a period that mean two senders
+SENDER_MIN_SAMPLES = 10  # fewer samples in a period say nothing
 COMM_TIMEOUT_S = 0.5  # U0100: no complete sample for longer than this
 PERIOD_S = 1.0  # DIAG_Status, DIAG_DTC repeats, bad-frame summaries
 
@@ -98,6 +101,10 @@ class DiagSession:
         self._detected = False
         self._isolated = NO_FAULT
         self._rejected_reported = 0
+        # Second sender watch, one period at a time: (counter jumps, samples) at the last period
+        self._jump_mark: tuple[int, int] = (0, 0)
+        self.second_sender = False
+        self._foreign_rejected = 0  # counter-jump samples while a second sender was on the bus
         self.last_verdict: Verdict | None = None
         self.last_sample: Sample | None = None
 
@@ -221,7 +228,8 @@ class DiagSession:
             ):
                 # Stamp it when the silence crossed the timeout, not when we noticed: live
                 # ticks and replayed frames then put it at the same time.
-                t_lost = self.last_sample_time + self.comm_timeout_s
+                last = self.last_sample_time if self.last_sample_time is not None else now
+                t_lost = last + self.comm_timeout_s
                 self.comm_lost = True
                 self.state = "no_communication"
                 self.events.emit("communication_lost", t_lost, last_sample_s=self.last_sample_time)
@@ -242,8 +250,37 @@ class DiagSession:
             str(self.decoder.last_rejection or ""),
         )
 
+    def _watch_senders(self, now: float, counts: FrameCounts) -> None:
+        """Two ECUs sending the engine's frames interleave two alive-counter sequences: most
+        samples then jump. One sender that drops frames jumps rarely. Judged once a period,
+        so a second sender is reported within a second, and its samples count toward U0401."""
+        jumps = counts.by_reason.get("counter_jump", 0)
+        j0, n0 = self._jump_mark
+        dj, dn = jumps - j0, self.stats.samples - n0
+        self._jump_mark = (jumps, self.stats.samples)
+        if dj < 0 or dn < SENDER_MIN_SAMPLES:
+            return
+        share = dj / dn
+        if self.second_sender:
+            self._foreign_rejected += dj
+        if share >= SECOND_SENDER_SHARE and not self.second_sender:
+            self.second_sender = True
+            self._foreign_rejected += dj
+            self.events.emit(
+                "second_sender",
+                now,
+                what="the engine's frames come from more than one sender (interleaved alive "
+                "counters)",
+                counter_jumps=dj,
+                samples=dn,
+            )
+        elif share <= SECOND_SENDER_SHARE / 4 and self.second_sender:
+            self.second_sender = False
+            self.events.emit("second_sender_gone", now, counter_jumps=dj, samples=dn)
+
     def _periodic(self, now: float, counts: FrameCounts) -> None:
-        accepted, rejected = counts.accepted, counts.rejected
+        self._watch_senders(now, counts)
+        accepted, rejected = counts.accepted, counts.rejected + self._foreign_rejected
         self._apply(self.dtc.frame_stats(now, accepted, rejected), now)
         if rejected > self._rejected_reported:
             self.events.emit(
@@ -256,12 +293,16 @@ class DiagSession:
             )
             self._rejected_reported = rejected
         if self.tx is not None and self.send is not None:
-            active = [r for r in self.dtc.records() if r.status & Status.TEST_FAILED]
+            records = self.dtc.records()
+            active = sum(1 for r in records if r.status & Status.TEST_FAILED)
             self._send(
-                self.tx.status(self.state, len(active), accepted, rejected, self.stats.samples, now)
+                self.tx.status(self.state, active, accepted, rejected, self.stats.samples, now)
             )
-            for r in active:
-                self._send(self._dtc_frame(r, now))
+            # Every stored DTC, healed ones included, once a period: a monitor or tester that
+            # starts listening later sees the whole memory within a second.
+            for r in records:
+                if r.status & _STORED:
+                    self._send(self._dtc_frame(r, now))
 
     # -- DTCs -------------------------------------------------------------------------------
     def _apply(self, changes: Sequence[DtcChangeView] | None, t: float) -> None:
@@ -284,11 +325,14 @@ class DiagSession:
                 )
 
     def _dtc_frame(self, rec: DtcRecordView, t: float) -> can.Message:
+        assert self.tx is not None  # only called where tx and send are set
         return self.tx.dtc(
             rec.dtc, rec.status, rec.fault_class, rec.confidence, rec.occurrence, rec.fdc, t
         )
 
     def _send(self, msg: can.Message) -> None:
+        if self.send is None:
+            return
         try:
             self.send(msg)
         except Exception:  # a failed TX must not stop diagnosis; counted

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
@@ -28,6 +29,7 @@ from diagd.can.dbc import (
 )
 from diagd.dtc.status import Status
 from diagd.dtc.table import DEFAULT_TABLE, decode_dtc
+from diagd.schema import RESIDUAL_UNITS
 from diagd.views.status_text import status_short
 
 RESIDUAL_NAMES = ("speed", "pressure", "temperature")
@@ -54,15 +56,18 @@ def status_bits(status: int) -> str:
 class Thresholds:
     """Detection thresholds (scaled units): positive magnitudes per channel, and eq. 9's."""
 
-    hi: tuple[float, float, float]
-    lo: tuple[float, float, float]
+    hi: tuple[float, ...]  # one per channel, CHANNELS order
+    lo: tuple[float, ...]
     combined: float
     source: str = "model"
+    spans: tuple[float, ...] | None = None  # rpm, kPa, K per scaled unit (the model's scaling)
 
     @classmethod
-    def from_detector(cls, cfg, source: str = "model") -> Thresholds:
-        """From a ``diagd.diagnosis.detect.DetectorConfig`` (``Diagnoser.detector``)."""
-        return cls(tuple(cfg.hi), tuple(cfg.lo), float(cfg.combined), source)
+    def from_detector(cls, cfg, source: str = "model", spans=None) -> Thresholds:
+        """From a ``diagd.diagnosis.detect.DetectorConfig`` (``Diagnoser.detector``) and the
+        model's output spans (``model.scaling_.y_span``), for physical units."""
+        sp = None if spans is None else tuple(float(v) for v in spans)
+        return cls(tuple(cfg.hi), tuple(cfg.lo), float(cfg.combined), source, sp)
 
 
 @dataclass
@@ -92,7 +97,7 @@ class MonitorState:
     signals: dict[str, float] = field(default_factory=dict)
     signals_s: float | None = None
     counter: int | None = None  # last ECM_AirPath alive counter
-    residuals: tuple[float, float, float] | None = None
+    residuals: tuple[float, ...] | None = None  # one per channel, CHANNELS order
     combined: float | None = None
     residuals_s: float | None = None
     residual_frames: int = 0
@@ -199,7 +204,7 @@ class BusMonitor:
         except ValueError:
             code = f"0x{number:06X}"
         row = st.dtcs.get(number)
-        fields = dict(
+        fields: dict[str, Any] = dict(  # DtcRow fields of the report (mixed types)
             status=int(values["DTCStatus"]),
             fault_class=str(values["FaultClass"]),
             confidence_pct=float(values["Confidence"]),
@@ -307,29 +312,38 @@ def _signals(p: _Page, st: MonitorState, now_s: float) -> None:
         p.add("  " + "   ".join(cells[i : i + 2]))
 
 
-def _residuals(p: _Page, st: MonitorState, now_s: float) -> None:
-    if st.residuals_s is None:
+def _residuals(p: _Page, st: MonitorState, now_s: float, width: int = 80) -> None:
+    res, c = st.residuals, st.combined  # set together with residuals_s
+    if st.residuals_s is None or res is None or c is None:
         p.add("  no DIAG_Residuals frames yet (is diagd running on this bus?)")
         return
     th = st.thresholds
     for i, name in enumerate(RESIDUAL_NAMES):
-        v = st.residuals[i]
-        lo, hi = (th.lo[i], th.hi[i]) if th else (None, None)
-        scale = 2.0 * max(lo, hi) if th else 0.1
+        v = res[i]
         if th:
+            lo, hi = th.lo[i], th.hi[i]
+            bar = residual_bar(v, lo, hi, 2.0 * max(lo, hi))
             mark = "ABOVE" if v > hi or v < -lo else "ok"
             tail = f" -{lo:.3f}/+{hi:.3f} {mark:<5} {st.above[i]:>5} over"
         else:
-            tail = ""
-        p.add(f"  {name:<11} {v:+7.3f} {residual_bar(v, lo, hi, scale)}{tail}")
-    c = st.combined
-    ct = th.combined if th else None
+            bar, tail = residual_bar(v, None, None, 0.1), ""
+        p.add(f"  {name:<11} {v:+7.3f} {bar}{tail}")
     if th:
+        ct = th.combined
+        bar = residual_bar(c, None, ct, 2.0 * ct)
         mark = "ABOVE" if c > ct else "ok"
         tail = f" {ct:13.3f} {mark:<5} {st.above[3]:>5} over"
     else:
-        tail = ""
-    p.add(f"  {'combined':<11} {c:7.3f} {residual_bar(c, None, ct, 2.0 * ct if th else 0.2)}{tail}")
+        bar, tail = residual_bar(c, None, None, 0.2), ""
+    p.add(f"  {'combined':<11} {c:7.3f} {bar}{tail}")
+    if th is not None and th.spans is not None:
+        cells = [
+            f"{RESIDUAL_NAMES[i][:5]} {res[i] * k:+.3g} {u} "
+            f"(-{th.lo[i] * k:.3g}/+{th.hi[i] * k:.3g})"
+            for i, (k, u) in enumerate(zip(th.spans, RESIDUAL_UNITS, strict=True))
+        ]
+        for line in _wrap("in physical units: " + ", ".join(cells), width - 1, "  "):
+            p.add(line)
     note = f"  {st.residual_frames} frames, {_age(now_s, st.residuals_s)}"
     if th is not None:
         note += "; bars span 2x threshold (':'); over = frames above it"
@@ -340,7 +354,9 @@ def _residuals(p: _Page, st: MonitorState, now_s: float) -> None:
 
 def _dtcs(p: _Page, st: MonitorState, now_s: float, width: int) -> None:
     if not st.dtcs:
-        p.add("  no DIAG_DTC frames yet (diagd sends one per status change, 1/s while active)")
+        p.add(
+            "  no DIAG_DTC frames yet (diagd sends one per status change, and each stored DTC 1/s)"
+        )
         return
     rows = sorted(st.dtcs.values(), key=lambda r: r.code)
     bw = max(4, *(len(status_bits(r.status)) for r in rows))
@@ -390,7 +406,7 @@ def _dtcs(p: _Page, st: MonitorState, now_s: float, width: int) -> None:
 
 
 def _status_lines(st: MonitorState, now_s: float, width: int) -> list[str]:
-    if st.status is None:
+    if st.status is None or st.status_s is None:  # set together
         return ["  daemon: no DIAG_Status frames yet (diagd sends one a second)"]
     s = st.status
     stale = "  STALE: no heartbeat" if now_s - st.status_s > 3.0 else ""
@@ -446,7 +462,7 @@ def render(
     p.section(f"residuals, scaled (DIAG_Residuals 0x6F1; {src})", width - 1)
     if th is None and st.no_thresholds_why:
         p.add(f"  no thresholds: {st.no_thresholds_why}", _YELLOW)
-    _residuals(p, st, now_s)
+    _residuals(p, st, now_s, width)
     p.section("DTCs (DIAG_DTC 0x6F0)", width - 1)
     _dtcs(p, st, now_s, width)
     return p.out(width - 1, color)

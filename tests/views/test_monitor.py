@@ -169,7 +169,7 @@ def test_monitor_command_on_virtual_bus_is_read_only(capsys):
     out = capsys.readouterr().out
     assert rc == 0 and 0.45 < took < 5
     assert "\x1b[" not in out  # not a terminal: a plain snapshot
-    assert "virtual:" + channel in out
+    assert f"channel {channel}" in out
     assert "P0106" in out and "ABOVE" in out and "daemon running" in out
     assert "engine speed" in out and "no ECM_AirPath" not in out
     # Read-only: everything on the bus came from the sender.

@@ -142,7 +142,7 @@ def test_console_script_typo_and_sigterm(tmp_path):
     )
     try:
         first = proc.stderr.readline()  # printed once the bus is open and pacing starts
-        assert "on virtual:vecu-sigterm at realtime" in first
+        assert "on interface virtual, channel vecu-sigterm at realtime" in first
         proc.send_signal(signal.SIGTERM)
         rest = proc.communicate(timeout=10)[1]
     finally:
