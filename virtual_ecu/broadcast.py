@@ -18,11 +18,13 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 
 import can
 
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 from diagd.errors import DiagdError
+from virtual_ecu.engine import Engine
 from virtual_ecu.frames import FrameEncoder, iter_payloads
 from virtual_ecu.scenario import Scenario
 from virtual_ecu.simulate import simulate
@@ -54,11 +56,13 @@ def broadcast(
     loop: bool = False,
     stop: threading.Event | None = None,
     on_loop: Callable[[int, Scenario], None] | None = None,
+    engine: Engine | None = None,
 ) -> BroadcastStats:
     """Broadcast ``scenario`` on ``bus``; ``speed`` x real time (None = as fast as possible).
 
     With ``loop`` the scenario repeats forever, loop i using seed ``scenario.seed + i`` (fresh
-    excitation, same faults) while the alive counter and the deadlines run on. Returns when the
+    excitation, same faults) while the alive counter and the deadlines run on. ``engine``: the
+    engine's parameters and sensors (default: Set A, the scenario's sensors). Returns when the
     scenario ends or ``stop`` is set. Send errors (e.g. a full SocketCAN queue) are counted and
     the frame is dropped; ``MAX_CONSECUTIVE_SEND_ERRORS`` in a row raise BroadcastError.
     """
@@ -71,18 +75,21 @@ def broadcast(
     # the next loop is simulated in the background so that a loop boundary does not stall pacing
     pool = ThreadPoolExecutor(max_workers=1) if loop else None
     try:
-        return _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool)
+        sim = (
+            partial(simulate, params=engine.params, sensors=engine.sensors) if engine else simulate
+        )
+        return _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool, sim)
     finally:
         stats.clipped = enc.clipped
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool):
+def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool, sim):
     consecutive = 0
     i = 0
     sc = scenario
-    result = simulate(sc)
+    result = sim(sc)
     t0 = time.monotonic()  # after the first simulation: sample 0 is due now
     while True:
         if on_loop is not None:
@@ -90,7 +97,7 @@ def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool):
         upcoming = None
         if pool is not None:
             nxt = scenario.with_seed(scenario.seed + i + 1)
-            upcoming = (nxt, pool.submit(simulate, nxt))
+            upcoming = (nxt, pool.submit(sim, nxt))
         for _k, ap, ac in iter_payloads(result, enc, first_sample=stats.samples):
             if speed is not None:
                 due = t0 + stats.samples * period

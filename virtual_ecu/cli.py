@@ -16,6 +16,7 @@ from diagd import __version__
 from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
 from diagd.cli.options import HelpFormatter, Parser, add_bus_options, bus_args, exit_codes
 from diagd.errors import DiagdError
+from virtual_ecu.engine import load_engine, shipped_engines
 from virtual_ecu.frames import DEFAULT_START_TIME
 from virtual_ecu.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario
 
@@ -119,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
         f"built-in name ({', '.join(BUILTIN_SCENARIOS)}) or path of a TOML file "
         "(schema: docs/scenarios.md); default: paper"
     )
+    eng_help = (
+        f"engine: set_a (default), a shipped one ({', '.join(shipped_engines())}) or a TOML "
+        "file (schema: docs/engine-model.md)"
+    )
     run = sub.add_parser(
         "run",
         help="broadcast a scenario on a CAN bus",
@@ -128,6 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_bus_options(run)
     run.add_argument("--scenario", "-s", default="paper", help=scen_help)
+    run.add_argument(
+        "--engine",
+        "-e",
+        metavar="ENGINE",
+        help=eng_help,
+    )
     run.add_argument("--seed", type=_seed, help="override the scenario's seed")
     run.add_argument(
         "--speed",
@@ -153,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=HelpFormatter,
     )
     rec.add_argument("--scenario", "-s", default="paper", help=scen_help)
+    rec.add_argument(
+        "--engine",
+        "-e",
+        metavar="ENGINE",
+        help=eng_help,
+    )
     rec.add_argument("--seed", type=_seed, help="override the scenario's seed")
     rec.add_argument(
         "--out", "-o", required=True, help="log file: .log (candump -L) or .asc/.blf/..."
@@ -185,6 +202,11 @@ def _err(msg: str) -> None:
     print(f"{PROG}: error: {msg}", file=sys.stderr)
 
 
+def _engine(args: argparse.Namespace):
+    name = getattr(args, "engine", None)
+    return None if name is None else load_engine(name)
+
+
 def _load(args: argparse.Namespace):
     sc = load_scenario(args.scenario)
     if getattr(args, "seed", None) is not None:
@@ -208,6 +230,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from virtual_ecu.record import RecordError, record
 
     sc = _load(args)
+    engine = _engine(args)
     t = time.perf_counter()
     from diagd.views.progress import Progress
 
@@ -215,7 +238,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         with Progress(sc.samples, "simulating", unit="samples") as bar:
             summary = record(
                 sc, args.out, args.truth, channel=args.channel, start_time=args.start_time,
-                progress=bar.update,
+                progress=bar.update, engine=engine,
             )  # fmt: skip
     except RecordError as exc:
         _err(str(exc))
@@ -225,7 +248,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     clip = f", {summary.clipped} values clipped to the DBC range" if summary.clipped else ""
     print(
         f"{PROG}: wrote {summary.frames} frames ({summary.samples} samples, scenario "
-        f"{sc.name}, seed {sc.seed}) to {summary.out_path}{extra}{clip} in {wall:.2f} s",
+        f"{sc.name}, seed {sc.seed}, engine {engine.name if engine else 'set_a'}) to "
+        f"{summary.out_path}{extra}{clip} in {wall:.2f} s",
         file=sys.stderr,
     )
     return 0
@@ -235,6 +259,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from virtual_ecu.broadcast import BroadcastError, broadcast
 
     sc = _load(args)
+    _engine(args)  # a bad engine file is an error before the bus opens
     cfg = resolve_bus_config(**bus_args(args))
     bus = open_bus(cfg)
     stop = threading.Event()
@@ -265,7 +290,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)
     try:
-        stats = broadcast(bus, sc, speed=args.speed, loop=args.loop, stop=stop)
+        stats = broadcast(
+            bus, sc, speed=args.speed, loop=args.loop, stop=stop, engine=_engine(args)
+        )
     except KeyboardInterrupt:
         stop.set()
     except BroadcastError as exc:

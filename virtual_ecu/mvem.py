@@ -65,6 +65,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
 
+import numpy as np
+
 
 class State(NamedTuple):
     """Engine state in Hendricks units (see module docstring)."""
@@ -106,6 +108,10 @@ class Params:
     m_at1_kg_sqrtk_per_s_bar: float = 7.32
     alpha0_deg: float = 5.4  # closed-throttle angle
     alpha_gain: float = 0.4087  # multiplies alpha inside the cosine (S1's form)
+    # throttle law: "cosine" = 1 - cos(alpha0 + gain alpha) (S1, Set A); "power" =
+    # ((alpha0 + gain alpha) / 90 deg) ** throttle_exponent, clipped to 0..1 (another plate/bore)
+    throttle_law: str = "cosine"
+    throttle_exponent: float = 1.0
     # pressure-ratio function beta2 [S1, S2]
     beta_p1: float = 0.4404
     beta_p2: float = 2.3143
@@ -161,15 +167,25 @@ def delay_s(n_krpm: float) -> float:
     return 0.06 / max(n_krpm, 0.3)
 
 
+THROTTLE_LAWS = ("cosine", "power")
+
+
+def throttle_opening(throttle_deg, params: Params = SET_A):
+    """The throttle law's dimensionless opening (0..1) at the angle(s) ``throttle_deg`` (deg);
+    numpy arrays welcome."""
+    a_deg = params.alpha0_deg + params.alpha_gain * np.asarray(throttle_deg, dtype=float)
+    if params.throttle_law == "power":
+        return np.clip(a_deg / 90.0, 0.0, 1.0) ** params.throttle_exponent
+    return 1.0 - np.cos(np.radians(a_deg))
+
+
 def throttle_area_factor(throttle_deg: float, params: Params = SET_A) -> float:
     """Throttle flow at choked flow, m_at / beta2, in kg/s (depends on the angle only)."""
-    a = math.radians(params.alpha0_deg + params.alpha_gain * throttle_deg)
-    return (
-        params.m_at1_kg_sqrtk_per_s_bar
-        * params.p_a_bar
-        / math.sqrt(params.t_a_k)
-        * (1.0 - math.cos(a))
-    )
+    if params.throttle_law == "cosine":  # scalar fast path (steady states call it often)
+        opening = 1.0 - math.cos(math.radians(params.alpha0_deg + params.alpha_gain * throttle_deg))
+    else:
+        opening = float(throttle_opening(throttle_deg, params))
+    return params.m_at1_kg_sqrtk_per_s_bar * params.p_a_bar / math.sqrt(params.t_a_k) * opening
 
 
 def beta2(p_ratio: float, params: Params = SET_A) -> float:

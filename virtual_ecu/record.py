@@ -25,6 +25,7 @@ import can
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 from diagd.errors import DiagdError
 from diagd.schema import TRUTH_COLUMNS
+from virtual_ecu.engine import Engine
 from virtual_ecu.frames import (
     ACTUATION_OFFSET_S,
     DEFAULT_CHANNEL,
@@ -127,6 +128,7 @@ def record(
     channel: str = DEFAULT_CHANNEL,
     result: SimResult | None = None,
     progress=None,
+    engine: Engine | None = None,
 ) -> RecordSummary:
     """Simulate ``scenario`` (unless ``result`` is given) and write its frames and ground truth.
 
@@ -134,7 +136,12 @@ def record(
     out = Path(out_path)
     if out.is_dir():
         raise RecordError(f"cannot write {out}: it is a directory (give a file name, e.g. run.log)")
-    res = result if result is not None else simulate(scenario, progress=progress)
+    if result is not None:
+        res = result
+    elif engine is not None:
+        res = simulate(scenario, engine.params, progress=progress, sensors=engine.sensors)
+    else:
+        res = simulate(scenario, progress=progress)
     enc = FrameEncoder()
     name = out.name.lower()
     if name.endswith(".log") or name.endswith(".log.gz"):

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diagd.schema import NO_FAULT
-from virtual_ecu.mvem import SET_A, Params, delay_s, make_rhs, steady_state
+from virtual_ecu.mvem import SET_A, Params, delay_s, make_rhs, steady_state, throttle_opening
 from virtual_ecu.scenario import Scenario
 
 KELVIN = 273.15
@@ -107,12 +107,48 @@ def fault_arrays(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return kind, mag
 
 
+@dataclass(frozen=True)
+class Sensors:
+    """The ECU's sensors beyond the scenario's: time constants (s; 0 = none) of the MAP and
+    speed sensors, quantisation steps (0 = none) in the broadcast units, and, when given,
+    values that replace the scenario's MAT lag and relative noise."""
+
+    map_lag_s: float = 0.0
+    speed_lag_s: float = 0.0
+    mat_lag_s: float | None = None  # None: the scenario's [sensor] mat_lag_s
+    noise_rel_sd: float | None = None  # None: the scenario's [noise] sensor_rel_sd
+    map_quant_kpa: float = 0.0
+    mat_quant_k: float = 0.0
+    speed_quant_rpm: float = 0.0
+
+
+NO_EXTRA_SENSORS = Sensors()
+
+
+def _lag(x: np.ndarray, tau_s: float, ts: float) -> np.ndarray:
+    """First-order sensor lag sampled every ``ts`` (exact for a signal held over a sample)."""
+    if tau_s <= 0.0:
+        return x
+    a = 1.0 - math.exp(-ts / tau_s)
+    y = np.empty_like(x)
+    acc = float(x[0])
+    for k, v in enumerate(x.tolist()):
+        acc += a * (v - acc)
+        y[k] = acc
+    return y
+
+
+def _quantise(x: np.ndarray, step: float) -> np.ndarray:
+    return x if step <= 0.0 else np.round(x / step) * step
+
+
 def simulate(
     scenario: Scenario,
     params: Params = SET_A,
     substeps: int | None = None,
     throttle_deg: np.ndarray | None = None,
     progress: Callable[[int], None] | None = None,
+    sensors: Sensors = NO_EXTRA_SENSORS,
 ) -> SimResult:
     """Simulate ``scenario``: returns the broadcast samples, the ground truth and the true engine.
 
@@ -158,10 +194,9 @@ def simulate(
     inj_gain = np.where(kind == "injector", 1.0 - mag, 1.0)
 
     # throttle flow at choked flow per sample (the angle is held over a sample)
-    a = np.radians(params.alpha0_deg + params.alpha_gain * throttle)
-    thr_factor = (params.m_at1_kg_sqrtk_per_s_bar * params.p_a_bar / math.sqrt(params.t_a_k)) * (
-        1.0 - np.cos(a)
-    )
+    thr_factor = (
+        params.m_at1_kg_sqrtk_per_s_bar * params.p_a_bar / math.sqrt(params.t_a_k)
+    ) * throttle_opening(throttle, params)
 
     first_fuel_gps = None if fuel_ras_kgps is None else float(fuel_ras_kgps[0]) * 1e3
     try:
@@ -185,7 +220,7 @@ def simulate(
         params,
         substeps,
         ts,
-        sc.mat_lag_s,
+        sc.mat_lag_s if sensors.mat_lag_s is None else sensors.mat_lag_s,
         thr_factor.tolist(),
         None if fuel_ras_kgps is None else fuel_ras_kgps.tolist(),
         trim.tolist(),
@@ -198,10 +233,13 @@ def simulate(
         np.asarray(v) for v in arrays
     )
 
-    z = np.random.default_rng(s_noise).standard_normal((3, n_samp)) * sc.sensor_rel_sd
-    speed_rpm = n_krpm * 1000.0 * speed_gain * (1.0 + z[0])
-    map_kpa = p_bar * 100.0 * map_gain * (1.0 + z[1])
-    mat_degc = t_sens * mat_gain * (1.0 + z[2]) - KELVIN
+    sd = sc.sensor_rel_sd if sensors.noise_rel_sd is None else sensors.noise_rel_sd
+    z = np.random.default_rng(s_noise).standard_normal((3, n_samp)) * sd
+    speed_true = _lag(n_krpm * 1000.0, sensors.speed_lag_s, ts)
+    map_true = _lag(p_bar * 100.0, sensors.map_lag_s, ts)
+    speed_rpm = _quantise(speed_true * speed_gain * (1.0 + z[0]), sensors.speed_quant_rpm)
+    map_kpa = _quantise(map_true * map_gain * (1.0 + z[1]), sensors.map_quant_kpa)
+    mat_degc = _quantise(t_sens * mat_gain * (1.0 + z[2]), sensors.mat_quant_k) - KELVIN
     return SimResult(
         scenario=sc,
         time_s=np.arange(n_samp) * ts,
