@@ -18,7 +18,7 @@ import numpy as np
 from diagd.can.arrays import FrameArrays, SampleArrays, frame_arrays, slice_frames
 from diagd.can.checks import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE, DecoderStats
 from diagd.can.decoder import FrameDecoder
-from diagd.can.logerrors import LogStats, OnBad, report_bad
+from diagd.can.logerrors import SHOWN_BAD_LINES, LogStats, OnBad, report_bad
 from diagd.can.logs import candump_parsed, check_source, is_candump, python_can_messages, sources_of
 
 _ZERO16 = "0" * 16
@@ -29,14 +29,13 @@ def _candump_chunks(
 ) -> Iterator[FrameArrays]:
     for block in candump_parsed(source, source_index, stats):
         frames = block.frames
-        if block.bad:
+        if block.n_bad:
             if strict:  # frames before the bad line first, as line by line
-                first = block.bad[0].line_no
-                before = int(np.searchsorted(frames.line_no, first))
+                before = int(np.searchsorted(frames.line_no, block.bad_line_no[0]))
                 if before:
                     stats.frames += before
                     yield slice_frames(frames, 0, before)
-            for bad in block.bad:
+            for bad in block.iter_bad():  # each BadLine made, reported and let go
                 report_bad(bad, on_bad, strict, stats)
         stats.frames += len(frames)
         for k in range(0, len(frames), chunk):
@@ -73,6 +72,7 @@ def _message_chunks(
     stats.bad_lines += inner.bad_lines
     for k, v in inner.bad_by_reason.items():
         stats.bad_by_reason[k] = stats.bad_by_reason.get(k, 0) + v
+    stats.shown.extend(inner.shown[: max(SHOWN_BAD_LINES - len(stats.shown), 0)])
     if ids:
         stats.frames += len(ids)
         yield frame_arrays(ts, ids, flags, lengths, hexes, line_nos, source_index)

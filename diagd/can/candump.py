@@ -31,6 +31,10 @@ import can
 from diagd.can.checks import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
 MAX_LINE_CHARS = 512  # longest sane candump line is ~160 chars (CAN FD, 64 bytes)
+# Readers keep at most this many bytes of a line (the rest up to its newline is skipped unread
+# into memory): a longer line is one bad line "too_long", whatever its length.
+MAX_LINE_BYTES = 4096
+GARBAGE_REASON = "not a candump -L line (expected '(seconds.micros) channel id#data')"
 
 _CAN_ERR_FLAG = 0x20000000
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
@@ -92,7 +96,8 @@ def parse_record(line: str) -> CandumpRecord | None:
     if not text or text.startswith("#"):
         return None
     if len(text) > MAX_LINE_CHARS:
-        raise LineProblem(f"line too long ({len(text)} characters)", "too_long")
+        n = len(text) if len(text) <= MAX_LINE_BYTES else f"more than {MAX_LINE_BYTES}"
+        raise LineProblem(f"line too long ({n} characters, at most {MAX_LINE_CHARS})", "too_long")
     if not text.isascii() or not text.isprintable():
         bad = next(c for c in text if not (c.isascii() and c.isprintable()))
         raise LineProblem(f"bad character {bad!r}", "characters")
@@ -103,9 +108,7 @@ def parse_record(line: str) -> CandumpRecord | None:
                 "timestamp not in parentheses (expected '(seconds.micros) channel id#data')",
                 "parentheses",
             )
-        raise LineProblem(
-            "not a candump -L line (expected '(seconds.micros) channel id#data')", "garbage"
-        )
+        raise LineProblem(GARBAGE_REASON, "garbage")
     if len(parts) not in (3, 4):
         raise LineProblem(
             f"expected 3 or 4 fields '(time) channel id#data [R|T]', got {len(parts)}", "fields"
@@ -204,6 +207,8 @@ def record_message(rec: CandumpRecord) -> can.Message:
 
 __all__ = [
     "FAST_RE",
+    "GARBAGE_REASON",
+    "MAX_LINE_BYTES",
     "MAX_LINE_CHARS",
     "CandumpRecord",
     "LineProblem",

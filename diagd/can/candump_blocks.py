@@ -6,20 +6,34 @@ byte class by byte class, accepting exactly what :data:`diagd.can.candump.FAST_R
 careful per-line parser (:func:`diagd.can.candump.parse_record`), which names what is wrong.
 A block gives its frames as :class:`diagd.can.arrays.FrameArrays` and its bad lines, in line
 order (:class:`Block`).
+
+Bounded on any input: :func:`byte_blocks` keeps at most ``MAX_LINE_BYTES`` (+1) bytes of a line
+(the rest of a longer one is read and dropped, so a line without end costs no memory and no
+re-scan), and a block keeps of each bad line only its place, code and reason (reasons shared);
+the :class:`~diagd.can.logerrors.BadLine` is made when it is reported. Lines the careful
+parser would call ``garbage`` (printable ASCII, no ``(`` first, no ``#``) are found in bulk.
 """
 
 from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from diagd.can.arrays import FrameArrays
-from diagd.can.candump import FAST_RE, CandumpRecord, LineProblem, parse_record
+from diagd.can.candump import (
+    FAST_RE,
+    GARBAGE_REASON,
+    MAX_LINE_BYTES,
+    MAX_LINE_CHARS,
+    CandumpRecord,
+    LineProblem,
+    parse_record,
+)
 from diagd.can.checks import FLAG_EXTENDED
-from diagd.can.logerrors import BadLine, shown_text
+from diagd.can.logerrors import SHOWN_CHARS, BadLine, shown_text
 
 # Byte classes and hex values for the vectorized parser.
 _HEX_VALUE = np.full(256, -1, dtype=np.int16)
@@ -32,6 +46,7 @@ _IS_RT[np.frombuffer(b"RrTt", np.uint8)] = True
 _MIN_GROUP = 16  # lines of one length below this go the per-line way
 _MAX_TEMPLATES = 4  # layouts tried per line length
 BLOCK_BYTES = 1 << 20
+MAX_BLOCK_LINES = 1 << 15  # a block of real frames (~47 bytes a line) has ~22k lines
 
 
 def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -102,7 +117,6 @@ class Block:
     """What one block of lines holds, in line order."""
 
     frames: FrameArrays
-    bad: list[BadLine]  # in line order
     # for the can.Message view: per frame, the careful parser's record (None where the
     # vectorized route parsed it), and for those the channel and the R/T suffix
     records: list[CandumpRecord | None]
@@ -111,6 +125,76 @@ class Block:
     lines: int = 0
     skipped: int = 0
     vectorized: int = 0
+    # bad lines, in line order: line numbers, byte spans in ``buf``, codes and reasons
+    bad_line_no: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    bad_span: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    bad_code: list[str] = field(default_factory=list)
+    bad_reason: list[str] = field(default_factory=list)
+    buf: bytes = b""
+    name: str = ""
+    errors: str = "replace"
+
+    @property
+    def n_bad(self) -> int:
+        return len(self.bad_code)
+
+    def iter_bad(self, start: int = 0) -> Iterator[BadLine]:
+        """The bad lines from the ``start``-th on, in line order, each BadLine made as it is
+        taken (the block keeps none)."""
+        for c0 in range(start, self.n_bad, 4096):
+            c1 = min(c0 + 4096, self.n_bad)
+            nos = self.bad_line_no[c0:c1].tolist()
+            spans = self.bad_span[c0:c1].tolist()
+            for j, no, (s, e) in zip(range(c0, c1), nos, spans, strict=True):
+                raw = self.buf[s : min(e, s + 4 * (SHOWN_CHARS + 1))]  # enough for the text shown
+                try:
+                    line = raw.decode("utf-8", self.errors)
+                except UnicodeDecodeError:  # cut inside a character
+                    line = raw.decode("utf-8", "replace")
+                yield BadLine(self.name, no, shown_text(line), self.bad_reason[j], self.bad_code[j])
+
+    @property
+    def bad(self) -> list[BadLine]:
+        """All bad lines as BadLine objects (for tests and small blocks)."""
+        return list(self.iter_bad())
+
+
+def line_groups(buf: bytes, max_lines: int = MAX_BLOCK_LINES) -> Iterator[bytes]:
+    """``buf`` (whole lines) in pieces of at most ``max_lines`` lines: a block's per-line
+    arrays then take as much memory on short garbage lines as on real frames."""
+    if len(buf) <= max_lines:
+        yield buf
+        return
+    nl = np.flatnonzero(np.frombuffer(buf, dtype=np.uint8) == 0x0A)
+    if len(nl) <= max_lines:
+        yield buf
+        return
+    prev = 0
+    for cut in (nl[max_lines - 1 :: max_lines] + 1).tolist():
+        yield buf[prev:cut]
+        prev = cut
+    if prev < len(buf):
+        yield buf[prev:]
+
+
+def _garbage_rows(a: np.ndarray, starts: np.ndarray, stops: np.ndarray, rows: np.ndarray):
+    """Which of ``rows`` the careful parser calls ``garbage``, decided in bulk.
+
+    Exactly its rule for such lines: not longer than MAX_LINE_CHARS, printable ASCII only (so
+    ``strip`` takes spaces only and the character check passes), not blank, the first non-space
+    character neither ``(`` nor ``#`` (comment), and no ``#`` anywhere (no ``id#data`` field,
+    so not the "timestamp not in parentheses" case).
+    """
+    s, e = starts[rows], stops[rows]
+    odd = np.concatenate(([0], np.cumsum((a < 0x20) | (a > 0x7E))))
+    hashes = np.concatenate(([0], np.cumsum(a == 0x23)))
+    ok = (e - s <= MAX_LINE_CHARS) & (odd[e] == odd[s]) & (hashes[e] == hashes[s])
+    nonspace = np.flatnonzero(a != 0x20)
+    at = np.searchsorted(nonspace, s)
+    first = nonspace[np.minimum(at, max(len(nonspace) - 1, 0))] if len(nonspace) else s
+    ok &= (at < len(nonspace)) & (first < e)
+    ok &= (a[np.minimum(first, max(len(a) - 1, 0))] != 0x28) if len(a) else False
+    return ok
 
 
 def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index: int) -> Block:
@@ -175,14 +259,27 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
             rows_idx, rows = rows_idx[rest], rows[rest]
     keep = done.copy()
     skipped = 0
-    bad: list[BadLine] = []
+    bad_rows: list[int] = []
+    bad_codes: list[str] = []
+    bad_reasons: list[str] = []
+    shared: dict[str, str] = {}  # one object per distinct reason
     recs: dict[int, CandumpRecord] = {}
-    for i in np.flatnonzero(~done).tolist():
+    todo = np.flatnonzero(~done)
+    # decided in bulk: lines too long to keep (whatever they hold) and plain garbage
+    long_rows = todo[lens[todo] > MAX_LINE_BYTES]
+    todo = todo[lens[todo] <= MAX_LINE_BYTES]
+    garbage = todo[_garbage_rows(a, starts, stops, todo)] if len(todo) >= _MIN_GROUP else todo[:0]
+    if len(garbage):
+        todo = todo[~np.isin(todo, garbage, assume_unique=True)]
+    for i in todo.tolist():
         line = buf[starts[i] : stops[i]].decode("utf-8", errors)
         try:
             rec = parse_record(line)
         except LineProblem as exc:
-            bad.append(BadLine(name, line_no0 + i, shown_text(line), str(exc), exc.code))
+            bad_rows.append(i)
+            bad_codes.append(exc.code)
+            reason = str(exc)
+            bad_reasons.append(shared.setdefault(reason, reason))
             continue
         if rec is None:
             skipped += 1
@@ -195,6 +292,18 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
         lengths[i] = len(rec.data)
         d = rec.data[:8]
         data[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+    rows_bad = np.asarray(bad_rows, dtype=np.int64)
+    if len(garbage) or len(long_rows):
+        too_long = (
+            f"line too long (more than {MAX_LINE_BYTES} characters, at most {MAX_LINE_CHARS})"
+        )
+        rows_bad = np.concatenate((rows_bad, garbage, long_rows))
+        bad_codes += ["garbage"] * len(garbage) + ["too_long"] * len(long_rows)
+        bad_reasons += [GARBAGE_REASON] * len(garbage) + [too_long] * len(long_rows)
+        order = np.argsort(rows_bad, kind="stable")
+        rows_bad = rows_bad[order]
+        bad_codes = [bad_codes[k] for k in order.tolist()]
+        bad_reasons = [bad_reasons[k] for k in order.tolist()]
     idx = np.flatnonzero(keep)
     rows = idx.tolist()
     frames = FrameArrays(
@@ -208,31 +317,48 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
     )
     block = Block(
         frames=frames,
-        bad=bad,
         records=[recs.get(i) for i in rows],
         channels=[channel_of.get(i, "") for i in rows],
         rx=rx[idx].tolist(),
+        bad_line_no=rows_bad + line_no0,
+        bad_span=np.stack((starts[rows_bad], stops[rows_bad]), axis=1),
+        bad_code=bad_codes,
+        bad_reason=bad_reasons,
+        buf=buf if len(rows_bad) else b"",
+        name=name,
+        errors=errors,
     )
     block.lines, block.skipped, block.vectorized = n, skipped, vectorized
     return block
 
 
-def byte_blocks(read: Callable[[int], bytes]) -> Iterator[bytes]:
-    """Whole-line blocks from ``read(n)`` until it gives nothing (the last may lack a newline)."""
-    rest = b""
+def byte_blocks(read: Callable[[int], bytes], max_line: int = MAX_LINE_BYTES) -> Iterator[bytes]:
+    """Whole-line blocks from ``read(n)`` until it gives nothing (the last may lack a newline).
+
+    Of a line still unfinished at the end of a read, at most ``max_line + 1`` bytes are kept:
+    a longer one is cut there (the parser then calls it too long) and the rest of it is read
+    and dropped up to its newline, so memory and time stay linear whatever the line.
+    """
+    rest = b""  # the unfinished last line so far, at most max_line + 1 bytes
+    dropping = False  # inside a line cut at max_line + 1 bytes: skip to its newline
     while True:
         chunk = read(BLOCK_BYTES)
         if not chunk:
             if rest:
                 yield rest
             return
-        chunk = rest + chunk
+        if dropping:
+            nl = chunk.find(b"\n")
+            if nl < 0:
+                continue
+            chunk, dropping = chunk[nl:], False  # its newline ends the cut line in ``rest``
         cut = chunk.rfind(b"\n") + 1
-        if cut == 0:
-            rest = chunk
-            continue
-        rest = chunk[cut:]
-        yield chunk[:cut]
+        block, tail = (rest + chunk[:cut], chunk[cut:]) if cut else (b"", rest + chunk)
+        if len(tail) > max_line:
+            tail, dropping = tail[: max_line + 1], True
+        rest = tail
+        if block:
+            yield block
 
 
-__all__ = ["BLOCK_BYTES", "Block", "byte_blocks", "parse_block"]
+__all__ = ["BLOCK_BYTES", "MAX_BLOCK_LINES", "Block", "byte_blocks", "line_groups", "parse_block"]

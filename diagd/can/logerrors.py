@@ -16,6 +16,7 @@ from typing import Any
 from diagd.errors import DiagdError
 
 SHOWN_CHARS = 120  # BadLine.text is cut to this many characters
+SHOWN_BAD_LINES = 5  # LogStats keeps this many BadLines for display; the rest are only counted
 
 
 class LogError(DiagdError):
@@ -67,18 +68,22 @@ class LogStats:
     bad_lines: int = 0
     vectorized: int = 0  # lines parsed by the vectorized route (the others line by line)
     bad_by_reason: dict[str, int] = field(default_factory=dict)
+    shown: list[BadLine] = field(default_factory=list)  # the first SHOWN_BAD_LINES bad lines
 
-    def count_bad(self, code: str) -> None:
+    def count_bad(self, code: str, bad: BadLine | None = None) -> None:
         self.bad_lines += 1
         self.bad_by_reason[code] = self.bad_by_reason.get(code, 0) + 1
+        if bad is not None and len(self.shown) < SHOWN_BAD_LINES:
+            self.shown.append(bad)
 
 
 OnBad = Callable[[BadLine], Any]
 
 
 def report_bad(bad: BadLine, on_bad: OnBad | None, strict: bool, stats: LogStats) -> None:
-    """Count ``bad``, hand it to ``on_bad``, and raise LogLineError if ``strict``."""
-    stats.count_bad(bad.code)
+    """Count ``bad`` (kept only among the first few), hand it to ``on_bad``, and raise
+    LogLineError if ``strict``. Nothing here keeps more than SHOWN_BAD_LINES of them."""
+    stats.count_bad(bad.code, bad)
     if on_bad is not None:
         on_bad(bad)
     if strict:
@@ -99,5 +104,6 @@ __all__ = [
     "LogLineError",
     "LogStats",
     "OnBad",
+    "SHOWN_BAD_LINES",
     "report_bad",
 ]

@@ -31,7 +31,7 @@ from typing import Any
 import can
 
 from diagd.can.candump import record_message
-from diagd.can.candump_blocks import Block, byte_blocks, parse_block
+from diagd.can.candump_blocks import Block, byte_blocks, line_groups, parse_block
 from diagd.can.checks import FLAG_EXTENDED
 from diagd.can.logerrors import (
     BadLine,
@@ -46,6 +46,13 @@ from diagd.can.logerrors import (
 logger = logging.getLogger(__name__)
 
 STDIN = "-"
+# A .gz is read as long as it expands like a CAN log: after its first GZIP_FREE_BYTES out, no
+# more than GZIP_MAX_RATIO times the compressed bytes read so far (candump text compresses
+# ~5:1, constant frames at a steady rate ~19:1; a zip bomb ~1000:1), and never more than
+# GZIP_MAX_BYTES in all. Beyond, LogError, before the memory or the time is spent.
+GZIP_FREE_BYTES = 1 << 20
+GZIP_MAX_RATIO = 50
+GZIP_MAX_BYTES = 64 << 30
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,6 +144,46 @@ def is_candump(source) -> bool:
     return True  # open streams are candump text
 
 
+class BoundedGzip(io.RawIOBase):
+    """The content of a ``.gz`` file, with LogError where it expands as no CAN log does."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.out = 0  # bytes decompressed so far
+        self._raw = open(name, "rb")  # noqa: SIM115 (closed with this object)
+        self._gz = gzip.GzipFile(fileobj=self._raw, mode="rb")
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        n = self._gz.readinto(b)
+        self.out += n
+        if self.out > GZIP_FREE_BYTES:
+            read = self._raw.tell()  # compressed bytes consumed (to within the reader's buffer)
+            if self.out > GZIP_MAX_BYTES or self.out > GZIP_FREE_BYTES + GZIP_MAX_RATIO * read:
+                raise LogError(
+                    f"cannot read {self.name}: it expands to more than {self.out >> 20} MiB from "
+                    f"{read >> 10} KiB (over {GZIP_MAX_RATIO}:1, or over "
+                    f"{GZIP_MAX_BYTES >> 30} GiB): not a CAN log (a decompression bomb?)"
+                )
+        return n
+
+    def close(self) -> None:
+        if not self.closed:
+            try:
+                self._gz.close()
+            finally:
+                self._raw.close()
+        super().close()
+
+
+def open_gzip(name: str, text: bool = False):
+    """A ``.gz`` log opened for reading through :class:`BoundedGzip` (binary or text)."""
+    f = io.BufferedReader(BoundedGzip(name), buffer_size=1 << 16)
+    return io.TextIOWrapper(f) if text else f
+
+
 # --------------------------------------------------------------------------- python-can formats
 
 
@@ -144,11 +191,15 @@ def _python_can_reader(name: str, ext: str):
     _check_file(name)
     fmt = LOG_READERS[ext]
     cls, kwargs = fmt.python_can, dict(fmt.kwargs)
+    if cls is None:
+        raise LogFormatError(f"cannot read {name}: {ext} is candump text, not a python-can format")
     try:
         if name.lower().endswith(".gz"):
-            f = gzip.open(name, "rb" if fmt.binary else "rt")  # noqa: SIM115 (the reader closes it)
+            f = open_gzip(name, text=not fmt.binary)
             return cls(f, **kwargs)
         return cls(name, **kwargs)
+    except LogError:
+        raise
     except (ImportError, NotImplementedError) as exc:
         raise LogFormatError(
             f"cannot read {name}: {ext} needs an optional package ({exc})"
@@ -173,6 +224,8 @@ def python_can_messages(
                 msg = next(it)
             except StopIteration:
                 break
+            except LogError:  # the log as a whole (a .gz that expands too far): not a record
+                raise
             except Exception as exc:  # python-can readers raise many types on bad records
                 logger.debug("%s: unreadable record after %d frames", name, n, exc_info=True)
                 report_bad(
@@ -204,7 +257,7 @@ def _candump_blocks(source) -> tuple[Iterator[bytes], str, Callable[[], None]]:
         name = os.fspath(source)
         _check_file(name)
         try:
-            f = gzip.open(name, "rb") if name.lower().endswith(".gz") else open(name, "rb")  # noqa: SIM115
+            f = open_gzip(name) if name.lower().endswith(".gz") else open(name, "rb")  # noqa: SIM115
         except OSError as exc:
             raise LogFileError(f"cannot open log file {name}: {exc.strerror or exc}") from exc
         return byte_blocks(f.read), "replace", f.close
@@ -229,7 +282,7 @@ def candump_parsed(source, source_index: int, stats: LogStats) -> Iterator[Block
     blocks, errors, close = _candump_blocks(source)
     line_no = 1
     try:
-        for buf in blocks:
+        for buf in (part for whole in blocks for part in line_groups(whole)):
             block = parse_block(buf, line_no, errors, name, source_index)
             line_no += block.lines
             stats.lines += block.lines
@@ -246,9 +299,8 @@ def _block_messages(
     """The block's frames as can.Message objects, bad lines reported in line order."""
     f = block.frames
     message = can.Message
-    bad = block.bad
-    next_bad = bad[0].line_no if bad else None
-    k_bad = 0
+    bad = block.iter_bad()
+    next_bad = next(bad, None)
     blob = f.data.tobytes()  # slicing bytes is much cheaper than slicing numpy rows
     chan = {c: (int(c) if c.isdigit() else c) for c in set(block.channels)}
     for i, (ts, fid, fl, n, line_no, rec, ch, rx) in enumerate(
@@ -264,10 +316,9 @@ def _block_messages(
             strict=True,
         )
     ):
-        while next_bad is not None and next_bad < line_no:
-            report_bad(bad[k_bad], on_bad, strict, stats)
-            k_bad += 1
-            next_bad = bad[k_bad].line_no if k_bad < len(bad) else None
+        while next_bad is not None and next_bad.line_no < line_no:  # type: ignore[operator]
+            report_bad(next_bad, on_bad, strict, stats)
+            next_bad = next(bad, None)
         stats.frames += 1
         if rec is not None:
             yield record_message(rec)
@@ -280,8 +331,9 @@ def _block_messages(
                 data=blob[8 * i : 8 * i + n],
                 is_rx=rx,
             )
-    for b in bad[k_bad:]:
-        report_bad(b, on_bad, strict, stats)
+    while next_bad is not None:
+        report_bad(next_bad, on_bad, strict, stats)
+        next_bad = next(bad, None)
 
 
 # --------------------------------------------------------------------------- can.Message view

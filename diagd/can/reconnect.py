@@ -5,6 +5,14 @@ life. When the underlying bus raises (adapter unplugged, interface down), ``Resi
 closes it, reports the error, and reopens it from its factory with backoff (0.1 s doubling to
 5 s) while ``recv`` keeps returning ``None``; ``send`` raises ``can.CanOperationError`` while the
 bus is down, which callers count and drop.
+
+A datagram that cannot be unpacked is one rejected frame, not a bus failure: python-can's
+``udp_multicast`` bus raises ``CanOperationError("could not unpack received message")`` (from
+msgpack's or ``can.Message``'s error, e.g. an error frame with an ID above 29 bits) for any
+datagram on its port that is not a packed frame. That datagram is already consumed and the
+socket is fine, so ``ResilientBus`` counts it in ``rejected`` (and calls ``on_rejected``) and
+keeps the bus open; only an error of the bus itself (the socket's ``OSError``, a closed bus,
+anything else) closes and reopens it.
 """
 
 from __future__ import annotations
@@ -18,6 +26,25 @@ import can
 
 BACKOFF_START_S = 0.1
 BACKOFF_MAX_S = 5.0
+# What python-can's udp_multicast bus says about one received datagram (it was consumed).
+_DATAGRAM_ERRORS = (
+    "could not unpack received message",
+    "Timestamp nanoseconds field was out of range",
+    "Timestamp microseconds field was out of range",
+    "Only requested a single extra field",
+    "received control message type that was not requested",
+)
+
+
+def is_rejected_datagram(exc: BaseException) -> bool:
+    """True for a recv error about one received datagram (it cannot be unpacked), False for an
+    error of the bus (an OSError of its socket underneath, a closed bus, anything else)."""
+    if not isinstance(exc, can.CanOperationError):
+        return False
+    cause = exc.__cause__
+    if isinstance(cause, OSError):
+        return False
+    return str(exc).startswith(_DATAGRAM_ERRORS)
 
 
 class ResilientBus(can.BusABC):
@@ -27,6 +54,7 @@ class ResilientBus(can.BusABC):
         *,
         on_error: Callable[[Exception], None] | None = None,
         on_reconnect: Callable[[int], None] | None = None,
+        on_rejected: Callable[[Exception], None] | None = None,
         backoff_start_s: float = BACKOFF_START_S,
         backoff_max_s: float = BACKOFF_MAX_S,
         **kwargs: Any,
@@ -34,6 +62,7 @@ class ResilientBus(can.BusABC):
         self._factory = factory
         self._on_error = on_error
         self._on_reconnect = on_reconnect
+        self._on_rejected = on_rejected
         self._backoff_start_s = backoff_start_s
         self._backoff_max_s = backoff_max_s
         self._lock = threading.RLock()
@@ -42,8 +71,10 @@ class ResilientBus(can.BusABC):
         self._next_try = 0.0
         self.errors = 0
         self.reconnects = 0
+        self.rejected = 0  # received datagrams that were no frame (bus kept open)
         self.channel_info = getattr(self._inner, "channel_info", "resilient")
-        super().__init__(channel=None, **kwargs)
+        # BusABC keeps no channel: name the wrapped bus's (its type wants one, not None)
+        super().__init__(channel=self.channel_info, **kwargs)
 
     @property
     def connected(self) -> bool:
@@ -92,8 +123,13 @@ class ResilientBus(can.BusABC):
             return None, False
         try:
             return inner.recv(timeout), False
-        except Exception as exc:  # any back end error: the bus is down until reopened
-            self._fail(exc)
+        except Exception as exc:
+            if is_rejected_datagram(exc):  # one bad datagram: a rejected frame, bus fine
+                self.rejected += 1
+                if self._on_rejected is not None:
+                    self._on_rejected(exc)
+                return None, False
+            self._fail(exc)  # any other back end error: the bus is down until reopened
             return None, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

@@ -2,10 +2,19 @@
 
 ``MODEL.npz`` holds the networks' centres, widths and weights; ``MODEL.json`` holds the metadata:
 format version, diagd version, preset, scaling, model/classifier settings, detector thresholds
-and filter constants, the SHA-256 of the DBC the model was trained for and of the ``.npz``.
-The ``.npz`` is written with fixed zip timestamps so a rebuild from the same data is
-byte-identical. Anything missing, corrupt or made for another DBC raises ``ModelFileError`` with
-a one-line message naming the file.
+and filter constants, the SHA-256 of the DBC the model was trained for and of the ``.npz``, and
+(format 2) ``json_sha256``, the SHA-256 of the canonical JSON of all its other keys
+(:func:`canonical_json`), so an edited setting is caught like a corrupt array. The ``.npz`` is
+written with fixed zip timestamps so a rebuild from the same data is byte-identical.
+
+Nothing is used before it is checked (format 1 files, without ``json_sha256``, are checked the
+same way otherwise): the ``.json`` is at most 1 MiB and 32 levels deep, every number in it is
+finite, every setting has its type and range (:data:`LIMITS`); the ``.npz`` is at most 64 MiB,
+holds exactly the arrays the settings call for, and each zip member's uncompressed size and npy
+header (dtype, shape) are checked against the shapes derived from the settings before a byte
+of it is decompressed beyond the header; array values are finite and bounded. Anything missing,
+corrupt, out of range or made for another DBC raises ``ModelFileError`` with a one-line message
+naming the file and the key.
 """
 
 from __future__ import annotations
@@ -13,24 +22,69 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
+import re
 import zipfile
+import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from diagd import __version__
+from diagd.diagnosis.calibration import RANGES
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import DetectorConfig
-from diagd.diagnosis.model import EngineModel, ModelConfig, Scaling
+from diagd.diagnosis.model import EngineModel, ModelConfig, Scaling, _regressor_layout
 from diagd.errors import DbcError, DiagdError
 from diagd.resources import dbc_sha256, default_model_path
+from diagd.schema import CHANNELS, FAULTS
 
 FORMAT = "diagd-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # written; format 1 (no json_sha256) is still read
+READ_VERSIONS = (1, 2)
+
+MAX_JSON_BYTES = 1 << 20
+MAX_JSON_DEPTH = 32
+MAX_NPZ_BYTES = 64 << 20  # the .npz file as stored
+MAX_NODES = 4096  # Gaussian nodes per network (model and classifier)
+MAX_LAG = 50  # samples (1 s at 50 Hz)
+MAX_WARMUP = 100_000
+MAX_MEMBERS = 16
+NPY_HEADER_MAX = 4096  # bytes allowed for a member's npy header (numpy writes 128)
+# Array values: scaled units are ~[0, 1] (direction inputs [-1, 1]); far beyond is no model.
+MAX_ABS_CENTRE = 1e6
+MAX_ABS_WEIGHT = 1e12
+WIDTH_RANGE = (1e-12, 1e6)
+MAX_ABS_SIGNAL = 1e9  # physical scaling bounds
+MIN_SPAN = 1e-6
+
+# Ranges (both ends included) of settings a tester may also change over UDS: the same table.
+LIMITS: dict[str, tuple[float, float]] = {
+    "filter_x": RANGES["detection.filter_x"],
+    "combined": RANGES["detection.combined_threshold"],
+    "channel_threshold": RANGES["detection.combined_threshold"],
+    "isolation_threshold": RANGES["isolation.threshold"],
+    "sample_time_s": (1e-4, 10.0),
+}
+
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_TOP_KEYS = set(
+    "format format_version diagd_version preset dbc_sha256 npz_sha256 scaling model detector "  # noqa: SIM905
+    "classifier class_filter_x warmup_samples info".split()
+)
 
 
 class ModelFileError(DiagdError):
     """A model file is missing, unreadable, inconsistent or made for another DBC."""
+
+
+class _Bad(Exception):
+    """A setting or array that fails its check: ``key`` and what is wrong."""
+
+    def __init__(self, key: str, msg: str) -> None:
+        super().__init__(f"{key}: {msg}")
 
 
 def _paths(path: str | Path) -> tuple[Path, Path]:
@@ -38,6 +92,18 @@ def _paths(path: str | Path) -> tuple[Path, Path]:
     if p.suffix in (".npz", ".json"):
         p = p.with_suffix("")
     return p.with_name(p.name + ".npz"), p.with_name(p.name + ".json")
+
+
+def canonical_json(meta: dict) -> str:
+    """The text ``json_sha256`` hashes: every key but ``json_sha256``, sorted, no spaces."""
+    body = {k: v for k, v in meta.items() if k != "json_sha256"}
+    return json.dumps(
+        body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+
+
+def json_sha256(meta: dict) -> str:
+    return hashlib.sha256(canonical_json(meta).encode("ascii")).hexdigest()
 
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -53,7 +119,10 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 def save_diagnoser(diag, path: str | Path, dbc_path: str | Path | None = None) -> Path:
-    """Write ``path`` (.npz) and its .json; returns the .npz path."""
+    """Write ``path`` (.npz) and its .json; returns the .npz path.
+
+    What would not load is not written: the settings and arrays get the checks ``load_parts``
+    makes (ModelFileError)."""
     npz, js = _paths(path)
     arrays = dict(diag.model.get_state())
     if diag.classifier is not None:
@@ -74,10 +143,378 @@ def save_diagnoser(diag, path: str | Path, dbc_path: str | Path | None = None) -
         "warmup_samples": diag.warmup_samples,
         "info": diag.meta,
     }
+    try:
+        meta = json.loads(json.dumps(meta, allow_nan=False))  # plain JSON types, as loaded
+        meta["json_sha256"] = json_sha256(meta)
+        _check_meta(meta)
+        _check_arrays(
+            {k: np.asarray(a, dtype=float) for k, a in arrays.items()}, _array_specs(meta)
+        )
+    except (ValueError, TypeError, _Bad) as exc:
+        raise ModelFileError(
+            f"{js}: refusing to write a model that would not load: {exc}"
+        ) from None
     npz.parent.mkdir(parents=True, exist_ok=True)
     npz.write_bytes(data)
     js.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return npz
+
+
+# --------------------------------------------------------------------------- JSON checks
+
+
+def _show(v: Any) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _json_depth(text: str) -> int:
+    """Deepest nesting of [ and { outside strings."""
+    b = np.frombuffer(_STRING.sub('""', text).encode("utf-8", "replace"), dtype=np.uint8)
+    step = (b == ord("[")).astype(np.int64) + (b == ord("{"))
+    step -= (b == ord("]")).astype(np.int64) + (b == ord("}"))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def _read_bounded(path: Path, cap: int) -> bytes:
+    """The bytes of ``path``, ModelFileError beyond ``cap`` bytes (checked before reading)."""
+    try:
+        with path.open("rb") as f:
+            size = max(f.seek(0, io.SEEK_END), 0)
+            f.seek(0)
+            raw = f.read(cap + 1) if size <= cap else b""
+    except OSError as exc:
+        raise ModelFileError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if size > cap or len(raw) > cap:
+        raise ModelFileError(f"{path}: more than {cap} bytes, too large for a model file")
+    return raw
+
+
+def _read_json(js: Path) -> dict:
+    raw = _read_bounded(js, MAX_JSON_BYTES)
+    try:
+        text = raw.decode("utf-8")
+        depth = _json_depth(text)
+        if depth > MAX_JSON_DEPTH:
+            raise ModelFileError(
+                f"{js}: not a diagd model description (nested {depth} levels deep, "
+                f"at most {MAX_JSON_DEPTH})"
+            )
+        meta = json.loads(text)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        msg = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
+        raise ModelFileError(f"{js}: not a readable JSON model description ({msg})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelFileError(f"{js}: not a diagd model description (no format {FORMAT!r})")
+    return meta
+
+
+def _finite_everywhere(v: Any, key: str) -> None:
+    """Every number in ``v`` finite (json.loads turns NaN, Infinity and 1e999 into floats)."""
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise _Bad(key, f"not a finite number ({v!r})")
+    elif isinstance(v, dict):
+        for k, x in v.items():
+            _finite_everywhere(x, f"{key}.{k}" if key else str(k))
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            _finite_everywhere(x, f"{key}[{i}]")
+
+
+def _number(d: dict, key: str, path: str, lo: float, hi: float, lo_open: bool = False) -> float:
+    v = d[key]
+    x = float(v) if type(v) in (int, float) else math.nan
+    if not (math.isfinite(x) and (lo < x if lo_open else lo <= x) and x <= hi):
+        what = f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        raise _Bad(f"{path}{key}", f"must be {what}, got {_show(v)}")
+    return x
+
+
+def _integer(d: dict, key: str, path: str, lo: int, hi: int) -> int:
+    v = d[key]
+    if type(v) is not int or not lo <= v <= hi:
+        raise _Bad(f"{path}{key}", f"must be an integer in {lo}..{hi}, got {_show(v)}")
+    return v
+
+
+def _choice(d: dict, key: str, path: str, choices: tuple) -> None:
+    v = d[key]
+    if type(v) not in {type(c) for c in choices} or v not in choices:
+        raise _Bad(f"{path}{key}", f"must be one of {', '.join(map(str, choices))}, got {_show(v)}")
+
+
+def _text(d: dict, key: str, path: str) -> None:
+    if type(d[key]) is not str or len(d[key]) > 64:
+        raise _Bad(
+            f"{path}{key}", f"must be a string of at most 64 characters, got {_show(d[key])}"
+        )
+
+
+def _numbers(d: dict, key: str, path: str, n: int, lo: float, hi: float, lo_open=False) -> list:
+    v = d[key]
+    if type(v) is not list or len(v) != n:
+        raise _Bad(f"{path}{key}", f"must be a list of {n} numbers, got {_show(v)}")
+    items = {f"{key}[{i}]": x for i, x in enumerate(v)}
+    return [_number(items, k, path, lo, hi, lo_open) for k in items]
+
+
+def _section(meta: dict, key: str, required: set, optional: set) -> dict:
+    d = meta[key]
+    if type(d) is not dict:
+        raise _Bad(key, f"must be an object, got {_show(d)}")
+    for k in sorted(required - d.keys()):
+        raise _Bad(f"{key}.{k}", "missing")
+    for k in sorted(d.keys() - required - optional):
+        raise _Bad(f"{key}.{k}", "unknown setting")
+    return d
+
+
+def _lags(d: dict, key: str, lo: int) -> list[list[int]]:
+    v = d[key]
+    if type(v) is not list or len(v) != len(CHANNELS):
+        raise _Bad(f"model.{key}", f"must be {len(CHANNELS)} lists of lags, got {_show(v)}")
+    for c, lags in enumerate(v):
+        if (
+            type(lags) is not list
+            or len(lags) > MAX_LAG + 1
+            or len(set(map(repr, lags))) < len(lags)
+        ):
+            raise _Bad(f"model.{key}[{c}]", f"must be distinct lags, at most {MAX_LAG + 1}")
+        items = {f"[{i}]": lag for i, lag in enumerate(lags)}
+        for k in items:
+            _integer(items, k, f"model.{key}[{c}]", lo, MAX_LAG)
+    return v
+
+
+_BOOL = (_choice, (False, True))
+_POS = (_number, 0.0, 1e6, True)
+# Settings shared by the engine model's and the classifier's networks, then each one's own.
+_NET_RULES = {
+    "n_centres": (_integer, 1, MAX_NODES),
+    "p": (_integer, 1, MAX_NODES),
+    "width_scale": _POS,
+    "mu": (_number, 0.0, 1.0, True),
+    "delta": (_number, 0.0, 1e300, True),
+    "w0": (_number, -1e12, 1e12),
+    "solver": (_choice, ("rls", "batch")),
+    "seed": (_integer, 0, 2**63 - 1),
+    "bias": _BOOL,
+}
+_MODEL_RULES = {
+    **_NET_RULES,
+    "form": (_choice, ("absolute", "incremental")),
+    "shared": _BOOL,
+    "linear": _BOOL,
+}
+_CLASSIFIER_RULES = {
+    **_NET_RULES,
+    "threshold": (_number, *LIMITS["isolation_threshold"]),
+    "inputs": (_choice, ("residuals", "direction")),
+    "min_norm": (_number, 0.0, 1e6),
+    "min_width": (_number, 0.0, 1e6),
+}
+
+
+def _apply(d: dict, path: str, rules: dict) -> None:
+    for key, (check, *args) in rules.items():
+        check(d, key, path, *args)
+
+
+def _check_model(meta: dict) -> None:
+    defaults = ModelConfig().to_dict()
+    d = {**defaults, **_section(meta, "model", {"u_lags", "y_lags"}, set(defaults))}
+    _apply(d, "model.", _MODEL_RULES)
+    if type(d["extra"]) is not dict:
+        raise _Bad("model.extra", f"must be an object, got {_show(d['extra'])}")
+    u, y = _lags(d, "u_lags", 0), _lags(d, "y_lags", 1)
+    if not any(y):
+        raise _Bad("model.y_lags", "needs at least one output lag")
+    for c in range(len(CHANNELS)):
+        if not u[c] and not y[c]:
+            raise _Bad(f"model.u_lags[{c}]", "channel has neither input nor output lags")
+    if (
+        d["shared"]
+        and len({(tuple(sorted(a)), tuple(sorted(b))) for a, b in zip(u, y, strict=True)}) != 1
+    ):
+        raise _Bad("model.shared", "a shared network needs the same lags for every channel")
+
+
+def _check_classifier(meta: dict) -> None:
+    if meta.get("classifier") is None:
+        return
+    defaults = FaultClassifier().settings()
+    d = {**defaults, **_section(meta, "classifier", set(), set(defaults))}
+    _apply(d, "classifier.", _CLASSIFIER_RULES)
+    if d["input_scale"] is not None:
+        _numbers(d, "input_scale", "classifier.", len(CHANNELS), *_POS[1:])
+
+
+def _check_meta(meta: dict) -> None:
+    """Every setting of a parsed model description: type, range, finiteness (raises _Bad)."""
+    _finite_everywhere(meta, "")
+    required = _TOP_KEYS - {"classifier", "info"}
+    if meta["format_version"] >= 2:
+        required = required | {"json_sha256"}
+    for k in sorted(required - meta.keys()):
+        raise _Bad(k, "missing")
+    for k in sorted(meta.keys() - _TOP_KEYS - required):
+        raise _Bad(k, "unknown key")
+    for k in ("dbc_sha256", "npz_sha256") + (("json_sha256",) if "json_sha256" in meta else ()):
+        if type(meta[k]) is not str or not _HEX64.fullmatch(meta[k]):
+            raise _Bad(k, f"must be 64 lowercase hex digits, got {_show(meta[k])}")
+    _text(meta, "preset", "")
+    _text(meta, "diagd_version", "")
+    _integer(meta, "warmup_samples", "", 0, MAX_WARMUP)
+    _number(meta, "class_filter_x", "", *LIMITS["filter_x"])
+    s = _section(meta, "scaling", {"u_lo", "u_hi", "y_lo", "y_hi"}, set())
+    for lo_k, hi_k, n in (("u_lo", "u_hi", 2), ("y_lo", "y_hi", len(CHANNELS))):
+        lo = _numbers(s, lo_k, "scaling.", n, -MAX_ABS_SIGNAL, MAX_ABS_SIGNAL)
+        hi = _numbers(s, hi_k, "scaling.", n, -MAX_ABS_SIGNAL, MAX_ABS_SIGNAL)
+        for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
+            if not b - a >= MIN_SPAN:
+                raise _Bad(f"scaling.{hi_k}[{i}]", f"must exceed {lo_k}[{i}] by {MIN_SPAN:g}")
+    d = _section(meta, "detector", {"filter_x", "hi", "lo", "combined"}, set())
+    _number(d, "filter_x", "detector.", *LIMITS["filter_x"])
+    _numbers(d, "hi", "detector.", len(CHANNELS), *LIMITS["channel_threshold"])
+    _numbers(d, "lo", "detector.", len(CHANNELS), *LIMITS["channel_threshold"])
+    _number(d, "combined", "detector.", *LIMITS["combined"])
+    _check_model(meta)
+    _check_classifier(meta)
+    info = meta.get("info")
+    if info is not None:
+        if type(info) is not dict:
+            raise _Bad("info", f"must be an object, got {_show(info)}")
+        if info.get("sample_time_s") is not None:
+            _number(info, "sample_time_s", "info.", *LIMITS["sample_time_s"])
+
+
+# --------------------------------------------------------------------------- array checks
+
+
+def _array_specs(meta: dict) -> dict[str, tuple]:
+    """Every array the (checked) settings call for: its spec is (shape with None for the node
+    count k, extra rows beside the k nodes (W: linear and bias terms), most k, net, kind)."""
+    cfg = ModelConfig.from_dict({**ModelConfig().to_dict(), **meta["model"]})
+    _, cols, _, _ = _regressor_layout(cfg)
+    specs = {}
+    n_nets = 1 if cfg.shared else len(CHANNELS)
+    n_out = len(CHANNELS) if cfg.shared else 1
+    for n in range(n_nets):
+        dim = len(cols[n])
+        extra = (dim if cfg.linear else 0) + int(cfg.bias)
+        net = f"model.net{n}"
+        specs[f"{net}.centres"] = ((None, dim), 0, cfg.n_centres, net, "centre")
+        specs[f"{net}.widths"] = ((None,), 0, cfg.n_centres, net, "width")
+        specs[f"{net}.W"] = ((None, n_out), extra, cfg.n_centres, net, "weight")
+    clf = meta.get("classifier")
+    if clf is not None:
+        s = {**FaultClassifier().settings(), **clf}
+        k = s["n_centres"]
+        specs["classifier.centres"] = ((None, len(CHANNELS)), 0, k, "classifier", "centre")
+        specs["classifier.widths"] = ((None,), 0, k, "classifier", "width")
+        specs["classifier.W"] = ((None, len(FAULTS)), int(s["bias"]), k, "classifier", "weight")
+    return specs
+
+
+def _shape_text(spec: tuple) -> str:
+    k = "k" + (f" + {spec[1]}" if spec[1] else "")
+    dims = [k if d is None else str(d) for d in spec[0]]
+    return f"({', '.join(dims)}{',' if len(dims) == 1 else ''}) with 1 <= k <= {spec[2]}"
+
+
+def _check_shape(name: str, shape: tuple, spec: tuple) -> int:
+    """The node count k of an array of this shape, or _Bad."""
+    want, extra, max_k = spec[0], spec[1], spec[2]
+    ok = len(shape) == len(want) and all(
+        w is None or s == w for s, w in zip(shape, want, strict=False)
+    )
+    k = shape[0] - extra if ok else 0
+    if not ok or not 1 <= k <= max_k:
+        raise _Bad(name, f"shape {shape}, the settings call for {_shape_text(spec)}")
+    return k
+
+
+def _check_values(name: str, a: np.ndarray, spec: tuple) -> None:
+    kind = spec[4]
+    if not np.isfinite(a).all():
+        raise _Bad(name, "holds NaN or infinite values")
+    if kind == "width":
+        lo, hi = WIDTH_RANGE
+        if not ((a >= lo) & (a <= hi)).all():
+            raise _Bad(name, f"widths must be in [{lo:g}, {hi:g}]")
+    else:
+        bound = MAX_ABS_CENTRE if kind == "centre" else MAX_ABS_WEIGHT
+        if a.size and float(np.abs(a).max()) > bound:
+            raise _Bad(name, f"values beyond +-{bound:g}")
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, name: str, spec: tuple) -> np.ndarray:
+    """One array, its npy header (dtype, shape) and size checked before its data is read."""
+    if info.flag_bits & 0x1:
+        raise _Bad(name, "encrypted")
+    with zf.open(info) as f:
+        head = f.read(NPY_HEADER_MAX)  # decompresses this much at most
+        buf = io.BytesIO(head)
+        fmt = np.lib.format
+        try:
+            version = fmt.read_magic(buf)
+            if version not in ((1, 0), (2, 0)):
+                raise ValueError(f"npy version {version}")
+            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, fortran, dtype = read(buf)
+        except (ValueError, SyntaxError, TypeError, EOFError) as exc:
+            raise _Bad(name, f"not an npy array ({str(exc).splitlines()[0][:80]})") from None
+        if dtype != np.dtype("<f8") or fortran:
+            raise _Bad(name, f"dtype {dtype.str}{' in Fortran order' if fortran else ''}, not <f8")
+        _check_shape(name, tuple(shape), spec)
+        size = 8 * math.prod(shape)
+        offset = buf.tell()
+        if info.file_size != offset + size:
+            raise _Bad(
+                name, f"{info.file_size} bytes for shape {tuple(shape)}, not {offset + size}"
+            )
+        raw = head[offset:] + f.read(max(size - (len(head) - offset), 0))
+    if len(raw) != size:
+        raise _Bad(name, f"{len(raw)} data bytes for shape {tuple(shape)}, not {size}")
+    return np.frombuffer(raw, dtype="<f8").reshape(shape).copy()
+
+
+def _check_arrays(arrays: dict[str, np.ndarray], specs: dict) -> None:
+    """Exactly the arrays the settings call for, each of its shape, finite and bounded."""
+    for name in sorted(specs.keys() ^ arrays.keys()):
+        raise _Bad(name, "missing" if name in specs else "an array the settings do not call for")
+    nets: dict[str, int] = {}
+    for name, a in arrays.items():
+        spec = specs[name]
+        k = _check_shape(name, a.shape, spec)
+        if nets.setdefault(spec[3], k) != k:
+            raise _Bad(name, f"{k} nodes, the other arrays of {spec[3]} have {nets[spec[3]]}")
+        _check_values(name, a, spec)
+
+
+def _load_arrays(npz: Path, data: bytes, specs: dict) -> dict[str, np.ndarray]:
+    try:
+        end = data.rfind(b"PK\x05\x06", max(len(data) - 65557, 0))  # zip's end record
+        n = int.from_bytes(data[end + 10 : end + 12], "little") if end >= 0 else 0
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:  # its directory: counted first, above
+            if max(n, len(zf.infolist())) > MAX_MEMBERS:
+                raise _Bad("npz", f"{n} members, a model has at most {MAX_MEMBERS}")
+            arrays = {}
+            for i in zf.infolist():
+                name = i.filename[:-4] if i.filename.endswith(".npy") else i.filename
+                if name not in specs or name in arrays:
+                    raise _Bad(name, "an array the settings do not call for (or twice)")
+                arrays[name] = _read_member(zf, i, name, specs[name])
+        _check_arrays(arrays, specs)
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as exc:
+        raise ModelFileError(f"{npz}: not a readable model archive ({exc})") from None
+    except _Bad as exc:
+        raise ModelFileError(f"{npz}: {exc}") from None
+    return arrays
+
+
+# --------------------------------------------------------------------------- loading
 
 
 def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = None) -> dict:
@@ -86,42 +523,54 @@ def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = Non
     ``Diagnoser.from_file`` builds the diagnoser from them, so this module needs no import of the
     pipeline above it.
 
-    :raises ModelFileError: missing, unreadable, inconsistent, or made for another DBC."""
+    :raises ModelFileError: missing, unreadable, out of range, inconsistent, or made for another
+        DBC (module docstring)."""
 
     npz, js = _paths(path if path is not None else default_model_path())
     for p in (npz, js):
         if not p.is_file():
             raise ModelFileError(f"model file not found: {p}")
-    try:
-        meta = json.loads(js.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{js}: not a readable JSON model description ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ModelFileError(f"{js}: not a diagd model description (no format {FORMAT!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
+    meta = _read_json(js)
+    version = meta.get("format_version")
+    if type(version) is not int or version not in READ_VERSIONS:
         raise ModelFileError(
-            f"{js}: model format version {meta.get('format_version')!r}, this diagd reads {FORMAT_VERSION}"
+            f"{js}: model format version {_show(version)}, this diagd reads "
+            + " and ".join(map(str, READ_VERSIONS))
         )
+    if version >= 2:
+        try:
+            ok = meta.get("json_sha256") == json_sha256(meta)
+        except (ValueError, TypeError):  # NaN or inf somewhere: caught by name below
+            ok = True
+        if not ok:
+            raise ModelFileError(
+                f"{js}: json_sha256: does not match the settings (edited or corrupt)"
+            )
+    try:
+        _check_meta(meta)
+    except _Bad as exc:
+        raise ModelFileError(f"{js}: {exc}") from None
     try:
         want = dbc_sha256(dbc_path)
     except (DbcError, OSError) as exc:
         raise ModelFileError(f"cannot hash the DBC to check {js} against: {exc}") from None
-    if meta.get("dbc_sha256") != want:
+    if meta["dbc_sha256"] != want:
         raise ModelFileError(
             f"{js}: made for another DBC (sha256 {str(meta.get('dbc_sha256'))[:12]}..., "
             f"this one is {want[:12]}...); retrain with `diagd train`"
         )
-    try:
-        data = npz.read_bytes()
-    except OSError as exc:
-        raise ModelFileError(f"{npz}: cannot read ({exc})") from None
-    if hashlib.sha256(data).hexdigest() != meta.get("npz_sha256"):
+    specs = _array_specs(meta)
+    # no bigger than its arrays at most can be (stored, not compressed), plus zip overhead
+    most = sum(NPY_HEADER_MAX + 8 * math.prod((k + x, *d[1:])) for d, x, k, *_ in specs.values())
+    data = _read_bounded(npz, min(MAX_NPZ_BYTES, most + most // 100 + (64 << 10)))
+    if hashlib.sha256(data).hexdigest() != meta["npz_sha256"]:
         raise ModelFileError(f"{npz}: corrupt or does not belong to {js.name} (checksum mismatch)")
+    arrays = _load_arrays(npz, data, specs)
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
         model = EngineModel.from_state(
-            ModelConfig.from_dict(meta["model"]), Scaling.from_dict(meta["scaling"]), arrays
+            ModelConfig.from_dict({**ModelConfig().to_dict(), **meta["model"]}),
+            Scaling.from_dict(meta["scaling"]),
+            arrays,
         )
         clf = None
         if meta.get("classifier") is not None:
@@ -135,7 +584,12 @@ def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = Non
             preset=str(meta["preset"]),
             meta=meta.get("info") or {},
         )
-    except (KeyError, ValueError, TypeError, IndexError, zipfile.BadZipFile, OSError) as exc:
+        compiled = [model.stack_.M, model.stack_.Gt]
+        if clf is not None:
+            compiled += [clf._M, clf._Gt, clf._b]
+        if not all(np.isfinite(m).all() for m in compiled):
+            raise ValueError("the networks overflow (non-finite compiled matrices)")
+    except (KeyError, ValueError, TypeError, IndexError, OverflowError) as exc:
         raise ModelFileError(
             f"{npz}: inconsistent model file ({type(exc).__name__}: {exc})"
         ) from None

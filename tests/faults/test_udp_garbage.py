@@ -1,0 +1,149 @@
+"""A UDP datagram that is no frame is one rejected frame, not a bus failure (ResilientBus).
+
+Real python-can ``udp_multicast`` buses on diagd's loopback-only defaults (interface-local
+``ff11::`` group, hop limit 0, a free port of this host) and a raw socket sending garbage to the
+same group and port; every loop is bounded.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import can
+import msgpack
+import pytest
+
+from diagd.can.busconfig import UDP_MULTICAST_DEFAULT_GROUP, open_bus, resolve_bus_config
+from diagd.can.reconnect import ResilientBus, is_rejected_datagram
+
+FRAME_ID = 0x100
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def udp():
+    """(config, sender bus, raw garbage socket): loopback only, on a free port."""
+    try:
+        cfg = resolve_bus_config("udp_multicast", port=_free_port())
+        tx = open_bus(cfg)
+    except Exception as exc:  # no IPv6 multicast on this host
+        pytest.skip(f"udp_multicast unavailable here: {exc}")
+    assert cfg["channel"] == UDP_MULTICAST_DEFAULT_GROUP and cfg["hop_limit"] == 0
+    raw = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 0)  # never off the host
+    yield cfg, tx, raw
+    raw.close()
+    tx.shutdown()
+
+
+def _packed(**fields) -> bytes:
+    d = {
+        "timestamp": 0.0,
+        "arbitration_id": FRAME_ID,
+        "is_extended_id": False,
+        "is_remote_frame": False,
+        "is_error_frame": False,
+        "channel": None,
+        "dlc": 1,
+        "data": b"\x01",
+        "is_fd": False,
+        "bitrate_switch": False,
+        "error_state_indicator": False,
+    }
+    d.update(fields)
+    return msgpack.packb(d, use_bin_type=True)
+
+
+GARBAGE = [
+    b"\xc1 not msgpack at all",
+    b"",
+    b"\x00" * 9000,  # longer than the bus's 4096-byte receive buffer: cut, then unreadable
+    msgpack.packb(42),  # msgpack, but no dict
+    msgpack.packb({"no_such_field": 1}),  # can.Message(**d): TypeError
+    _packed(is_error_frame=True, is_extended_id=True, arbitration_id=0x3FFFFFFF),  # > 29 bits
+    _packed(dlc=9, data=b"\x00" * 9),  # classic frame of 9 bytes: check=True refuses it
+]
+
+
+def _collect(bus: ResilientBus, got: list, stop: threading.Event) -> None:
+    while not stop.is_set():
+        m = bus.recv(0.05)
+        if m is not None and m.arbitration_id == FRAME_ID:
+            got.append(m.data[0])
+
+
+def test_garbage_datagrams_are_rejected_frames_and_the_bus_stays_open(udp):
+    cfg, tx, raw = udp
+    seen = []
+    bus = ResilientBus(lambda: open_bus(cfg), on_rejected=seen.append, backoff_start_s=0.05)
+    got: list[int] = []
+    stop = threading.Event()
+    th = threading.Thread(target=_collect, args=(bus, got, stop), daemon=True)
+    th.start()
+    try:
+        time.sleep(0.1)
+        # 1 s: frames at 50 Hz, a garbage datagram after every second frame (25 a second)
+        t0 = time.monotonic()
+        for k in range(50):
+            tx.send(can.Message(arbitration_id=FRAME_ID, data=bytes([k]), is_extended_id=False))
+            if k % 2:
+                raw.sendto(GARBAGE[k // 2 % len(GARBAGE)], (cfg["channel"], cfg["port"]))
+            time.sleep(max(t0 + (k + 1) * 0.02 - time.monotonic(), 0.0))
+        t_end = time.monotonic() + 2.0
+        while (len(got) < 50 or bus.rejected < 25) and time.monotonic() < t_end:
+            time.sleep(0.01)
+    finally:
+        stop.set()
+        th.join(2.0)
+        bus.shutdown()
+    assert got == list(range(50)), f"lost {50 - len(got)} frames"
+    assert bus.rejected == 25 and len(seen) == 25
+    assert all(isinstance(e, can.CanOperationError) for e in seen)
+    assert bus.errors == 0 and bus.reconnects == 0
+
+
+def test_a_failing_socket_still_closes_and_reopens_the_bus(udp):
+    cfg, tx, raw = udp
+    errors = []
+    bus = ResilientBus(lambda: open_bus(cfg), on_error=errors.append, backoff_start_s=0.02)
+    try:
+        bus._inner._multicast._socket.close()  # the bus's own socket is gone: a bus failure
+        assert bus.recv(0.05) is None
+        assert bus.errors == 1 and bus.rejected == 0 and errors
+        t_end = time.monotonic() + 3.0
+        while not bus.connected and time.monotonic() < t_end:
+            bus.recv(0.01)
+        assert bus.connected and bus.reconnects == 1
+        raw.sendto(GARBAGE[0], (cfg["channel"], cfg["port"]))
+        tx.send(can.Message(arbitration_id=FRAME_ID, data=b"\x07", is_extended_id=False))
+        got = None
+        t_end = time.monotonic() + 2.0
+        while got is None and time.monotonic() < t_end:
+            got = bus.recv(0.1)
+        assert got is not None and got.data == b"\x07"
+        assert bus.rejected == 1 and bus.errors == 1
+    finally:
+        bus.shutdown()
+
+
+def test_which_errors_are_one_datagram():
+    def raised(msg, cause=None):
+        try:
+            raise can.CanOperationError(msg) from cause
+        except can.CanOperationError as exc:
+            return exc
+
+    assert is_rejected_datagram(raised("could not unpack received message", ValueError("x")))
+    assert is_rejected_datagram(raised("could not unpack received message", TypeError("x")))
+    assert not is_rejected_datagram(raised("Failed to wait for IP/UDP socket: x", OSError(9, "x")))
+    assert not is_rejected_datagram(raised("could not unpack received message", OSError(9, "x")))
+    assert not is_rejected_datagram(raised("adapter gone"))
+    assert not is_rejected_datagram(ValueError("file descriptor cannot be a negative integer"))
+    assert not is_rejected_datagram(OSError(100, "Network is down"))
