@@ -11,12 +11,25 @@ import argparse
 import sys
 from pathlib import Path
 
+from diagd.cli.options import HelpFormatter, exit_codes
+
+DEFAULT_BUDGET = 40  # = diagd.diagnosis.selection.DEFAULT_BUDGET (tests/cli/test_train_search.py)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
         help="train a model file from recorded logs",
         description="Train the engine model, thresholds and fault classifier from candump logs.",
+        epilog="examples:\n"
+        "  diagd train --healthy drive1.log drive2.log --faults faults.log --truth faults.csv "
+        "--out my\n"
+        "  diagd train --healthy short.log --out my --force      train on too little data anyway\n\n"
+        "Healthy logs: their last third is held out to choose the structure and the thresholds.\n"
+        "Too little healthy driving for the threshold fit, or fault runs in an operating range\n"
+        "the healthy logs do not cover, stop training with one line saying what is missing.\n\n"
+        + exit_codes(),
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--healthy", required=True, nargs="+", metavar="LOG", help="fault-free log(s)")
     p.add_argument(
@@ -39,6 +52,29 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="output model (.npz; .json beside it)",
     )
     p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument(
+        "--budget",
+        type=int,
+        default=DEFAULT_BUDGET,  # kept here so --help imports no numerics
+        metavar="N",
+        help="model structures to try (lags per channel, nodes, ridge), each judged by its "
+        "free-running error on held-out healthy data; about 1 s each for 10 min of driving; "
+        "0 keeps the preset's structure",
+    )
+    p.add_argument(
+        "--false-alarms-per-hour",
+        type=float,
+        default=0.1,
+        metavar="R",
+        help="thresholds calibrated on held-out healthy data (peaks over threshold, GPD tail) "
+        "for R false-alarm episodes per hour of fault-free driving",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="train even when the healthy data is too short or misses part of the operating "
+        "range; the warning is stored in the model file and printed by diagd at start",
+    )
     p.set_defaults(func=run)
 
 
@@ -46,13 +82,15 @@ def run(args: argparse.Namespace) -> int:
     from diagd.can.dbc import DbcError
     from diagd.can.logerrors import LogError
     from diagd.cli.evaluate import TruthError, align_truth, load_log, read_truth
-    from diagd.diagnosis.train import train_diagnoser
+    from diagd.diagnosis.calibrate import CalibrationError
+    from diagd.diagnosis.train import coverage_gaps, describe_config, train_diagnoser
 
     faults = args.faults or []
     truths = args.truth or []
     if len(faults) != len(truths):
         print(
-            f"diagd train: give one --truth CSV per --faults log ({len(faults)} logs, {len(truths)} truth files)",
+            f"diagd: error: give one --truth CSV per --faults log ({len(faults)} logs, "
+            f"{len(truths)} truth files)",
             file=sys.stderr,
         )
         return 2
@@ -73,21 +111,40 @@ def run(args: argparse.Namespace) -> int:
             arrays, _ = load_log([path], args.dbc)
             labels, _ = align_truth(arrays.time_s, tpath, read_truth(tpath), counter=arrays.counter)
             labelled.append((arrays, labels))
-        bar.update(label=f"training ({args.preset} preset)")
+        gaps = coverage_gaps(healthy, [a for a, _ in labelled])
+        coverage_warning = None
+        if gaps:
+            coverage_warning = (
+                f"the fault runs visit {', '.join(gaps)}, which the healthy logs do not cover: "
+                "record healthy driving there too"
+            )
+            if not args.force:
+                raise TruthError(coverage_warning + " (or --force)")
+        bar.update(label=f"training ({args.preset} preset, {args.budget} structures)")
         diag, rep = train_diagnoser(
             healthy,
             labelled,
             preset=args.preset,
             meta={"trained_from": [str(p) for p in args.healthy + faults]},
+            budget=args.budget if args.preset != "paper" else 0,
+            false_alarms_per_hour=args.false_alarms_per_hour if args.preset != "paper" else None,
+            force=args.force,
         )
+        if coverage_warning:
+            diag.meta.setdefault("warnings", []).append(
+                coverage_warning + " (trained with --force)"
+            )
+        report = _detectability(diag, healthy)
+        if report is not None:
+            diag.meta["detectability"] = report
         out = diag.save(args.out, dbc_path=args.dbc)
         bar.close()
-    except (LogError, DbcError, TruthError) as exc:
+    except (LogError, DbcError, TruthError, CalibrationError) as exc:
         bar.close()
-        print(f"diagd train: {exc}", file=sys.stderr)
+        print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
-        print(f"diagd train: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"diagd: error: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     mae = ", ".join(f"{v:.4f}" for v in rep.validation_mae)
     print(
@@ -97,4 +154,62 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in rep.notes:
         print(f"note: {note}")
+    if rep.selection is not None:
+        sel = rep.selection
+        print(
+            f"structure: {describe_config(sel.config)}; validation MAE "
+            + ", ".join(f"{a:.4f} -> {b:.4f}" for a, b in zip(sel.start_mae, sel.mae, strict=True))
+        )
+        for c in sel.candidates:
+            mark = "kept" if c.kept else "    "
+            print(f"  {mark} {c.what:<34} MAE " + ", ".join(f"{v:.4f}" for v in c.mae))
+    if rep.calibration is not None:
+        cal = rep.calibration
+        print(
+            f"thresholds for {cal.rate_per_hour:g} false alarms/h from {cal.hours * 60:.1f} min "
+            "of held-out healthy driving (GPD tail fit; 90 % interval):"
+        )
+        for f in cal.fits:
+            print(
+                f"  {f.side:<15} {f.threshold:.4f} ({f.low:.4f}..{f.high:.4f}), "
+                f"{f.peaks} episodes above {f.base:.4f}"
+            )
+    det = diag.meta.get("detectability")
+    if det:
+        print("detectability (sensor faults injected into held-out healthy data):")
+        for ch in det["channels"]:
+            m = ch["min_fault"]
+            print(
+                f"  {ch['channel']:<12} smallest fault detected "
+                + ("none up to 20 %" if m is None else f"{m:.0%}")
+                + f", healthy p99 at {ch['p99'] / ch['threshold']:.0%} of its threshold"
+            )
+    for w in rep.warnings + ([] if not coverage_warning else [coverage_warning]):
+        print(f"diagd: warning: {w}", file=sys.stderr)
     return 0
+
+
+def _detectability(diag, healthy) -> dict | None:
+    """The detectability estimate on the last healthy run's held-out third, as JSON."""
+    from diagd.diagnosis.detectability import DetectabilityError, estimate_detectability
+
+    a = healthy[-1]
+    n = len(a)
+    k = int(round(n * 4000 / 6000))
+    part = {f: getattr(a, f)[k:] for f in ("time_s", "throttle_deg", "fuel_gps", "speed_rpm",
+                                           "map_kpa", "mat_degc", "counter")}  # fmt: skip
+    try:
+        rep = estimate_detectability(
+            diag.model, diag.detector, part, warmup_samples=diag.warmup_samples
+        )
+    except DetectabilityError:
+        return None
+    return {
+        "samples": rep.samples,
+        "magnitudes": list(rep.magnitudes),
+        "channels": [
+            {"channel": c.channel, "p99": c.p99, "threshold": c.threshold, "side": c.side,
+             "min_fault": c.min_fault}
+            for c in rep.channels
+        ],
+    }  # fmt: skip

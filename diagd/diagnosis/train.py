@@ -18,14 +18,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
+from diagd.diagnosis.calibrate import CalibrationError, calibrate_thresholds
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import PAPER_DETECTOR, eq8_filter, thresholds_from_validation
 from diagd.diagnosis.model import EngineModel, ModelConfig
 from diagd.diagnosis.pipeline import Diagnoser, io_arrays
-from diagd.schema import NO_FAULT
+from diagd.diagnosis.selection import select_structure
+from diagd.schema import NO_FAULT, SAMPLE_TIME_S
 
 PRESETS = ("paper", "default")
 
@@ -82,6 +85,9 @@ class TrainReport:
     seconds: float
     validation_mae: tuple[float, ...] = ()  # free-running model, per channel (CHANNELS order)
     notes: list[str] = field(default_factory=list)
+    selection: Any = None  # diagd.diagnosis.selection.Selection, when a search ran
+    calibration: Any = None  # diagd.diagnosis.calibrate.Calibration, when calibrated
+    warnings: list[str] = field(default_factory=list)
 
 
 def _split_runs(runs, frac: float):
@@ -107,6 +113,10 @@ def train_diagnoser(
     settings: DefaultSettings | None = None,
     model_config: ModelConfig | None = None,
     meta: dict | None = None,
+    *,
+    budget: int = 0,
+    false_alarms_per_hour: float | None = None,
+    force: bool = False,
 ) -> tuple[Diagnoser, TrainReport]:
     """Train a Diagnoser.
 
@@ -114,6 +124,11 @@ def train_diagnoser(
     model. faults: (arrays, labels) pairs, labels per sample ("none" or a FAULTS member), for
     the classifier. validation: fault-free runs for thresholds and validation; when empty, each
     healthy run's last third (paper: its last 2000 of 6000) is held out for it.
+    budget: candidates for the structure search (``diagd.diagnosis.selection``; 0: the preset's
+    structure as it is). false_alarms_per_hour: thresholds calibrated for this episode rate
+    (``diagd.diagnosis.calibrate``; None: the preset's quantile x margin rule).
+
+    :raises CalibrationError: too little healthy data for the calibration, unless ``force``.
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(PRESETS)}")
@@ -128,18 +143,49 @@ def train_diagnoser(
         h, v = _split_runs(h, 4000 / 6000)
         notes.append("validation: last third of each healthy run")
     cfg = model_config or (PAPER_MODEL if preset == "paper" else DEFAULT_MODEL)
-    model = EngineModel(cfg).fit([r[1] for r in h], [r[2] for r in h])
-
     warm = s.warmup_samples
+    selection = None
+    if budget > 0 and preset != "paper":
+        selection = select_structure(
+            [(u, y) for _, u, y in h], [(u, y) for _, u, y in v], cfg, budget=budget,
+            warmup=warm,
+        )  # fmt: skip
+        model = selection.model
+        notes.append(
+            f"structure chosen from {len(selection.candidates)} candidates: "
+            + describe_config(selection.config)
+        )
+    else:
+        model = EngineModel(cfg).fit([r[1] for r in h], [r[2] for r in h])
+
     val_res = [free_run_residuals(model, u, y) for _, u, y in v]
     mae = tuple(float(x) for x in np.mean(np.abs(np.vstack([r[warm:] for r in val_res])), axis=0))
+    calibration = None
+    warnings: list[str] = []
     if preset == "paper":
         det = replace(PAPER_DETECTOR)
         class_x = PAPER_DETECTOR.filter_x
     else:
-        e = np.vstack([eq8_filter(r, s.filter_x)[warm:] for r in val_res])
+        filt = [eq8_filter(r, s.filter_x)[warm:] for r in val_res]
+        e = np.vstack(filt)
         det = thresholds_from_validation(e, s.filter_x, s.quantile, s.margin)
         class_x = s.class_filter_x
+        if false_alarms_per_hour is not None:
+            # Thresholds from every healthy sample, each judged by a model that did not see it
+            # (two folds); the diagnoser's model then learns from all of it.
+            cfg_final = selection.config if selection is not None else cfg
+            full = [io_arrays(a) for a in healthy]
+            filt = cross_fitted_residuals(full, cfg_final, s.filter_x, warm)
+            try:
+                calibration = calibrate_thresholds(
+                    filt, s.filter_x, SAMPLE_TIME_S, false_alarms_per_hour
+                )
+                det = calibration.detector
+            except CalibrationError as exc:
+                if not force:
+                    raise
+                warnings.append(f"{exc}; trained anyway (--force) with quantile thresholds")
+            model = EngineModel(cfg_final).fit([r[1] for r in full], [r[2] for r in full])
 
     clf = None
     n_fault = 0
@@ -171,6 +217,18 @@ def train_diagnoser(
 
     info = dict(meta or {})
     info.setdefault("validation_mae", list(mae))
+    if selection is not None:
+        info["selection"] = {
+            "start_mae": list(selection.start_mae),
+            "mae": list(selection.mae),
+            "candidates": [
+                {"what": c.what, "mae": list(c.mae), "kept": c.kept} for c in selection.candidates
+            ],
+        }
+    if calibration is not None:
+        info["calibration"] = calibration.to_dict()
+    if warnings:
+        info["warnings"] = warnings
     diag = Diagnoser(
         model,
         det,
@@ -188,5 +246,63 @@ def train_diagnoser(
         seconds=time.perf_counter() - t0,
         validation_mae=mae,
         notes=notes,
+        selection=selection,
+        calibration=calibration,
+        warnings=warnings,
     )
     return diag, rep
+
+
+def _folds(runs):
+    """Two folds of (t, u, y) runs: alternate runs, or the halves of a single run."""
+    if len(runs) >= 2:
+        return [runs[0::2], runs[1::2]]
+    t, u, y = runs[0]
+    k = len(t) // 2
+    return [[(t[:k], u[:k], y[:k])], [(t[k:], u[k:], y[k:])]]
+
+
+def cross_fitted_residuals(runs, cfg: ModelConfig, filter_x: float, warm: int) -> list[np.ndarray]:
+    """Filtered free-running residuals of every run, each from a model fitted on the other fold
+    (out-of-sample for all of the healthy data), warm-up removed."""
+    a, b = _folds(runs)
+    out = []
+    for fit_on, judge in ((b, a), (a, b)):
+        m = EngineModel(cfg).fit([r[1] for r in fit_on], [r[2] for r in fit_on])
+        out += [eq8_filter(free_run_residuals(m, u, y), filter_x)[warm:] for _, u, y in judge]
+    return out
+
+
+def describe_config(cfg: ModelConfig) -> str:
+    """One line: the lags per channel, nodes and ridge of a model structure."""
+    names = ("speed", "pressure", "temperature")
+    lags = "; ".join(
+        f"{n} u{list(u)} y{list(y)}" for n, u, y in zip(names, cfg.u_lags, cfg.y_lags, strict=True)
+    )
+    return f"{lags}; {cfg.n_centres} nodes; ridge {1.0 / cfg.delta:g}"
+
+
+def coverage_gaps(healthy, others, bins: int = 8, min_share: float = 0.005) -> list[str]:
+    """Operating ranges (throttle, deg; speed, rpm) that ``others`` (e.g. the fault runs) visit
+    and the healthy runs do not (under ``min_share`` of their samples in that bin)."""
+    def values(runs, col: tuple[str, int]) -> np.ndarray:
+        out = []
+        for a in runs:
+            _, u, y = io_arrays(a)
+            out.append((u if col[0] == "u" else y)[:, col[1]])
+        return np.concatenate(out) if out else np.zeros(0)
+
+    gaps = []
+    for name, unit, col in (("throttle", "deg", ("u", 0)), ("speed", "rpm", ("y", 0))):
+        hv, ov = values(healthy, col), values(others, col)
+        if len(hv) == 0 or len(ov) == 0:
+            continue
+        lo, hi = float(min(hv.min(), ov.min())), float(max(hv.max(), ov.max()))
+        if not hi > lo:
+            continue
+        edges = np.linspace(lo, hi, bins + 1)
+        hc = np.histogram(hv, edges)[0] / len(hv)
+        oc = np.histogram(ov, edges)[0] / len(ov)
+        for k in np.flatnonzero((hc < min_share) & (oc >= min_share)):
+            gaps.append(f"{name} {edges[k]:.0f}-{edges[k + 1]:.0f} {unit}")
+    return gaps

@@ -102,7 +102,9 @@ def test_load_errors_are_one_line_and_nonzero(logs, tmp_path, capsys):
 
 def test_train_default_preset_detection_only_without_faults(logs, capsys):
     out = logs / "det_only.npz"
-    rc = main(["train", "--healthy", str(logs / "healthy.log"), "--out", str(out)])
+    # one 2-minute log: too short for the tail fit, so --force (and no structure search)
+    args = ["train", "--healthy", str(logs / "healthy.log"), "--out", str(out)]
+    rc = main([*args, "--budget", "0", "--force"])
     assert rc == 0
     assert "detection only" in capsys.readouterr().out
     meta = json.loads(out.with_suffix(".json").read_text())

@@ -1,0 +1,178 @@
+"""Thresholds for a false-alarm rate the user asks for, from held-out healthy residuals.
+
+A false alarm is one detection *episode* on fault-free driving, however many samples it lasts.
+Per side of each channel (and the combined residual), the filtered residual's excursions above a
+high level ``u`` (the highest of ``BASE_QUANTILES`` that leaves enough) are grouped into episodes (exceedances closer than ``gap`` samples are one); the
+episode peaks' excess over ``u`` is fitted with a generalised Pareto distribution
+(peaks over threshold; probability-weighted moments, ``scipy.stats.genpareto`` for its
+quantiles); the threshold is the level whose expected
+episode rate is the requested rate's share for that side. The interval is a bootstrap over the
+episodes (5th..95th percentile of the threshold).
+
+Too little data for a tail fit (fewer than ``MIN_PEAKS`` episodes above ``u`` on some side) is
+a :class:`CalibrationError` that says how much more driving the fit needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from diagd.diagnosis.detect import DetectorConfig, combined_residual
+from diagd.errors import DiagdError
+
+MIN_PEAKS = 20  # episodes above the base level a GPD fit needs
+# base level u: the highest of these quantiles of the side's excursions that leaves MIN_PEAKS
+# episodes above it (filtered residuals move slowly: their excursions come in long episodes)
+BASE_QUANTILES = (0.98, 0.95, 0.9)
+EPISODE_GAP = 25  # samples (0.5 s at 20 ms): exceedances closer than this are one episode
+N_BOOT = 500
+MAX_SHAPE = 0.0  # GPD shape cap: exponential at most (see gpd_pwm)
+SIDES = ("speed hi", "speed lo", "pressure hi", "pressure lo", "temperature hi",
+         "temperature lo", "combined")  # fmt: skip
+
+
+class CalibrationError(DiagdError):
+    """The healthy data is too short for the tail fit; the message says how much more."""
+
+
+@dataclass(frozen=True)
+class SideFit:
+    """One side's calibration: threshold (scaled units) with its bootstrap interval."""
+
+    side: str
+    threshold: float
+    low: float
+    high: float
+    base: float  # u
+    peaks: int  # episodes above u
+    shape: float  # GPD shape xi
+    scale: float  # GPD scale sigma
+    largest: float  # the largest healthy excursion seen
+
+
+def episode_peaks(x: np.ndarray, level: float, gap: int = EPISODE_GAP) -> np.ndarray:
+    """Peak of each episode of ``x > level`` (exceedances less than ``gap`` apart merged)."""
+    idx = np.flatnonzero(x > level)
+    if len(idx) == 0:
+        return np.zeros(0)
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(idx) >= gap) + 1))
+    return np.maximum.reduceat(x[idx], starts)
+
+
+def _level_for_rate(xi: float, sigma: float, u: float, p_exceed: float) -> float:
+    """Level t with P(peak > t | peak > u) = p_exceed under GPD(xi, sigma) on the excess."""
+    p = min(max(p_exceed, 1e-300), 1.0)
+    return float(u + stats.genpareto.isf(p, xi, loc=0.0, scale=sigma))
+
+
+def fit_side(
+    x: np.ndarray, hours: float, rate_per_hour: float, name: str, rng: np.random.Generator
+) -> SideFit:
+    """Threshold for one side: excursions ``x`` (>= 0) over ``hours`` of healthy driving."""
+    for q in BASE_QUANTILES:
+        u = float(np.quantile(x, q))
+        peaks = episode_peaks(x, u)
+        if len(peaks) >= MIN_PEAKS:
+            break
+    if len(peaks) < MIN_PEAKS:
+        have = max(len(peaks), 1)
+        more_h = hours * (MIN_PEAKS / have - 1.0)
+        raise CalibrationError(
+            f"too little healthy driving for the {name} threshold: {len(peaks)} episodes above "
+            f"its base level in {hours * 60:.1f} min, a tail fit needs {MIN_PEAKS}; record about "
+            f"{max(more_h * 60, 1):.0f} more minutes of healthy driving (or --force)"
+        )
+    peak_rate = len(peaks) / hours  # episodes above u per hour
+    p = rate_per_hour / peak_rate
+    excess = peaks - u
+    xi, sigma = gpd_pwm(excess)
+    t = _level_for_rate(xi, sigma, u, p) if p < 1.0 else u
+    boot = []
+    for _ in range(N_BOOT):
+        bxi, bsig = gpd_pwm(rng.choice(excess, size=len(excess), replace=True))
+        boot.append(_level_for_rate(bxi, bsig, u, p) if p < 1.0 else u)
+    lo, hi = np.percentile(boot, [5, 95])
+    return SideFit(
+        name, float(t), float(lo), float(hi), u, len(peaks), xi, sigma, float(peaks.max())
+    )
+
+
+def gpd_pwm(excess: np.ndarray) -> tuple[float, float]:
+    """GPD shape xi (scipy's ``c``) and scale sigma by probability-weighted moments (Hosking and
+    Wallis 1987): closed form, steadier than maximum likelihood on 30-100 peaks, and fast
+    enough to bootstrap."""
+    x = np.sort(np.asarray(excess, dtype=float))
+    n = len(x)
+    a0 = float(x.mean())
+    a1 = float(np.mean((1.0 - (np.arange(1, n + 1) - 0.35) / n) * x))
+    d = a0 - 2.0 * a1
+    if not d > 0 or not a0 > 0:
+        return 0.0, max(a0, 1e-12)  # degenerate sample: exponential tail
+    k = a0 / d - 2.0  # Hosking's k = -xi
+    xi, sigma = float(-k), float(2.0 * a0 * a1 / d)
+    if xi > MAX_SHAPE:
+        # A heavy tail estimated from a few dozen peaks is the sample's noise: the filtered
+        # residual of a model over a bounded operating range has a light or bounded tail.
+        # Refit the scale with the shape held at the cap (the first moment: sigma = mean (1-xi)).
+        xi, sigma = MAX_SHAPE, a0 * (1.0 - MAX_SHAPE)
+    return xi, sigma
+
+
+@dataclass(frozen=True)
+class Calibration:
+    detector: DetectorConfig
+    fits: tuple[SideFit, ...]
+    hours: float
+    rate_per_hour: float
+
+    def to_dict(self) -> dict:
+        return {
+            "false_alarms_per_hour": self.rate_per_hour,
+            "healthy_hours": self.hours,
+            "sides": [vars(f) for f in self.fits],
+        }
+
+
+def calibrate_thresholds(
+    filtered: list[np.ndarray],
+    filter_x: float,
+    sample_time_s: float,
+    false_alarms_per_hour: float = 0.1,
+    *,
+    seed: int = 0,
+) -> Calibration:
+    """Thresholds for ``false_alarms_per_hour`` episodes in total over the seven sides, from
+    held-out healthy filtered residuals (a list of (N, 3) runs, warm-up already removed).
+
+    :raises CalibrationError: too few episodes above the base level for a tail fit."""
+    if not false_alarms_per_hour > 0:
+        raise ValueError("false_alarms_per_hour must be > 0")
+    e = np.vstack(filtered)
+    hours = len(e) * sample_time_s / 3600.0
+    share = false_alarms_per_hour / len(SIDES)  # a union bound: the sides' rates add up
+    rng = np.random.default_rng(seed)
+    xs = []
+    for c in range(3):
+        xs += [np.maximum(e[:, c], 0.0), np.maximum(-e[:, c], 0.0)]
+    xs.append(combined_residual(e))
+    fits = tuple(fit_side(x, hours, share, name, rng) for x, name in zip(xs, SIDES, strict=True))
+    th = [f.threshold for f in fits]
+    det = DetectorConfig(
+        filter_x=filter_x,
+        hi=(th[0], th[2], th[4]),
+        lo=(th[1], th[3], th[5]),
+        combined=th[6],
+    )
+    return Calibration(det, fits, hours, false_alarms_per_hour)
+
+
+def expected_episodes_per_hour(fit: SideFit, hours: float, threshold: float) -> float:
+    """The fitted tail's episode rate at ``threshold`` (for reports and tests)."""
+    if threshold <= fit.base:
+        return math.inf
+    p = stats.genpareto.sf(threshold - fit.base, fit.shape, loc=0.0, scale=fit.scale)
+    return float(fit.peaks / hours * p)

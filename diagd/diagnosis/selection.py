@@ -1,0 +1,137 @@
+"""Model structure chosen on the user's data: regressor lags per channel, node count, ridge.
+
+Candidates are judged by what the diagnoser lives on, the *free-running* error on held-out
+healthy runs (the model started from the measurements and never corrected), as the paper
+judges its models. The search is deterministic and counted in candidates (``budget``): one
+candidate = one model fitted and run free on the validation data (about 1 s for 10 minutes of
+driving here). It starts from the default structure and walks coordinate by coordinate:
+
+1. per channel, in turn, other input/output lags (one channel's lags changed at a time);
+2. the node count per network;
+3. the ridge (the prior's ``delta``: ridge = 1/delta).
+
+A change is kept when the sum over channels of MAE / starting MAE falls. Every candidate tried
+is reported with its validation MAE.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagd.diagnosis.model import EngineModel, ModelConfig
+
+U_LAG_CHOICES: tuple[tuple[int, ...], ...] = (
+    (0, 1), (1,), (0, 1, 2), (1, 2), (0,), (0, 1, 2, 3), (1, 2, 3), (0, 2),
+)  # fmt: skip
+Y_LAG_CHOICES: tuple[tuple[int, ...], ...] = ((1, 2), (1,), (1, 2, 3), (1, 2, 3, 4))
+CENTRE_CHOICES = (12, 8, 16, 24)
+DELTA_CHOICES = (1e8, 1e5, 1e3)
+DEFAULT_BUDGET = 40
+
+
+@dataclass(frozen=True)
+class Candidate:
+    what: str  # e.g. "temperature u_lags (0, 1)"
+    config: ModelConfig
+    mae: tuple[float, ...]  # free-running validation MAE per channel (scaled)
+    score: float  # sum of mae / starting mae
+    kept: bool
+
+
+@dataclass(frozen=True)
+class Selection:
+    config: ModelConfig
+    model: EngineModel
+    start_mae: tuple[float, ...]
+    mae: tuple[float, ...]
+    candidates: tuple[Candidate, ...]
+
+
+def free_run_mae(
+    model: EngineModel, runs: Sequence[tuple[np.ndarray, np.ndarray]], warmup: int
+) -> tuple[float, ...]:
+    """Mean absolute free-running error per channel (scaled) over held-out runs (u, y)."""
+    errs = [model.scaling_.y(y)[warmup:] - model.simulate(u, y[0])[warmup:] for u, y in runs]
+    return tuple(float(v) for v in np.mean(np.abs(np.vstack(errs)), axis=0))
+
+
+def _moves(base: ModelConfig) -> list[tuple[str, object]]:
+    """The coordinate moves in the order they are tried (round robin over the channels, so a
+    small budget treats them alike)."""
+    per_channel: list[list[tuple[str, object]]] = [[], [], []]
+    for c in range(3):
+        for u in U_LAG_CHOICES:
+            if u != base.u_lags[c]:
+                per_channel[c].append(("u", (c, u)))
+        for y in Y_LAG_CHOICES:
+            if y != base.y_lags[c]:
+                per_channel[c].append(("y", (c, y)))
+    moves: list[tuple[str, object]] = []
+    for k in range(max(len(p) for p in per_channel)):
+        for c in (2, 1, 0):  # temperature first: the channel that fits worst on a new engine
+            if k < len(per_channel[c]):
+                moves.append(per_channel[c][k])
+    # structure-wide settings go first after the first round of lags, so a small budget
+    # still tries them
+    head, tail = moves[:6], moves[6:]
+    wide = [("centres", n) for n in CENTRE_CHOICES if n != base.n_centres]
+    wide += [("delta", d) for d in DELTA_CHOICES if d != base.delta]
+    return head + wide + tail
+
+
+def _apply(cfg: ModelConfig, move: tuple[str, object]) -> tuple[ModelConfig, str]:
+    kind, arg = move
+    names = ("speed", "pressure", "temperature")
+    if kind == "u":
+        c, lags = arg  # type: ignore[misc]
+        u = list(cfg.u_lags)
+        u[c] = lags
+        return dataclasses.replace(cfg, u_lags=tuple(u)), f"{names[c]} input lags {lags}"
+    if kind == "y":
+        c, lags = arg  # type: ignore[misc]
+        y = list(cfg.y_lags)
+        y[c] = lags
+        return dataclasses.replace(cfg, y_lags=tuple(y)), f"{names[c]} output lags {lags}"
+    if kind == "centres":
+        return dataclasses.replace(cfg, n_centres=int(arg)), f"{arg} nodes"  # type: ignore[call-overload]
+    return dataclasses.replace(cfg, delta=float(arg)), f"ridge {1.0 / float(arg):g}"  # type: ignore[arg-type]
+
+
+def select_structure(
+    train: Sequence[tuple[np.ndarray, np.ndarray]],
+    validation: Sequence[tuple[np.ndarray, np.ndarray]],
+    base: ModelConfig,
+    *,
+    budget: int = DEFAULT_BUDGET,
+    warmup: int = 150,
+) -> Selection:
+    """Search from ``base`` within ``budget`` candidates; ``train``/``validation``: runs as
+    (u (N, 2), y (N, 3)) in physical units. Deterministic for the same data and budget."""
+
+    def fit(cfg: ModelConfig) -> EngineModel:
+        return EngineModel(cfg).fit([u for u, _ in train], [y for _, y in train])
+
+    best_cfg = base
+    best_model = fit(base)
+    start = free_run_mae(best_model, validation, warmup)
+    norm = np.maximum(np.asarray(start), 1e-12)
+    best_score = float(np.sum(np.asarray(start) / norm))
+    best_mae = start
+    tried: list[Candidate] = []
+    for move in _moves(base)[: max(int(budget), 0)]:
+        cfg, what = _apply(best_cfg, move)
+        try:
+            model = fit(cfg)
+            mae = free_run_mae(model, validation, warmup)
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            continue  # a structure this data cannot fit: not a candidate
+        score = float(np.sum(np.asarray(mae) / norm))
+        kept = bool(np.isfinite(score) and score < best_score)
+        tried.append(Candidate(what, cfg, mae, score, kept))
+        if kept:
+            best_cfg, best_model, best_score, best_mae = cfg, model, score, mae
+    return Selection(best_cfg, best_model, start, best_mae, tuple(tried))

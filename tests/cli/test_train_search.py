@@ -1,0 +1,79 @@
+"""`diagd train` chooses the structure and calibrates the thresholds on the user's data, and
+says so when that data is too short or misses part of the operating range."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diagd.cli import train as train_cli
+from diagd.diagnosis import selection
+from diagd.diagnosis.pipeline import io_arrays
+from diagd.diagnosis.train import DEFAULT_MODEL, coverage_gaps
+from virtual_ecu.record import record
+from virtual_ecu.scenario import load_scenario
+from virtual_ecu.simulate import simulate
+
+BIN = Path(sys.executable).parent
+
+
+def test_cli_budget_default_is_the_library_default():
+    assert train_cli.DEFAULT_BUDGET == selection.DEFAULT_BUDGET
+
+
+def test_structure_search_is_deterministic_and_never_worse():
+    sc = dataclasses.replace(load_scenario("healthy"), samples=2500)
+    runs = [io_arrays(simulate(sc.with_seed(s)))[1:] for s in (41, 42, 43)]
+    train, val = runs[:2], runs[2:]
+    a = selection.select_structure(train, val, DEFAULT_MODEL, budget=3)
+    b = selection.select_structure(train, val, DEFAULT_MODEL, budget=3)
+    assert a.config == b.config and [c.mae for c in a.candidates] == [c.mae for c in b.candidates]
+    assert len(a.candidates) <= 3
+    norm = np.asarray(a.start_mae)
+    assert np.sum(np.asarray(a.mae) / norm) <= 3.0 + 1e-12
+
+
+def test_coverage_gaps_name_the_missing_range():
+    sc = load_scenario("healthy")
+    low = simulate(dataclasses.replace(sc, samples=1500, throttle_deg=(20.0, 30.0)))
+    wide = simulate(dataclasses.replace(sc, samples=1500, throttle_deg=(20.0, 60.0)))
+    gaps = coverage_gaps([low], [wide])
+    assert gaps and any(g.startswith("throttle") for g in gaps)
+    assert coverage_gaps([wide], [wide]) == []
+
+
+@pytest.fixture(scope="module")
+def short_logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("short")
+    record(load_scenario("healthy").with_seed(7), d / "h.log")
+    return d
+
+
+def test_two_minutes_of_healthy_driving_is_refused_in_one_line(short_logs, tmp_path):
+    r = subprocess.run(
+        [BIN / "diagd", "train", "--healthy", short_logs / "h.log", "--out", tmp_path / "m",
+         "--budget", "0"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.startswith("diagd: error: too little healthy driving")
+    assert "more minutes of healthy driving" in r.stderr and r.stderr.count("\n") == 1
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_force_trains_anyway_and_keeps_the_warning(short_logs, tmp_path):
+    r = subprocess.run(
+        [BIN / "diagd", "train", "--healthy", short_logs / "h.log", "--out", tmp_path / "m",
+         "--budget", "0", "--force"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "diagd: warning: too little healthy driving" in r.stderr
+    meta = json.loads((tmp_path / "m.json").read_text())
+    assert any("too little healthy driving" in w for w in meta["info"]["warnings"])
