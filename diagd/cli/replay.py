@@ -79,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
     def warn(rec: dict[str, Any]) -> None:
         if rec["event"] == "second_sender" and not args.quiet:
             print(f"diagd: warning: at {rec['time_s']:.3f} s {rec['what']}", file=sys.stderr)
+        elif rec["event"] == "store_write_failed" and rec["failures"] == 1:
+            print(f"diagd: error: {rec['error']} (DTCs kept in memory, retried)", file=sys.stderr)
 
     events.subscribe(warn)
     parts["dtc"].start_operation_cycle()
@@ -122,11 +124,17 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if trace is not None:
             trace.close()
-        parts["dtc"].flush()
+        if not parts["dtc"].flush():  # every DTC change written, or a loud failure
+            print(
+                f"diagd: error: {parts['dtc'].last_persist_error}; the DTC store lacks the "
+                "latest changes",
+                file=sys.stderr,
+            )
+            rc = rc or 1
         if parts["store"] is not None:
             parts["store"].close()
         events.close()
-    if summary is None:
+    if summary is None or rc == 130:
         return rc
     problem = _input_problem(summary, parts["db"], keep_going=args.keep_going)
     if problem:

@@ -37,7 +37,7 @@ from typing import Any
 
 from diagd.errors import DiagdError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 APPLICATION_ID = 0x44544344  # "DTCD": marks the file as a diagd DTC store
 APPLICATION_NAME = "diagd-dtc-store"
 STORE_FILENAME = "dtc.sqlite3"
@@ -59,8 +59,18 @@ CREATE TABLE IF NOT EXISTS dtc (
 );
 CREATE TABLE IF NOT EXISTS state (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS security_access (key TEXT PRIMARY KEY,
+    failed_attempts INTEGER NOT NULL, delay_until_unix_s REAL, updated_unix_s REAL NOT NULL);
 """
-_TABLES = {"meta", "dtc", "state", "settings"}
+_TABLES = {"meta", "dtc", "state", "settings"}  # what every version has
+# Upgrades, applied in order in one transaction when a file of an older version opens: version
+# k's statements take it to k + 1. Nothing is dropped or rewritten, so no DTC is lost.
+MIGRATIONS: dict[int, tuple[str, ...]] = {
+    1: (
+        "CREATE TABLE IF NOT EXISTS security_access (key TEXT PRIMARY KEY, "
+        "failed_attempts INTEGER NOT NULL, delay_until_unix_s REAL, updated_unix_s REAL NOT NULL)",
+    ),
+}
 
 
 class StoreError(DiagdError):
@@ -146,6 +156,7 @@ class DtcStore:
         self.path = Path(path) if path is not None else default_store_path()
         self.synchronous = synchronous.upper()
         self.load_problems: list[str] = []
+        self.migrated_from: int | None = None  # the schema version an upgrade started from
         self._lock = threading.RLock()
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -208,10 +219,36 @@ class DtcStore:
             raise StoreForeignError(
                 f"{where}: bad schema_version {meta.get('schema_version')!r}"
             ) from None
-        if version != SCHEMA_VERSION:
+        if version > SCHEMA_VERSION or version < 1:
             raise StoreForeignError(
-                f"{where}: schema version {version}, this diagd reads version {SCHEMA_VERSION}"
+                f"{where}: schema version {version}, this diagd reads versions 1 to "
+                f"{SCHEMA_VERSION} (a newer diagd wrote it?)"
             )
+        self._probe_writable(where)
+        if version < SCHEMA_VERSION:
+            with self._transaction():
+                for v in range(version, SCHEMA_VERSION):
+                    for stmt in MIGRATIONS[v]:
+                        c.execute(stmt)
+                c.execute(
+                    "UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),)
+                )
+            self.migrated_from = version
+
+    def _probe_writable(self, where: str) -> None:
+        """One real write at open: a store that cannot be written (read-only file or mount, a
+        full disk, another user's file) is an error now, not a silent loss of every DTC later."""
+        try:
+            with self._transaction() as c:
+                c.execute(
+                    "INSERT OR REPLACE INTO meta(key, value) VALUES ('last_opened_unix_s', ?)",
+                    (repr(time.time()),),
+                )
+        except sqlite3.Error as exc:
+            raise StoreError(
+                f"{where}: cannot be written ({exc}); diagd would lose every DTC: fix its "
+                "permissions or free space, or give another --store"
+            ) from None
 
     @classmethod
     def open_or_recover(

@@ -88,6 +88,9 @@ class DtcRecordView(Protocol):
 class DtcSink(Protocol):
     """The DTC memory as a session drives it; each call returns the status changes it made."""
 
+    persist_errors: int  # writes to the store that failed (the records stay dirty, retried)
+    last_persist_error: str | None
+
     @property
     def comm_timeout_s(self) -> float: ...  # U0100's silence, s (inf: the table has none)
 

@@ -101,6 +101,7 @@ class DiagSession:
         self._detected = False
         self._isolated = NO_FAULT
         self._rejected_reported = 0
+        self._persist_reported = 0
         # Second sender watch, one period at a time: (counter jumps, samples) at the last period
         self._jump_mark: tuple[int, int] = (0, 0)
         self.second_sender = False
@@ -306,6 +307,16 @@ class DiagSession:
 
     # -- DTCs -------------------------------------------------------------------------------
     def _apply(self, changes: Sequence[DtcChangeView] | None, t: float) -> None:
+        if changes and self.dtc.persist_errors != self._persist_reported:
+            # A change the store could not take: said once per failing stretch, loudly; the
+            # DTC memory keeps it and retries with the next change and at stop.
+            self._persist_reported = self.dtc.persist_errors
+            self.events.emit(
+                "store_write_failed",
+                t,
+                failures=self.dtc.persist_errors,
+                error=self.dtc.last_persist_error,
+            )
         for ch in changes or ():
             rec = ch.to_dict()
             rec.pop("event")
