@@ -263,3 +263,15 @@ def test_two_daemons_on_one_bus_are_reported(tmp_path):
     ]
     errs = [p.communicate(timeout=30)[1] for p in procs]
     assert all("another diagnostic daemon" in e for e in errs), errs
+
+
+def test_a_model_option_naming_another_file_says_so(recorded):
+    r = run(BIN / "diagd", "replay", recorded / "paper.log", "--model", recorded / "paper.csv")
+    assert r.returncode == 2
+    assert f"{recorded / 'paper.csv'}: not a model file" in r.stderr
+    assert "paper.csv.npz" not in r.stderr
+
+
+def test_the_uds_doc_example_calls_id_iso():
+    text = (ROOT / "docs" / "uds.md").read_text()
+    assert "d.id_iso," not in text and "d.id_iso()" in text
