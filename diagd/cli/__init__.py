@@ -16,7 +16,8 @@ from diagd.cli.options import HelpFormatter, Parser, exit_codes
 from diagd.errors import DiagdError
 
 # Subcommand modules, in the order --help lists them.
-SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor")
+SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor", "config",
+               "fleet", "fleet-report")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,10 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.set_defaults(func=live.run)
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
     for name in SUBCOMMANDS:
+        module = f"diagd.cli.{name.replace('-', '_')}"  # fleet-report: diagd/cli/fleet_report.py
         try:
-            mod = importlib.import_module(f"diagd.cli.{name}")
+            mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:
-            if exc.name == f"diagd.cli.{name}":
+            if exc.name == module:
                 continue  # not built yet
             raise
         mod.register(sub)

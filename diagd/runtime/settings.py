@@ -22,11 +22,27 @@ class SettingsApplier:
     """Applies settings to one diagnoser, always relative to the values it was loaded with."""
 
     def __init__(self, diagnoser: Any) -> None:
+        self.current: dict[str, float] = {}
+        self._bind(diagnoser)
+
+    def _bind(self, diagnoser: Any) -> None:
         self.diagnoser = diagnoser
         self.base_detector: DetectorConfig = diagnoser.detector
         clf = getattr(diagnoser, "classifier", None)
         self.base_isolation = getattr(clf, "threshold", None)
-        self.current: dict[str, float] = {}
+
+    def rebind(self, diagnoser: Any, *layers: Mapping[str, Any]) -> list[str]:
+        """Serve another diagnoser (a reloaded model): the settings start afresh from its own
+        values, then each of ``layers`` is applied in order (later ones win, e.g. the config
+        file's, then the ones written over UDS). Returns the problems, as `apply`."""
+        self._bind(diagnoser)
+        self.current = {}
+        problems: list[str] = []
+        for layer in layers:
+            problems += self.apply(layer)
+        if not layers:
+            self._rebuild()
+        return problems
 
     def apply(self, settings: Mapping[str, Any]) -> list[str]:
         """Apply every known key in ``settings``; returns problems (bad keys/values skipped)."""

@@ -20,7 +20,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -162,6 +162,26 @@ class UdsServer:
             self._detach()
             self._detach = None
 
+    def set_model(
+        self,
+        diagnoser: RunningDiagnoser,
+        *,
+        model_version: str = "",
+        model_hash: str = "",
+        setting_defaults: Mapping[str, float] | None = None,
+    ) -> None:
+        """The daemon swapped its model (SIGHUP reload): what the writable DIDs read before a
+        write (the new model's values, ``setting_defaults`` over them) and the model identity
+        DIDs follow the new one. The diagnostic session, the SecurityAccess state and the DTC
+        memory are the handler's and are kept."""
+        defaults = {**diagnoser_setting_defaults(diagnoser), **(setting_defaults or {})}
+        cfg = dataclasses.replace(self.config, setting_defaults=defaults)
+        self.config = cfg
+        self.handler.config = cfg
+        live = self.handler.live_data
+        if isinstance(live, SessionLiveData):
+            live.model_version, live.model_hash = model_version, model_hash
+
     def __enter__(self) -> UdsServer:
         return self.start()
 
@@ -288,10 +308,21 @@ def diagnoser_setting_defaults(diagnoser: RunningDiagnoser) -> dict[str, float]:
 
 def session_live_data(
     session: LiveSession, *, model_version: str = "", model_hash: str = ""
-) -> Callable[[], dict[str, Any]]:
+) -> SessionLiveData:
     """A ``live_data`` provider reading a `diagd.runtime.session.DiagSession` (under its lock)."""
+    return SessionLiveData(session, model_version=model_version, model_hash=model_hash)
 
-    def live() -> dict[str, Any]:
+
+class SessionLiveData:
+    """Callable ``live_data`` over a session; the model identity can change (`set_model`)."""
+
+    def __init__(self, session: LiveSession, *, model_version: str = "", model_hash: str = ""):
+        self.session = session
+        self.model_version = model_version
+        self.model_hash = model_hash
+
+    def __call__(self) -> dict[str, Any]:
+        session = self.session
         with session.lock:
             v = session.last_verdict
             s = session.last_sample
@@ -304,8 +335,8 @@ def session_live_data(
             "frames_rejected": int(rejected),
             "samples": samples,
             "state": state,
-            "model_version": model_version,
-            "model_hash": model_hash,
+            "model_version": self.model_version,
+            "model_hash": self.model_hash,
         }
         if v is not None:
             d.update(
@@ -326,5 +357,3 @@ def session_live_data(
                 fuel_gps=s.fuel_gps,
             )
         return d
-
-    return live
