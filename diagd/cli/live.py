@@ -171,6 +171,8 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
         )
     except ModelFileError as exc:
         raise SystemExit(_err(str(exc))) from None
+    for warning in diagnoser.meta.get("warnings") or ():  # e.g. trained with --force
+        print(f"diagd: warning: the model file says: {warning}", file=sys.stderr)
     store = None
     moved = None
     store_path = getattr(args, "store", None)

@@ -77,3 +77,18 @@ def test_force_trains_anyway_and_keeps_the_warning(short_logs, tmp_path):
     assert "diagd: warning: too little healthy driving" in r.stderr
     meta = json.loads((tmp_path / "m.json").read_text())
     assert any("too little healthy driving" in w for w in meta["info"]["warnings"])
+
+
+def test_diagd_prints_the_stored_warning_at_start(short_logs, tmp_path):
+    m = tmp_path / "m"
+    r = subprocess.run(
+        [BIN / "diagd", "train", "--healthy", short_logs / "h.log", "--out", m, "--budget", "0",
+         "--force"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rep = subprocess.run(
+        [BIN / "diagd", "replay", short_logs / "h.log", "--model", f"{m}.npz"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert "diagd: warning: the model file says: too little healthy driving" in rep.stderr
