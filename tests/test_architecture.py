@@ -25,6 +25,7 @@ LAYERS = {
     "diagd.uds": 4,
     "diagd.runtime": 5,
     "diagd.views": 6,
+    "diagd.fleet": 6,  # beside views (uses its figure helpers); the cli runs it
     "diagd.cli": 7,
     "diagd.__main__": 8,
     "diagd.build_default_model": 8,

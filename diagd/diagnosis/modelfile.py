@@ -526,13 +526,8 @@ def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = Non
     :raises ModelFileError: missing, unreadable, out of range, inconsistent, or made for another
         DBC (module docstring)."""
 
-    given = Path(path) if path is not None else None
-    if given is not None and given.suffix not in ("", ".npz", ".json") and given.is_file():
-        # `--model truth.csv`: name the file given, not the truth.csv.npz looked for
-        raise ModelFileError(
-            f"{given}: not a model file (a model is MODEL.npz with MODEL.json beside it, "
-            "as diagd train writes)"
-        )
+    if path is not None and Path(path).suffix not in ("", ".npz", ".json") and Path(path).is_file():
+        raise ModelFileError(f"{path}: not a model file (MODEL.npz with MODEL.json beside it)")
     npz, js = _paths(path if path is not None else default_model_path())
     for p in (npz, js):
         if not p.is_file():
