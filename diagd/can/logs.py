@@ -316,7 +316,7 @@ def _block_messages(
             strict=True,
         )
     ):
-        while next_bad is not None and next_bad.line_no < line_no:  # type: ignore[operator]
+        while next_bad is not None and next_bad.line_no < line_no:
             report_bad(next_bad, on_bad, strict, stats)
             next_bad = next(bad, None)
         stats.frames += 1

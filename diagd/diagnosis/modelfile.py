@@ -397,7 +397,7 @@ def _array_specs(meta: dict) -> dict[str, tuple]:
     count k, extra rows beside the k nodes (W: linear and bias terms), most k, net, kind)."""
     cfg = ModelConfig.from_dict({**ModelConfig().to_dict(), **meta["model"]})
     _, cols, _, _ = _regressor_layout(cfg)
-    specs = {}
+    specs: dict[str, tuple[tuple[int | None, ...], int, int, str, str]] = {}
     n_nets = 1 if cfg.shared else len(CHANNELS)
     n_out = len(CHANNELS) if cfg.shared else 1
     for n in range(n_nets):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -59,10 +60,13 @@ def free_run_mae(
     return tuple(float(v) for v in np.mean(np.abs(np.vstack(errs)), axis=0))
 
 
-def _moves(base: ModelConfig) -> list[tuple[str, object]]:
+Move = tuple[str, Any]  # ("u" | "y", (channel, lags)), ("centres", n) or ("delta", d)
+
+
+def _moves(base: ModelConfig) -> list[Move]:
     """The coordinate moves in the order they are tried (round robin over the channels, so a
     small budget treats them alike)."""
-    per_channel: list[list[tuple[str, object]]] = [[], [], []]
+    per_channel: list[list[Move]] = [[], [], []]
     for c in range(3):
         for u in U_LAG_CHOICES:
             if u != base.u_lags[c]:
@@ -70,7 +74,7 @@ def _moves(base: ModelConfig) -> list[tuple[str, object]]:
         for y in Y_LAG_CHOICES:
             if y != base.y_lags[c]:
                 per_channel[c].append(("y", (c, y)))
-    moves: list[tuple[str, object]] = []
+    moves: list[Move] = []
     for k in range(max(len(p) for p in per_channel)):
         for c in (2, 1, 0):  # temperature first: the channel that fits worst on a new engine
             if k < len(per_channel[c]):
@@ -78,27 +82,27 @@ def _moves(base: ModelConfig) -> list[tuple[str, object]]:
     # structure-wide settings go first after the first round of lags, so a small budget
     # still tries them
     head, tail = moves[:6], moves[6:]
-    wide = [("centres", n) for n in CENTRE_CHOICES if n != base.n_centres]
+    wide: list[Move] = [("centres", n) for n in CENTRE_CHOICES if n != base.n_centres]
     wide += [("delta", d) for d in DELTA_CHOICES if d != base.delta]
     return head + wide + tail
 
 
-def _apply(cfg: ModelConfig, move: tuple[str, object]) -> tuple[ModelConfig, str]:
+def _apply(cfg: ModelConfig, move: Move) -> tuple[ModelConfig, str]:
     kind, arg = move
     names = ("speed", "pressure", "temperature")
     if kind == "u":
-        c, lags = arg  # type: ignore[misc]
+        c, lags = arg
         u = list(cfg.u_lags)
         u[c] = lags
         return dataclasses.replace(cfg, u_lags=tuple(u)), f"{names[c]} input lags {lags}"
     if kind == "y":
-        c, lags = arg  # type: ignore[misc]
+        c, lags = arg
         y = list(cfg.y_lags)
         y[c] = lags
         return dataclasses.replace(cfg, y_lags=tuple(y)), f"{names[c]} output lags {lags}"
     if kind == "centres":
-        return dataclasses.replace(cfg, n_centres=int(arg)), f"{arg} nodes"  # type: ignore[call-overload]
-    return dataclasses.replace(cfg, delta=float(arg)), f"ridge {1.0 / float(arg):g}"  # type: ignore[arg-type]
+        return dataclasses.replace(cfg, n_centres=int(arg)), f"{arg} nodes"
+    return dataclasses.replace(cfg, delta=float(arg)), f"ridge {1.0 / float(arg):g}"
 
 
 def select_structure(

@@ -65,7 +65,7 @@ class ScaledCodec(DidCodec):
         raw = round((x - self.offset) / self.scale)
         return min(max(raw, self.raw_lo), self.raw_hi)
 
-    def encode(self, value: Any) -> bytes:  # type: ignore[override]
+    def encode(self, value: Any) -> bytes:
         return struct.pack(self.fmt, self.to_raw(value))
 
     def decode(self, payload: bytes) -> float | int | None:
@@ -87,7 +87,7 @@ class VectorCodec(DidCodec):
         super().__init__()
         self.codecs = tuple(codecs)
 
-    def encode(self, values: Any) -> bytes:  # type: ignore[override]
+    def encode(self, values: Any) -> bytes:
         vals = list(values) if isinstance(values, (list, tuple)) else []
         vals += [None] * (len(self.codecs) - len(vals))
         return b"".join(c.encode(v) for c, v in zip(self.codecs, vals, strict=False))
@@ -110,7 +110,7 @@ class TextCodec(DidCodec):
         super().__init__()
         self.length = length
 
-    def encode(self, value: Any) -> bytes:  # type: ignore[override]
+    def encode(self, value: Any) -> bytes:
         text = "" if value is None else str(value)
         raw = text.encode("ascii", errors="replace")[: self.length]
         return raw.ljust(self.length, b" ")
@@ -129,7 +129,7 @@ class HexCodec(DidCodec):
         super().__init__()
         self.length = length
 
-    def encode(self, value: Any) -> bytes:  # type: ignore[override]
+    def encode(self, value: Any) -> bytes:
         try:
             raw = bytes.fromhex(value) if isinstance(value, str) else bytes(value or b"")
         except (TypeError, ValueError):
@@ -150,7 +150,7 @@ class EnumCodec(DidCodec):
         super().__init__()
         self.names = tuple(names)
 
-    def encode(self, value: Any) -> bytes:  # type: ignore[override]
+    def encode(self, value: Any) -> bytes:
         try:
             return bytes([self.names.index(value)])
         except ValueError:

@@ -166,7 +166,7 @@ class DataServices:
             0x0C: ("speed_rpm", lambda x: (">H", round(x * 4))),
             0x0F: ("mat_degc", lambda x: (">B", round(x + 40))),
         }.get(pid, (None, None))
-        if key is None:
+        if key is None or conv is None:
             return None
         x = live().get(key)
         if x is None or not isinstance(x, (int, float)) or not math.isfinite(x):
