@@ -15,6 +15,7 @@ examples:
   diagd config example > /etc/diagd/diagd.toml   every key, commented out, with its help
   diagd config check /etc/diagd/diagd.toml       before `systemctl reload diagd`
   diagd --config /etc/diagd/diagd.toml           the daemon; options given here win over the file
+  diagd config clear-settings --store S.sqlite3  UDS-written settings out: the file's apply again
 
 The file's keys are the daemon's long options with "-" as "_" (docs/service.md).
 """
@@ -40,6 +41,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "example", help="print a commented file with every key", formatter_class=HelpFormatter
     )
     e.set_defaults(func=run_example)
+    cl = actions.add_parser(
+        "clear-settings",
+        help="remove the calibration settings written over UDS from the DTC store, so the "
+        "configuration file's apply again (from the next start or SIGHUP)",
+        formatter_class=HelpFormatter,
+    )
+    cl.add_argument(
+        "--store", type=Path, help="DTC store (default: $XDG_STATE_HOME/diagd/dtc.sqlite3)"
+    )
+    cl.add_argument("keys", nargs="*", metavar="KEY", help="only these (default: all)")
+    cl.set_defaults(func=run_clear_settings)
 
 
 def live_parser() -> argparse.ArgumentParser:
@@ -57,6 +69,17 @@ def run_check(args: argparse.Namespace) -> int:
     print(
         f"{args.file}: ok ({len(cfg.options)} options, {len(cfg.calibration)} calibration "
         "settings; the model and the bus are checked when the daemon starts or reloads)"
+    )
+    return 0
+
+
+def run_clear_settings(args: argparse.Namespace) -> int:
+    from diagd.dtc.store import DtcStore
+
+    with DtcStore(args.store) as store:
+        gone = store.clear_settings(args.keys or None)
+    print(
+        f"{store.path}: removed {len(gone)} setting(s)" + (f": {', '.join(gone)}" if gone else "")
     )
     return 0
 

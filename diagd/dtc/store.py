@@ -358,6 +358,15 @@ class DtcStore:
         """All user settings."""
         return self._load_kv("settings")
 
+    def clear_settings(self, keys: Iterable[str] | None = None) -> list[str]:
+        """Remove user settings (``keys``, default all) in one transaction; returns those
+        removed. The configuration file's values apply again from the next start or reload."""
+        with self._transaction() as c:
+            have = [r[0] for r in c.execute("SELECT key FROM settings ORDER BY key")]
+            gone = have if keys is None else [k for k in have if k in set(keys)]
+            c.executemany("DELETE FROM settings WHERE key = ?", [(k,) for k in gone])
+        return gone
+
     def _load_kv(self, table: str) -> dict[str, Any]:
         with self._lock:
             rows = self._conn.execute(f"SELECT key, value FROM {table}").fetchall()
