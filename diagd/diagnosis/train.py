@@ -285,6 +285,7 @@ def describe_config(cfg: ModelConfig) -> str:
 def coverage_gaps(healthy, others, bins: int = 8, min_share: float = 0.005) -> list[str]:
     """Operating ranges (throttle, deg; speed, rpm) that ``others`` (e.g. the fault runs) visit
     and the healthy runs do not (under ``min_share`` of their samples in that bin)."""
+
     def values(runs, col: tuple[str, int]) -> np.ndarray:
         out = []
         for a in runs:
