@@ -5,13 +5,22 @@
   and of the paper preset (sequential RLS, the paper's settings);
 * Diagnoser.step per sample (the daemon's 50 Hz hot path), against a peer measured in the same
   run: one bare numpy matrix-vector product of the same size (the floor of any numpy step);
-* Diagnoser.run throughput on a 60000-sample run (replay's batch path).
-Aims (issue 3): training < 10 s, step < 50 us, replay >= 75k samples/s.
+* Diagnoser.run throughput on a 60000-sample run (replay's batch path);
+* each of step and run on the numpy path (the reference) and compiled (numba kernels), and the
+  kernels' load time cold (first compile, an empty cache) and warm (from the cache).
+Aims (issue 3): training < 10 s, step < 50 us, replay >= 75k samples/s; (issue 14) compiled:
+step <= 5 us, batch >= 500k samples/s. Timings: the median of R runs (--repeat, default 3).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -26,17 +35,48 @@ from diagd.diagnosis.pipeline import Diagnoser
 from diagd.diagnosis.train import train_diagnoser
 from diagd.schema import Sample
 
+REPEAT = 3
 
-def best_of(fn, repeat=3):
+
+def best_of(fn, repeat=None):
+    """The median wall time of ``repeat`` runs (the name is older than the median)."""
     out = []
-    for _ in range(repeat):
+    for _ in range(repeat or REPEAT):
         t = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t)
-    return min(out)
+    return statistics.median(out)
+
+
+LOAD = """
+import time
+t0 = time.perf_counter()
+from diagd.diagnosis import kernels
+assert kernels.load() is not None and kernels.step_kernel() is not None, kernels.failure()
+print(time.perf_counter() - t0)
+"""
+
+
+def kernel_load_times(repeat: int) -> tuple[float, float]:
+    """(cold, warm) seconds to import numba and get the kernels, in fresh processes: cold with
+    an empty compile cache (what the first run after install pays), warm from it."""
+    cold, warm = [], []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory(prefix="bench-numba-") as cache:
+            env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+            env.pop("DIAGD_NO_JIT", None)
+            for out in (cold, warm):
+                r = subprocess.run([sys.executable, "-c", LOAD], env=env, capture_output=True,
+                                   text=True, check=True)  # fmt: skip
+                out.append(float(r.stdout.split()[-1]))
+    return statistics.median(cold), statistics.median(warm)
 
 
 def main() -> int:
+    global REPEAT
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeat", type=int, default=3, help="median of R runs")
+    REPEAT = ap.parse_args().repeat
     from virtual_ecu.scenario import load_scenario
     from virtual_ecu.simulate import simulate
 
@@ -81,8 +121,7 @@ def main() -> int:
         for s in samples:
             diag.step(s)
 
-    t_step = best_of(online) / len(samples)
-    M = diag._runner._M
+    M = diag.model.stack_.M
     w = np.ones(M.shape[1])
     n_peer = 20000
 
@@ -90,17 +129,40 @@ def main() -> int:
         for _ in range(n_peer):
             M @ w
 
-    t_peer = best_of(peer) / n_peer
-    print(f"Diagnoser.step: {t_step * 1e6:.1f} us/sample   (aim < 50 us; 50 Hz needs 20000 us)")
+    cold, warm = kernel_load_times(REPEAT)
     print(
-        f"  peer: one {M.shape[0]}x{M.shape[1]} numpy matvec {t_peer * 1e6:.2f} us -> step = {t_step / t_peer:.1f} matvecs"
+        f"compiled kernels (numba): cold {cold:.2f} s (first compile, empty cache), "
+        f"warm {warm:.2f} s (import numba + load from the cache), in a fresh process"
     )
+    res = {}
+    for mode in (False, True):
+        on = diag.use_compiled(mode)
+        name = "compiled" if on else "numpy"
+        t_peer = best_of(peer) / n_peer
+        t_step = best_of(online) / len(samples)
+        res[name] = (t_step, t_peer)
+        print(
+            f"Diagnoser.step, {name:8s}: {t_step * 1e6:5.1f} us/sample = {t_step / t_peer:4.1f} "
+            f"peers (one {M.shape[0]}x{M.shape[1]} numpy matvec: {t_peer * 1e6:.2f} us)"
+            + ("   (aim <= 5 us)" if on else "   (aim < 50 us)")
+        )
+    diag.use_compiled(None)
 
     long = simulate(dataclasses.replace(h, seed=2001, samples=60000))
-    t_run = best_of(lambda: diag.run(long), repeat=2)
-    print(
-        f"Diagnoser.run on {len(long)} samples: {t_run:.2f} s = {len(long) / t_run / 1e3:.0f}k samples/s   (aim >= 75k/s)"
-    )
+    for mode in (False, True):
+        on = diag.use_compiled(mode)
+        t_run = best_of(lambda: diag.run(long))
+        print(
+            f"Diagnoser.run, {'compiled' if on else 'numpy':8s}: {len(long)} samples in "
+            f"{t_run:.3f} s = {len(long) / t_run / 1e3:,.0f}k samples/s"
+            + ("   (aim >= 500k/s)" if on else "   (aim >= 75k/s)")
+        )
+    diag.use_compiled(None)
+    if "compiled" in res:
+        (sc, pc), (sn, pn) = res["compiled"], res["numpy"]
+        print(
+            f"step: compiled {sn / sc:.1f}x faster than numpy (in peers: {sn / pn / (sc / pc):.1f}x)"
+        )
     return 0
 
 

@@ -3,15 +3,19 @@
 
     .venv/bin/python bench/bench_replay.py [--samples N] [--repeat R]
 
-Aim (issue 4): diagd replay at least 5x faster than `cantools decode`.
+Aims: diagd replay at least 5x faster than `cantools decode` (issue 4; issue 14: goal 10x).
 Each tool is timed as a whole command (process start included) and, for the two Python ones,
-also in-process, so start-up cost is visible separately.
+also in-process, so start-up cost is visible separately. diagd replay runs three ways: warm
+(the compiled kernels from numba's cache, the usual case), cold (an empty cache: the first run
+after install compiles them) and DIAGD_NO_JIT=1 (the numpy path). Times are medians of R runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -26,12 +30,13 @@ BIN = Path(sys.executable).parent
 
 
 def best_of(fn, repeat: int) -> float:
-    best = float("inf")
+    """The median wall time of ``repeat`` runs (the name is older than the median)."""
+    out = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        out.append(time.perf_counter() - t0)
+    return statistics.median(out)
 
 
 def main() -> int:
@@ -62,11 +67,19 @@ def main() -> int:
                 [BIN / "cantools", "decode", dbc], stdin=fin, stdout=subprocess.DEVNULL, check=True
             )
 
-    def diagd_replay(path: Path) -> None:
+    def diagd_replay(path: Path, env: dict | None = None) -> None:
         subprocess.run(
             [BIN / "diagd", "replay", str(path), "--trace", str(tmp / "trace.csv"), "-q"],
             check=True,
+            env=env,
         )
+
+    base_env = {k: v for k, v in os.environ.items() if k != "DIAGD_NO_JIT"}
+    numpy_env = dict(base_env, DIAGD_NO_JIT="1")
+
+    def diagd_cold() -> None:  # a fresh, empty compile cache each time
+        with tempfile.TemporaryDirectory(prefix="bench-numba-") as cache:
+            diagd_replay(log, dict(base_env, NUMBA_CACHE_DIR=cache))
 
     def logreader() -> None:
         for _ in can.LogReader(str(log)):
@@ -94,13 +107,19 @@ def main() -> int:
     rows = []
     t_ct = best_of(lambda: cantools_decode(log), args.repeat)
     t_ct0 = best_of(lambda: cantools_decode(tiny), args.repeat)
-    t_dr = best_of(lambda: diagd_replay(log), args.repeat)
-    t_dr0 = best_of(lambda: diagd_replay(tiny), args.repeat)
+    diagd_replay(log, base_env)  # fills the cache if it is empty (not timed)
+    t_dr = best_of(lambda: diagd_replay(log, base_env), args.repeat)
+    t_dr0 = best_of(lambda: diagd_replay(tiny, base_env), args.repeat)
+    t_cold = best_of(diagd_cold, args.repeat)
+    t_np = best_of(lambda: diagd_replay(log, numpy_env), args.repeat)
     t_lr = best_of(logreader, args.repeat)
+    replay_inprocess()  # loads the compiled kernels once (not timed)
     t_ri = best_of(replay_inprocess, args.repeat)
     rows.append(("cantools decode (command)", t_ct, t_ct - t_ct0))
     rows.append(("python-can LogReader alone (in-process)", t_lr, t_lr))
-    rows.append(("diagd replay --trace (command)", t_dr, t_dr - t_dr0))
+    rows.append(("diagd replay --trace (command), warm", t_dr, t_dr - t_dr0))
+    rows.append(("diagd replay --trace, cold (first compile)", t_cold, t_cold - t_dr0))
+    rows.append(("diagd replay --trace, DIAGD_NO_JIT=1", t_np, t_np - t_dr0))
     rows.append(("diagd replay, in-process (no start-up)", t_ri, t_ri))
     print(f"\n{'what':<42} {'wall s':>8} {'frames/s':>11} {'excl. start-up':>15}")
     for name, t, t_net in rows:
@@ -110,6 +129,10 @@ def main() -> int:
         f"\ndiagd replay vs cantools decode: {t_ct / t_dr:.2f}x as commands, "
         f"{(t_ct - t_ct0) / (t_dr - t_dr0):.2f}x excluding start-up "
         f"(start-up: cantools {t_ct0:.2f} s, diagd {t_dr0:.2f} s)"
+    )
+    print(
+        f"  cold (first run after install): {t_ct / t_cold:.2f}x; numpy path (DIAGD_NO_JIT=1): "
+        f"{t_ct / t_np:.2f}x"
     )
     print(f"diagd replay vs LogReader alone: {t_lr / t_ri:.2f}x (in-process)")
     return 0

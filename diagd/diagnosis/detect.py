@@ -62,8 +62,11 @@ PAPER_DETECTOR = DetectorConfig(
 )
 
 
-def eq8_filter(x: np.ndarray, filter_x: float, axis: int = 0) -> np.ndarray:
-    """Batch eq. 8 along axis, from a zero initial state (bit-identical to the per-sample loop).
+def eq8_filter(
+    x: np.ndarray, filter_x: float, axis: int = 0, e0: np.ndarray | None = None
+) -> np.ndarray:
+    """Batch eq. 8 along axis, from a zero initial state or e0 (the state before the first
+    value, one per column of axis 0; bit-identical to the per-sample loop).
 
     Both paths evaluate e = Y r + X e in that order in IEEE doubles, as ``ResidualDetector`` and
     ``scipy.signal.lfilter([Y], [1, -X])`` do, so the result does not depend on the path taken.
@@ -72,21 +75,27 @@ def eq8_filter(x: np.ndarray, filter_x: float, axis: int = 0) -> np.ndarray:
     if a.ndim == 0:
         raise ValueError("eq8_filter needs at least one axis")
     fx = float(filter_x)
+    if e0 is not None and axis != 0:
+        raise ValueError("eq8_filter takes e0 along axis 0 only")
     if a.size >= _LFILTER_MIN_VALUES or "scipy.signal" in sys.modules:
         from scipy.signal import lfilter
 
-        return lfilter([1.0 - fx], [1.0, -fx], a, axis=axis)
-    return _eq8_loop(a, fx, axis)
+        if e0 is None:
+            return lfilter([1.0 - fx], [1.0, -fx], a, axis=axis)
+        zi = (fx * np.asarray(e0, dtype=float)).reshape((1,) + a.shape[1:])
+        return lfilter([1.0 - fx], [1.0, -fx], a, axis=0, zi=zi)[0]
+    return _eq8_loop(a, fx, axis, e0)
 
 
-def _eq8_loop(a: np.ndarray, fx: float, axis: int) -> np.ndarray:
+def _eq8_loop(a: np.ndarray, fx: float, axis: int, e0: np.ndarray | None = None) -> np.ndarray:
     """eq8_filter in plain Python floats, column by column."""
     m = np.moveaxis(a, axis, 0)
     flat = m.reshape(m.shape[0], -1)
     out = np.empty(flat.shape)
     xf, yf = fx, 1.0 - fx
+    start = [0.0] * flat.shape[1] if e0 is None else np.asarray(e0, float).reshape(-1).tolist()
     for c in range(flat.shape[1]):
-        e = 0.0
+        e = start[c]
         col = flat[:, c].tolist()
         for i, v in enumerate(col):
             e = yf * v + xf * e

@@ -352,7 +352,7 @@ class FreeRunner:
     def reset(self) -> None:
         self.started = False
 
-    def start(self, us: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    def start(self, us: np.ndarray | tuple[float, float], ys: np.ndarray) -> np.ndarray:
         """(Re)start at the current sample from measured outputs ys (3,), scaled; returns ys.
 
         The histories are filled as if the engine had sat at this sample's inputs and outputs.
@@ -366,7 +366,7 @@ class FreeRunner:
         self.started = True
         return src[n_u : n_u + n_y].copy()
 
-    def step(self, us: np.ndarray) -> np.ndarray:
+    def step(self, us: np.ndarray | tuple[float, float]) -> np.ndarray:
         """Prediction y(k) (3,), scaled, from scaled inputs u(k) (2,) and the model's own past."""
         src = self._src
         src[0:2] = us
@@ -385,13 +385,29 @@ class FreeRunner:
         src[5:] = z
         return out
 
-    def run_scaled(self, us: np.ndarray, ys0: np.ndarray) -> np.ndarray:
+    @property
+    def state(self) -> np.ndarray:
+        """A copy of the per-sample state [u(k), y(k-1), z(k-1)] (scaled), as ``step`` keeps it."""
+        return self._src.copy()
+
+    def set_state(self, src: np.ndarray, started: bool = True) -> None:
+        """Take over a state read from ``state`` (or a compiled stepper's)."""
+        self._src[:] = src
+        self.started = started
+
+    def run_scaled(
+        self, us: np.ndarray, ys0: np.ndarray | None, compiled=None, state: np.ndarray | None = None
+    ) -> np.ndarray:
         """Free-run over scaled inputs us (N, 2) from scaled start outputs ys0 (3,).
 
         Same recursion as ``start`` + ``step``, faster: the inputs are known in advance, so
         their share of q = M w is computed for all samples in one matrix product and the loop
         only handles the fed-back outputs (equal to stepping up to round-off, ~1e-15). Leaves
-        the runner unstarted.
+        the runner unstarted, with ``end_state`` the state ``step`` would have after the last
+        sample (to go on from). ``state``: go on from such a state instead of starting (every
+        row of us is then a step; ys0 is unused), as a run over both batches at once would.
+        ``compiled``: the kernels of ``diagd.diagnosis.kernels`` to run the loop with (None: the
+        numpy reference loop, which training uses).
         """
         us = np.asarray(us, dtype=float)
         n = len(us)
@@ -399,6 +415,62 @@ class FreeRunner:
         out = np.empty((n, n_c))
         if n == 0:
             return out
+        terms = self.model.terms_
+        if state is None:
+            k0 = 1
+            steps = us
+            assert ys0 is not None
+            Qu, My, gy, src = self._prepare(steps, ys0)
+            full = out
+            full[0] = ys0
+        else:
+            # the inputs' history from the state's regressor: u_j(-1 - l) for l < the depth
+            lu = self.model.u_depth_ - 1
+            pos = {t: i for i, t in enumerate(terms)}
+            hist = [[state[5 + pos[("u", j, lu - 1 - r)]] for j in range(len(INPUTS))]
+                    for r in range(lu)]  # fmt: skip
+            k0 = lu
+            steps = np.vstack((np.array(hist, dtype=float).reshape(lu, len(INPUTS)), us))
+            Qu, My, gy, src = self._prepare(steps, state[2:5])
+            src[n_c:] = [state[5 + i] for i, t in enumerate(terms) if t[0] == "y"]
+            full = np.empty((len(steps), n_c))
+        if compiled is not None:
+            MyT = np.ascontiguousarray(My.T)
+            compiled.free_run_loop(
+                Qu, MyT, self._Gt, gy, src, self._K, self._incr, self._lo, self._hi, full, k0
+            )
+        else:
+            self._loop(Qu, My, gy, src, full, k0)
+        if state is not None:
+            out[:] = full[k0:]
+        self.end_state = self._end_state(steps, src)
+        self.started = False  # the batch path does not keep the per-sample state
+        return out
+
+    def _end_state(self, steps: np.ndarray, src: np.ndarray) -> np.ndarray:
+        """The step-path state [u(k), y(k), z(k)] after the last of the batch's steps, from the
+        batch loop's final src [y(k), zy(k)] and the inputs (the first held before the start)."""
+        terms = self.model.terms_
+        n_c = len(CHANNELS)
+        st = np.empty(len(INPUTS) + n_c + len(terms))
+        st[: len(INPUTS)] = steps[-1]
+        st[len(INPUTS) : len(INPUTS) + n_c] = src[:n_c]
+        ny = 0
+        last = len(steps) - 1
+        for i, (kind, j, lag) in enumerate(terms):
+            if kind == "u":
+                st[5 + i] = steps[max(last - lag, 0), j]
+            else:
+                st[5 + i] = src[n_c + ny]
+                ny += 1
+        return st
+
+    def _prepare(self, us: np.ndarray, ys0: np.ndarray):
+        """The loop's inputs: Qu (N, rows of M), the inputs' share of q for every sample; My,
+        the columns of M of the fed-back terms; gy, their gather from src; src, the state
+        [y(k-1) (3), zy(k-1)] at the start."""
+        n = len(us)
+        n_c = len(CHANNELS)
         m = self.model
         terms = m.terms_
         d = self._D
@@ -423,20 +495,25 @@ class FreeRunner:
             [
                 j if lag == 1 else n_c + pos[("y", j, lag - 1)]
                 for _, j, lag in (terms[i] for i in y_idx)
-            ]
+            ],
+            dtype=np.int64,
         )
-        ny = len(y_idx)
-        src = np.empty(n_c + ny)
+        src = np.empty(n_c + len(y_idx))
         src[:n_c] = ys0
         src[n_c:] = [ys0[j] for _, j, _ in (terms[i] for i in y_idx)]
-        out[0] = ys0
+        return np.ascontiguousarray(Qu), My, gy, src
+
+    def _loop(self, Qu, My, gy, src, out, k0: int = 1) -> None:
+        """The numpy reference loop of ``run_scaled``: out[k0:] (rows before it: history)."""
+        n_c = len(CHANNELS)
+        ny = len(gy)
         wy = np.empty(2 * ny)
         k_rbf = self._K
         Gt = self._Gt
         incr = self._incr
         lo, hi = self._lo, self._hi
         exp, minimum, maximum, multiply = np.exp, np.minimum, np.maximum, np.multiply
-        for k in range(1, n):
+        for k in range(k0, len(out)):
             zy = src[gy]
             multiply(zy, zy, out=wy[:ny])
             wy[ny:] = zy
@@ -449,5 +526,3 @@ class FreeRunner:
             out[k] = y
             src[:n_c] = y
             src[n_c:] = zy
-        self.started = False  # the batch path does not keep the per-sample state
-        return out

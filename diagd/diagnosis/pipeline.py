@@ -36,15 +36,14 @@ from pathlib import Path
 
 import numpy as np
 
-from diagd.diagnosis import modelfile
-from diagd.diagnosis.classify import FaultClassifier, isolate
+from diagd.diagnosis import batchrun, kernels, modelfile, stepkernel
+from diagd.diagnosis.batchrun import io_arrays  # noqa: F401  (its old home: train, tests)
+from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import (
     DetectorConfig,
     ResidualDetector,
-    alarms,
-    combined_residual,
-    eq8_filter,
 )
+from diagd.diagnosis.gaps import _counter_of, missing_before
 from diagd.diagnosis.model import EngineModel
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, Sample, Verdict
 
@@ -88,70 +87,6 @@ class VerdictArrays:
         )
 
 
-def _field(arrays, name: str) -> np.ndarray:
-    v = arrays[name] if isinstance(arrays, dict) else getattr(arrays, name)
-    return np.asarray(v, dtype=float)
-
-
-def _time_gap(dt: float, sample_time_s: float, max_gap: int) -> int:
-    """Samples missing in a time gap dt (s); max_gap + 1 for anything longer than bridgeable."""
-    if not (dt > 0.0 and math.isfinite(dt)):
-        return 0  # duplicated or backward time stamps: taken as consecutive
-    q = dt / sample_time_s
-    if q > max_gap + 2:  # surely too long; also keeps round() finite
-        return max_gap + 1
-    return max(round(q) - 1, 0)
-
-
-COUNTER_MODULUS = 16  # E2E profile 2 alive counter
-# Longer than this (in time) is a restart even when the counter cannot confirm it: the counter
-# has wrapped at least twice, so it can no longer tell how many samples are missing.
-COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
-
-
-def _reconcile(n_time: int, n_ctr: int, max_gap: int) -> int:
-    """Missing samples from the time gap and the counter gap (module docstring of _missing)."""
-    if n_time > COUNTER_TRUST_SAMPLES:
-        return max_gap + 1
-    if n_time >= COUNTER_MODULUS and (n_time - n_ctr) % COUNTER_MODULUS == 0:
-        return n_time
-    return n_ctr
-
-
-def _counter_of(sample) -> int | None:
-    """The sample's alive counter 0..15, or None when it has none (e.g. a simulation row)."""
-    c = getattr(sample, "counter", None)
-    if c is None:
-        return None
-    try:
-        c = int(c)
-    except (TypeError, ValueError):
-        return None
-    return c if 0 <= c <= 15 else None
-
-
-def _counter_array(arrays, n: int) -> np.ndarray | None:
-    """The alive counters of a batch (SampleArrays have them; simulation results do not)."""
-    try:
-        c = arrays["counter"] if isinstance(arrays, dict) else arrays.counter
-    except (KeyError, AttributeError):
-        return None
-    c = np.asarray(c)
-    if c.shape != (n,) or not np.issubdtype(c.dtype, np.integer):
-        return None
-    if len(c) and (c.min() < 0 or c.max() > 15):
-        return None
-    return c.astype(np.int64)
-
-
-def io_arrays(arrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(time_s (N,), u (N, 2): throttle_deg, fuel_gps, y (N, 3): speed_rpm, map_kpa, mat_degc)."""
-    t = _field(arrays, "time_s")
-    u = np.column_stack([_field(arrays, "throttle_deg"), _field(arrays, "fuel_gps")])
-    y = np.column_stack([_field(arrays, n) for n in ("speed_rpm", "map_kpa", "mat_degc")])
-    return t, u, y
-
-
 class Diagnoser:
     """Model + detector + classifier, with the online state of one run.
 
@@ -169,6 +104,14 @@ class Diagnoser:
         input moved by more than gap_step_tol (scaled), the filters hold for the next
         min(gap_hold_base + gap_hold_per * m, max_gap_samples) samples (module docstring).
     """
+
+    # the online state (set by reset)
+    _since_start: int
+    _co: np.ndarray
+    _last_t: float | None
+    _last_c: int | None
+    _last_us: tuple[float, float] | None
+    _hold_left: int
 
     def __init__(
         self,
@@ -212,6 +155,8 @@ class Diagnoser:
         self._det = ResidualDetector(detector)
         # the classifier's per-sample path, unfiltered outputs for (e0, e1, e2)
         self._class_raw = None if classifier is None else classifier.sample_predictor()
+        self._compiled: bool | None = None  # use_compiled
+        self._cstep: stepkernel.CompiledStep | None = None
         self.reset()
 
     # -- files ----------------------------------------------------------------------------------
@@ -225,6 +170,23 @@ class Diagnoser:
     def save(self, path: str | Path, dbc_path: str | Path | None = None) -> Path:
         return modelfile.save_diagnoser(self, path, dbc_path=dbc_path)
 
+    # -- compiled kernels -------------------------------------------------------------------------
+    def use_compiled(self, on: bool | None = True) -> bool:
+        """Run the per-sample recursions compiled (``diagd.diagnosis.kernels``) or on numpy.
+
+        True: ``step`` and ``run`` compiled (loads the kernels now); False: both on numpy, the
+        reference; None (the default): ``step`` on numpy, ``run`` compiled on long batches
+        (``kernels.BATCH_MIN_SAMPLES``) or once the kernels are loaded. The running state
+        carries over. Returns whether ``step`` is now compiled (False too when the kernels
+        cannot be loaded: one warning, the numpy path)."""
+        self._compiled = on
+        fn = kernels.step_kernel() if on else None
+        if (fn is not None) != (self._cstep is not None):
+            st = self.online_state()
+            self._cstep = None if fn is None else stepkernel.CompiledStep(fn, self)
+            self.set_online_state(st)
+        return self._cstep is not None
+
     # -- online ---------------------------------------------------------------------------------
     def set_detector(self, detector: DetectorConfig) -> None:
         """Use other thresholds / filter constant from now on (a calibration written over UDS).
@@ -235,21 +197,25 @@ class Diagnoser:
         self.detector = detector
         self._det = ResidualDetector(detector)
         self._det.e0, self._det.e1, self._det.e2 = old.e0, old.e1, old.e2
+        if self._cstep is not None:
+            self._cstep.set_detector(detector)
 
     def reset(self) -> None:
         """Restart the free-running model from the next sample (e.g. after a communication loss)."""
         self._runner.reset()
         self._det.reset()
+        if self._cstep is not None:
+            self._cstep.reset()
         self._since_start = 0
         self._co = np.zeros(len(FAULTS))
-        self._last_t: float | None = None  # latest finite time since the (re)start
-        self._last_c: int | None = None  # alive counter of the last diagnosed sample
-        self._last_us: np.ndarray | None = None  # scaled inputs of the last diagnosed sample
+        self._last_t = None  # latest finite time since the (re)start
+        self._last_c = None  # alive counter of the last diagnosed sample
+        self._last_us = None  # scaled inputs of the last diagnosed sample
         self._hold_left = 0  # samples the filters still hold after an input step in a gap
 
     def _scaled(self, s: Sample):
         ul, ui, yl, yi = self._u_lo, self._u_inv, self._y_lo, self._y_inv
-        us = np.array(((s.throttle_deg - ul[0]) * ui[0], (s.fuel_gps - ul[1]) * ui[1]))
+        us = ((s.throttle_deg - ul[0]) * ui[0], (s.fuel_gps - ul[1]) * ui[1])
         ys = (
             (s.speed_rpm - yl[0]) * yi[0],
             (s.map_kpa - yl[1]) * yi[1],
@@ -265,22 +231,15 @@ class Diagnoser:
         in a queue looks like a gap in time only. Time decides for gaps of 16 or more samples
         (the counter wraps), and only where it agrees with the counter modulo 16.
         """
-        last = self._last_t
-        if last is None or not math.isfinite(t):
-            return 0
-        dt = t - last
-        lc = self._last_c
-        if counter is None or lc is None:
-            return _time_gap(dt, self.sample_time_s, self.max_gap_samples)
-        return _reconcile(
-            _time_gap(dt, self.sample_time_s, 1 << 40), (int(counter) - lc - 1) % 16,
-            self.max_gap_samples,
-        )  # fmt: skip
+        return missing_before(
+            t, counter, self._last_t, self._last_c, self.sample_time_s, self.max_gap_samples
+        )
 
     def _skipped(self, k: int, time_s) -> Verdict:
         """Verdict of a sample that was not diagnosed (non-finite signal): filters held."""
-        d = self._det
-        e0, e1, e2 = d.e0, d.e1, d.e2
+        d, cs = self._det, self._cstep
+        e0, e1, e2 = (d.e0, d.e1, d.e2) if cs is None else cs.e
+        co = self._co if cs is None else cs.co
         try:
             t = float(time_s)
         except (TypeError, ValueError):
@@ -293,7 +252,7 @@ class Diagnoser:
             detected=False,
             fault=NO_FAULT,
             confidence=0.0,
-            class_outputs=tuple(self._co.tolist()),
+            class_outputs=tuple(co.tolist()),
             warming_up=True,
         )
 
@@ -303,6 +262,8 @@ class Diagnoser:
         Samples missing before it (time gap) are bridged or restart the model, a sample with a
         non-finite signal is skipped (module docstring).
         """
+        if self._cstep is not None:
+            return self._step_compiled(sample)
         k = self._count
         self._count += 1
         try:
@@ -383,132 +344,99 @@ class Diagnoser:
             warming_up=warming,
         )
 
+    def _step_compiled(self, sample: Sample) -> Verdict:
+        """``step`` in one compiled call (``use_compiled``, ``diagd.diagnosis.stepkernel``)."""
+        k = self._count
+        self._count = k + 1
+        c = getattr(sample, "counter", None)
+        if type(c) is not int or not 0 <= c <= 15:
+            c = _counter_of(sample)
+            c = -1 if c is None else c
+        cs = self._cstep
+        assert cs is not None
+        s = sample
+        try:
+            r = cs.fn(cs.fb, cs.ib, s.time_s, c, s.throttle_deg, s.fuel_gps, s.speed_rpm,
+                      s.map_kpa, s.mat_degc)  # fmt: skip
+        except TypeError:  # not plain numbers: as the numpy path's arithmetic takes them
+            try:
+                t = float(s.time_s)
+                p = [float(v - 0.0) for v in (s.throttle_deg, s.fuel_gps, s.speed_rpm)]
+                p += [float(s.map_kpa - 0.0), float(s.mat_degc - 0.0)]
+            except (TypeError, ValueError):
+                return self._skipped(k, getattr(s, "time_s", math.nan))
+            r = cs.fn(cs.fb, cs.ib, t, c, *p)
+        f = r[8]
+        return Verdict(
+            sample=k,
+            time_s=r[1],
+            residuals=r[2:5],
+            combined=r[5],
+            detected=r[6] > 0.0,
+            fault=NO_FAULT if f < 0.0 else _FAULT_NAMES[int(f)],
+            confidence=r[9],
+            class_outputs=r[10:],
+            warming_up=r[7] > 0.0,
+        )
+
     # -- batch ----------------------------------------------------------------------------------
-    def _gaps(self, tv: np.ndarray, cv: np.ndarray | None = None) -> np.ndarray:
-        """Missing samples before each of the diagnosed samples at times tv (one start), with
-        alive counters cv (or None), as ``_missing`` sees them (latest finite time so far as the
-        reference, the previous diagnosed sample's counter)."""
-        if len(tv) == 0:
-            return np.zeros(0, dtype=np.int64)
-        tm = np.where(np.isfinite(tv), tv, -np.inf)
-        prev = np.concatenate(([-np.inf], np.maximum.accumulate(tm)[:-1]))
-        with np.errstate(invalid="ignore", over="ignore"):
-            dt = tv - prev
-            ok = np.isfinite(dt) & (dt > 0.0)
-            q = np.where(ok, dt, 0.0) / self.sample_time_s
-        cap = self.max_gap_samples + 1
-        miss = np.where(q > self.max_gap_samples + 2, cap, np.maximum(np.rint(q) - 1.0, 0.0))
-        n_time = np.where(ok, miss, 0.0).astype(np.int64)
-        n_time[0] = 0  # the first row has no previous sample: it starts the model
-        if cv is None:
-            return n_time
-        with np.errstate(invalid="ignore", over="ignore"):
-            exact = np.where(ok, np.maximum(np.rint(np.minimum(q, 1e15)) - 1.0, 0.0), 0.0)
-        exact = exact.astype(np.int64)
-        c = np.asarray(cv, dtype=np.int64)
-        n_ctr = np.zeros(len(c), dtype=np.int64)
-        n_ctr[1:] = (c[1:] - c[:-1] - 1) % COUNTER_MODULUS
-        m = COUNTER_MODULUS
-        out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, n_ctr)
-        out = np.where(exact > COUNTER_TRUST_SAMPLES, cap, out)
-        out[0] = 0
-        return out
+    @property
+    def compiled_setting(self) -> bool | None:
+        """What ``use_compiled`` was last given (None: the default)."""
+        return self._compiled
 
-    def _fed(self, m: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Which rows of one start feed the filters: not those within ``_hold_after(m)`` rows of
-        a gap (m missing before the row) across which the inputs u (rows, 2) stepped."""
-        n = len(m)
-        du = np.zeros(n)
-        if n > 1:
-            du[1:] = np.abs(u[1:] - u[:-1]).max(1)
-        ev = (m > 0) & (du > self.gap_step_tol)
-        if not ev.any():
-            return np.ones(n, dtype=bool)
-        ends = np.zeros(n, dtype=np.int64)
-        at = np.flatnonzero(ev)
-        ends[at] = at + self._hold_after(m[at])
-        return np.maximum.accumulate(ends) <= np.arange(n)
-
-    def _hold_after(self, m):
-        return np.minimum(self.gap_hold_base + self.gap_hold_per * m, self.max_gap_samples)
-
-    def run(self, arrays, restarts=None) -> VerdictArrays:
+    def run(self, arrays, restarts=None, resume: bool = False) -> VerdictArrays:
         """Verdicts for a whole run, as if ``step`` saw every sample of a freshly reset diagnoser.
 
         arrays: anything with the sample fields as arrays (``diagd.can.arrays.SampleArrays``, a dict, a
         simulation result). restarts: sample indices where the model is restarted, as the daemon
         does after a communication loss (``reset()`` before that sample). Time gaps and
-        non-finite samples are handled as ``step`` does.
+        non-finite samples are handled as ``step`` does. ``resume``: go on from the online
+        state instead (as ``step`` would after the samples seen so far) and leave it as ``step``
+        would after the last one (a log in chunks: the same verdicts as at once); otherwise
+        the diagnoser is reset afterwards.
         """
-        t, u, y = io_arrays(arrays)
-        cnt = _counter_array(arrays, len(t))
-        n = len(t)
-        sc = self.model.scaling_
-        us, ys = sc.u(u), sc.y(y)
-        with np.errstate(invalid="ignore"):
-            valid = np.isfinite(us).all(1) & np.isfinite(ys).all(1)
-        bounds = sorted({0, *(int(r) for r in (restarts or ()) if 0 < int(r) < n), n})
-        pred = np.full((n, 3), np.nan)
-        e = np.zeros((n, 3))
-        warm = np.ones(n, dtype=bool)
-        co = np.zeros((n, len(FAULTS)))
-        nmax = self.max_gap_samples
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            idx = a + np.flatnonzero(valid[a:b])
-            if len(idx) == 0:
-                continue
-            miss = self._gaps(t[idx], None if cnt is None else cnt[idx])
-            cuts = [0, *np.flatnonzero(miss > nmax).tolist(), len(idx)]
-            for p, q in zip(cuts[:-1], cuts[1:], strict=True):
-                if p == q:
-                    continue
-                rows = idx[p:q]
-                m = miss[p:q].copy()
-                m[0] = 0  # a (re)start
-                # The model's steps: each row's inputs on its own step, on the second half of
-                # the samples missing before it and on the first half of those after it.
-                h = (m + 1) // 2
-                rep = (m - h) + 1 + np.append(h[1:], 0)
-                pos = np.cumsum(1 + m) - 1  # the rows' places among the model's steps
-                runner = self.model.runner()
-                pr = runner.run_scaled(np.repeat(us[rows], rep, axis=0), ys[rows[0]])[pos]
-                pred[rows] = pr
-                fed = self._fed(m, us[rows])
-                fr = rows[fed]
-                er = eq8_filter(ys[fr] - pr[fed], self.detector.filter_x)
-                e[fr] = er
-                warm[rows[self.warmup_samples :]] = False
-                if self.classifier is not None:
-                    co[fr] = eq8_filter(self.classifier.predict_raw(er), self.class_filter_x)
-                if not fed.all():  # held through the rows after an input step in a gap
-                    last = np.maximum.accumulate(np.where(fed, np.arange(len(rows)), 0))
-                    e[rows] = e[rows[last]]
-                    co[rows] = co[rows[last]]
-            # Skipped samples show the filters' held values (of the last diagnosed sample).
-            bad = a + np.flatnonzero(~valid[a:b])
-            if len(bad):
-                last = np.searchsorted(idx, bad) - 1
-                held = last >= 0
-                e[bad[held]] = e[idx[last[held]]]
-                co[bad[held]] = co[idx[last[held]]]
-        re = combined_residual(e)
-        detected = alarms(self.detector, e, re) & ~warm
-        if self.classifier is not None:
-            fault, conf = isolate(co, detected, self.classifier.threshold)
+        fields, state = batchrun.run_batch(self, arrays, restarts, resume)
+        if resume:
+            self.set_online_state(state)
+            self._count += len(fields["sample"])
         else:
-            fault, conf = np.full(n, NO_FAULT, dtype=object), np.zeros(n)
-        self.reset()
-        self._count = 0
-        return VerdictArrays(
-            sample=np.arange(n),
-            time_s=t,
-            residuals=e,
-            combined=re,
-            detected=detected,
-            fault=fault,
-            confidence=conf,
-            class_outputs=co,
-            warming_up=warm,
-            predicted=pred,
-            raw_residuals=ys - pred,
+            self.reset()
+            self._count = 0
+        return VerdictArrays(**fields)
+
+    def online_state(self) -> batchrun.OnlineState:
+        """What ``step`` carries to the next sample (``run(resume=True)`` goes on from it)."""
+        if self._cstep is not None:
+            s = self._cstep.get()
+            return batchrun.OnlineState(**s)
+        r = self._runner
+        return batchrun.OnlineState(
+            started=r.started,
+            src=r.state if r.started else None,
+            e=(self._det.e0, self._det.e1, self._det.e2),
+            co=self._co.copy(),
+            last_t=self._last_t,
+            last_c=self._last_c,
+            last_us=self._last_us,
+            hold_left=self._hold_left,
+            since_start=self._since_start,
         )
+
+    def set_online_state(self, st: batchrun.OnlineState) -> None:
+        """Take over an online state (from ``online_state`` or a batch)."""
+        src = st.src if st.src is not None else np.zeros(len(self._runner.state))
+        co = st.co_array
+        if self._cstep is not None:
+            self._cstep.put(
+                {
+                    "src": src, "started": st.started, "e": st.e, "co": co,
+                    "last_t": st.last_t, "last_c": st.last_c, "last_us": st.last_us,
+                    "hold_left": st.hold_left, "since_start": st.since_start,
+                }
+            )  # fmt: skip
+        self._runner.set_state(src, st.started)
+        self._det.e0, self._det.e1, self._det.e2 = st.e
+        self._co = co.copy()
+        self._last_t, self._last_c, self._last_us = st.last_t, st.last_c, st.last_us
+        self._hold_left, self._since_start = st.hold_left, st.since_start

@@ -1,15 +1,17 @@
 """Log replay in bulk: the same result as :func:`diagd.runtime.replay.replay`, computed with numpy.
 
-Each file is parsed and checked with numpy and cut into segments by the streaming path's rule
-(a new file, or time stamps going back); per segment the free-running model runs over all
-samples at once (restarted where the stream went silent), and only the per-sample bookkeeping
-(DTC debouncing, events, trace) runs sample by sample. The session's timers are ticked at
-exactly the frames where streaming would have acted (each 1 s period, each silence), with the
-decoder's counters as they were at that frame.
+Each file is parsed and checked with numpy, in rounds of up to ``CHUNK_FRAMES`` frames, and cut
+into segments by the streaming path's rule (a new file, or time stamps going back); per round
+the free-running model runs over all its samples at once (restarted where the stream went
+silent, and going on from the round before: ``Diagnoser.run(resume=True)``), and only the
+per-sample bookkeeping (DTC debouncing, events, trace) runs sample by sample. The session's
+timers are ticked at exactly the frames where streaming would have acted (each 1 s period,
+each silence), with the decoder's counters as they were at that frame. Memory is bounded by
+the round, not the log (about 100 bytes a frame of a round).
 
 One difference: a frame dropped as ``unpaired`` is counted at its own position, where streaming
-counts it when its would-be partner arrives, so a U0401 window can differ by that one frame.
-A file is held in memory (about 60 bytes a frame).
+counts it when its would-be partner arrives (at a round's start, when that is in the next
+round), so a U0401 window can differ by that one frame.
 """
 
 from __future__ import annotations
@@ -50,6 +52,9 @@ def segment_starts(t: np.ndarray) -> list[int]:
     return [0, *back.tolist()]
 
 
+CHUNK_FRAMES = 1 << 17  # frames a round: about 100 MB at the peak (frames, decoding, results)
+
+
 def replay_batch(
     sources: Iterable[str | Path],
     session: DiagSession,
@@ -59,8 +64,10 @@ def replay_batch(
     on_bad: Callable[[BadLine], None] | None = None,
     progress: Any = None,
     on_cycle: Callable[[dict[str, Any]], None] | None = None,
+    chunk_frames: int = CHUNK_FRAMES,
 ) -> ReplaySummary:
-    """Replay logs through ``session`` in bulk (see the module docstring).
+    """Replay logs through ``session`` in bulk (see the module docstring), ``chunk_frames``
+    frames a round.
 
     :raises diagd.can.logerrors.LogLineError: at the first bad line in strict mode.
     :raises ReplayInterrupted: on Ctrl-C, with the summary so far (the trace holds every
@@ -68,46 +75,74 @@ def replay_batch(
     summary = start_summary(sources)
     _bad = bad_line_collector(summary, on_bad)
     # All files are checked (format, existence) before any is read, as in streaming.
-    readers = [iter_frame_arrays(name, on_bad=_bad, strict=strict) for name in summary.files]
+    part_frames = max(1, min(chunk_frames, 65536))
+    readers = [
+        iter_frame_arrays(name, on_bad=_bad, strict=strict, chunk_frames=part_frames)
+        for name in summary.files
+    ]
     try:
-        for k, chunks in enumerate(readers):
+        for k, parts in enumerate(readers):
             fs = summary.per_file[k]
-            parts = []
-            for part in chunks:
-                parts.append(part)
-                fs.frames += len(part)
+            seg: _Segment | None = None
+            prev_t: float | None = None
+            for frames in _rounds(parts, chunk_frames):
+                fs.frames += len(frames)
+                summary.frames += len(frames)
+                _note_ids(summary, frames.frame_id)
                 if progress is not None:
-                    progress.update(summary.frames + fs.frames, label=f"reading {fs.path}")
-            frames = FrameArrays.concatenate(parts)
-            del parts
-            _note_ids(summary, frames.frame_id)
-            summary.frames += len(frames)
-            starts = segment_starts(frames.time_s)
-            fs.segments = len(starts)
-            bounds = [*starts, len(frames)]
-            for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-                seg = slice_frames(frames, a, b)
-                t0 = float(seg.time_s[0])
-                if summary.first_time_s is None:
-                    summary.first_time_s = t0
-                    session.events.set_origin(t0)
-                    if trace is not None:
-                        trace.set_origin(t0)
-                else:
-                    reason = "next file" if a == 0 else "time stamps went back"
-                    new_cycle(session, trace, summary, t0, file=fs.path, reason=reason,
-                              on_cycle=on_cycle)  # fmt: skip
-                at_end = None
-                if b == len(frames):  # the file's last segment: its bad_lines event
-                    at_end = partial(emit_bad_lines, session, summary, k)
-                _segment(session, seg, trace, progress, at_end)
-                summary.last_time_s = float(seg.time_s[-1])
-            if len(frames) == 0:
+                    progress.update(summary.frames, label=f"replaying {fs.path}")
+                t = frames.time_s
+                starts = segment_starts(t)
+                if prev_t is not None and t[0] >= prev_t - BACKWARD_JUMP_S:
+                    starts = starts[1:]  # the round goes on with the segment before
+                bounds = [0, *starts, len(frames)] if starts[:1] != [0] else [*starts, len(frames)]
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                    if a == b:
+                        continue
+                    if seg is None or a in starts:
+                        if seg is not None:
+                            seg.finish(None)
+                        t0 = float(t[a])
+                        if summary.first_time_s is None:
+                            summary.first_time_s = t0
+                            session.events.set_origin(t0)
+                            if trace is not None:
+                                trace.set_origin(t0)
+                        else:
+                            reason = "next file" if seg is None else "time stamps went back"
+                            new_cycle(session, trace, summary, t0, file=fs.path, reason=reason,
+                                      on_cycle=on_cycle)  # fmt: skip
+                        fs.segments += 1
+                        seg = _Segment(session, trace, progress)
+                    seg.feed(slice_frames(frames, a, b))
+                    summary.last_time_s = float(t[b - 1])
+                prev_t = float(t[-1])
+            if seg is not None:
+                seg.finish(partial(emit_bad_lines, session, summary, k))
+            else:
                 emit_bad_lines(session, summary, k, summary.last_time_s)
     except KeyboardInterrupt:
         summary.interrupted = True
         raise ReplayInterrupted(finish_summary(session, summary)) from None
     return finish_summary(session, summary)
+
+
+def _rounds(parts: Iterable[FrameArrays], size: int) -> Iterable[FrameArrays]:
+    """The reader's parts regrouped into rounds of ``size`` frames (the last fewer)."""
+    held: list[FrameArrays] = []
+    count = 0
+    for part in parts:
+        k = 0
+        while k < len(part):
+            piece = slice_frames(part, k, k + size - count)
+            k += len(piece)
+            held.append(piece)
+            count += len(piece)
+            if count >= size:
+                yield held[0] if len(held) == 1 else FrameArrays.concatenate(held)
+                held, count = [], 0
+    if held:
+        yield held[0] if len(held) == 1 else FrameArrays.concatenate(held)
 
 
 def _note_ids(summary: ReplaySummary, ids: np.ndarray) -> None:
@@ -117,90 +152,201 @@ def _note_ids(summary: ReplaySummary, ids: np.ndarray) -> None:
             summary.frame_ids[fid] += n
 
 
-def _segment(
-    session: DiagSession,
-    frames: FrameArrays,
-    trace: TraceWriter | None,
-    progress: Any,
-    at_end: Callable[[float], None] | None,
-) -> None:
-    """One segment (one cycle's frames, time stamps not going back) through the session."""
-    n = len(frames)
-    t = frames.time_s
-    base = session.decoder.stats  # counters before this segment: U0401 uses cumulative ones
-    base_last = str(session.decoder.last_rejection or "")
-    outcome = np.empty(n, dtype=np.int8)
-    samples, _ = session.decoder.decode_arrays(
-        frames.frame_id, frames.data, t, lengths=frames.length, flags=frames.flags,
-        first_index=0, outcome=outcome,
-    )  # fmt: skip
-    m = len(samples)
-    f = samples.frame_index.astype(np.int64)  # frame that completed each sample
-    ts = samples.time_s
-    timeout = session.comm_timeout_s
-    runmax = np.maximum.accumulate(t)  # a frame later in the log can only see a later max
+_PENDING = OUTCOMES.index("pending")
+_UNPAIRED = OUTCOMES.index("unpaired")
+_SAMPLE = OUTCOMES.index("sample")
 
-    # Silences: between sample j and j+1, the first frame (up to and including the one that
-    # completes j+1) whose time is more than `timeout` after sample j.
-    lost_at: list[int] = []  # frame index where the loss is noticed
-    restarts: list[int] = []  # samples after which the model restarts
-    if m:
-        ends = np.append(f[1:], n - 1)
-        late = runmax[ends] - ts > timeout
-        for j in np.flatnonzero(late).tolist():
-            lo, hi = int(f[j]) + 1, int(ends[j]) + 1
-            i = lo + int(np.argmax(t[lo:hi] - ts[j] > timeout))
-            lost_at.append(i)
-            if j + 1 < m:
-                restarts.append(int(j) + 1)
-    if progress is not None:
-        progress.update(0, label=f"running the engine model over {m:,} samples")
-    verdicts = session.diagnoser.run(samples, restarts=restarts)
-    if session.stats.samples:  # sample numbers go on over the cycles, as the online diagnoser's
-        verdicts = dataclasses.replace(verdicts, sample=verdicts.sample + session.stats.samples)
-    if progress is not None:
-        progress.total = m
-        progress.unit = "samples"
-        progress.update(0, label="DTCs, events, trace")
 
-    # 1 s periods: the first tick sets the deadline, each firing re-arms it from its own frame.
-    periods: list[int] = []
-    deadline = t[0] + session.period_s
-    while True:
-        i = int(np.searchsorted(runmax, deadline, side="left"))
-        if i >= n:
-            break
-        periods.append(i)
-        deadline = t[i] + session.period_s
+class _Segment:
+    """One segment (one cycle's frames, time stamps not going back), fed round by round.
 
+    A round's frames are handled up to the ECM_AirPath still waiting for its partner at its
+    end, if any: whether that frame is dropped as ``unpaired`` (counted at its own position)
+    is known only in the next round, so the frames from it on (none completes a sample) wait
+    for the next round."""
+
+    TAIL_MAX = CHUNK_FRAMES  # a longer wait is handled anyway (then counted one round late)
+
+    def __init__(self, session: DiagSession, trace: TraceWriter | None, progress: Any) -> None:
+        self.session = session
+        self.trace = trace
+        self.progress = progress
+        self.started = False
+        self.deadline = 0.0  # the next 1 s period
+        self.runmax = -np.inf  # the latest time stamp of the frames handled
+        self.prev_ts: float | None = None  # the last sample's time, while its silence is open
+        self.lost = False  # the silence after the last sample was noticed
+        self.state = None  # the diagnoser's online state after the last round
+        self.counts: FrameCounts | None = None  # the counters before the first frame not handled
+        self.tail: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (t, outcome, id)
+        self.end: tuple[float, FrameCounts] | None = None  # the last frame's time and counts
+
+    def feed(self, frames: FrameArrays) -> None:
+        """One round of the segment's frames."""
+        session = self.session
+        n_new = len(frames)
+        stats = session.decoder.stats  # counters before this round (a snapshot)
+        if self.counts is None:  # the segment's start: the decoder's own
+            last = str(session.decoder.last_rejection or "") if stats.rejected else ""
+            self.counts = FrameCounts(
+                stats.accepted, stats.rejected, dict(stats.rejected_by_reason), last
+            )
+        outcome = np.empty(n_new, dtype=np.int8)
+        samples, after_ = session.decoder.decode_arrays(
+            frames.frame_id, frames.data, frames.time_s, lengths=frames.length,
+            flags=frames.flags, first_index=0, outcome=outcome,
+        )  # fmt: skip
+        # DecoderStats (ports.DecoderCounters does not name ``pending``, a held ECM_AirPath)
+        after: Any = after_
+        t, fid = frames.time_s, frames.frame_id
+        f = samples.frame_index.astype(np.int64)
+        if self.tail is not None:  # the frames held back from the round before
+            tt, to, tf = self.tail
+            own = int(np.count_nonzero(outcome == _UNPAIRED))
+            rose = after.rejected_by_reason.get("unpaired", 0) - stats.rejected_by_reason.get(
+                "unpaired", 0
+            )
+            held = np.flatnonzero(to == _PENDING)
+            if len(held) and (rose > own or not after.pending or (outcome == _PENDING).any()):
+                to = to.copy()
+                to[held[-1]] = _UNPAIRED if rose > own else _SAMPLE  # its fate, now known
+            t, outcome, fid = np.concatenate((tt, t)), np.concatenate((to, outcome)), np.concatenate((tf, fid))  # fmt: skip
+            f = f + len(tt)
+            self.tail = None
+        n = len(t)
+        cut = n
+        if after.pending:
+            waiting = np.flatnonzero(outcome == _PENDING)
+            if len(waiting) and n - int(waiting[-1]) <= self.TAIL_MAX:
+                cut = int(waiting[-1])
+        self._handle(t[:cut], outcome[:cut], fid[:cut], samples, f)
+        if cut < n:
+            self.tail = (t[cut:], outcome[cut:], fid[cut:])
+
+    def finish(self, at_end: Callable[[float], None] | None) -> None:
+        """The segment's end: the frames still held back, the file's bad_lines event
+        (``at_end``), the last tick."""
+        if self.tail is not None:
+            tt, to, tf = self.tail
+            self.tail = None
+            empty = self.session.decoder.decode_arrays(
+                np.zeros(0, np.int64), np.zeros((0, 8), np.uint8), np.zeros(0)
+            )[0]
+            self._handle(tt, to, tf, empty, np.zeros(0, np.int64))
+        if self.end is None:
+            return
+        t, counts = self.end
+        if at_end is not None:
+            at_end(t)
+        self.session.tick(t, counts)
+
+    def _handle(self, t, outcome, fid, samples, f) -> None:
+        """Frames (times t, decoder outcomes, IDs) and the samples they completed (at frames
+        f) through the session: silences, periods, the model, DTCs, events, trace."""
+        n = len(t)
+        if n == 0:
+            return
+        session, trace, progress = self.session, self.trace, self.progress
+        m = len(samples)
+        ts = samples.time_s
+        timeout = session.comm_timeout_s
+        runmax = np.maximum.accumulate(np.maximum(t, self.runmax))
+        self.runmax = float(runmax[-1])
+
+        # Silences: between a sample and the next, the first frame (up to and including the
+        # one that completes the next) more than `timeout` after the sample.
+        lost_at: list[int] = []  # frame index where the loss is noticed
+        restarts: list[int] = []  # samples before which the model restarts
+        if self.prev_ts is not None:  # the silence after the last sample handled before
+            if not self.lost:
+                hi = int(f[0]) + 1 if m else n
+                late = np.flatnonzero(t[:hi] - self.prev_ts > timeout)
+                if len(late):
+                    lost_at.append(int(late[0]))
+                    self.lost = True
+            if self.lost and m:
+                restarts.append(0)
+        for j in range(m):
+            lo, hi = int(f[j]) + 1, (int(f[j + 1]) + 1 if j + 1 < m else n)
+            if lo < hi and runmax[hi - 1] - ts[j] > timeout:
+                lost_at.append(lo + int(np.argmax(t[lo:hi] - ts[j] > timeout)))
+                if j + 1 < m:
+                    restarts.append(j + 1)
+        if m:
+            self.prev_ts = float(ts[-1])
+            self.lost = bool(lost_at) and lost_at[-1] > int(f[-1])
+        if progress is not None:
+            progress.update(0, label=f"running the engine model over {m:,} samples")
+        # a Diagnoser: ports.OnlineDiagnoser does not name run(resume=) and the online state
+        diag: Any = session.diagnoser
+        if self.state is None:
+            diag.reset()  # the segment's start: run() starts the model afresh
+        else:
+            diag.set_online_state(self.state)
+        verdicts = diag.run(samples, restarts=restarts, resume=True)
+        self.state = diag.online_state()
+        if session.stats.samples:  # sample numbers go on over the cycles, as the online diagnoser's
+            verdicts = dataclasses.replace(verdicts, sample=verdicts.sample + session.stats.samples)
+
+        # 1 s periods: the first tick sets the deadline, each firing re-arms it from its own frame.
+        periods: list[int] = []
+        if not self.started:
+            self.deadline = float(t[0]) + session.period_s
+        while True:
+            i = int(np.searchsorted(runmax, self.deadline, side="left"))
+            if i >= n:
+                break
+            periods.append(i)
+            self.deadline = float(t[i]) + session.period_s
+
+        assert self.counts is not None
+        counts_before = _counter(self.counts, outcome, f, samples.counter_jump, fid, t)
+        ticks: list[int] = sorted(set(periods) | set(lost_at))
+        if not self.started:
+            session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
+            self.started = True
+        _samples_and_ticks(session, trace, progress, samples, verdicts, f, ticks, t, counts_before)
+        self.counts = counts_before(n)
+        self.end = (float(t[-1]), self.counts)
+
+
+def _counter(base: FrameCounts, outcome, f, counter_jump, frame_id, t):
+    """counts_before(i): the decoder's counters before frame i of a round, as streaming has them."""
     drop_codes = [OUTCOMES.index(r) for r in DROP_REASONS]
     is_drop = np.isin(outcome, drop_codes)
     cum_drop = np.concatenate(([0], np.cumsum(is_drop)))
     reason_pos = {r: np.flatnonzero(outcome == OUTCOMES.index(r)) for r in DROP_REASONS}
-    jump_frames = f[np.flatnonzero(samples.counter_jump)]
-    base_reasons = dict(base.rejected_by_reason)
+    jump_frames = f[np.flatnonzero(counter_jump)]
 
     def counts_before(i: int) -> FrameCounts:
-        by_reason = dict(base_reasons)
+        by_reason = dict(base.by_reason)
         for r, pos in reason_pos.items():
             by_reason[r] = by_reason.get(r, 0) + int(np.searchsorted(pos, i))
         by_reason["counter_jump"] = by_reason.get("counter_jump", 0) + int(
             np.searchsorted(jump_frames, i)
         )
         done = int(np.searchsorted(f, i))  # samples completed by frames before i
-        last = ""
+        last = base.last
         if cum_drop[i]:
             k = int(np.flatnonzero(is_drop[:i])[-1])
-            last = f"{OUTCOMES[outcome[k]]}: frame 0x{int(frames.frame_id[k]):03X} at {t[k]:.6f} s"
-        elif base.rejected:
-            last = base_last
+            last = f"{OUTCOMES[outcome[k]]}: frame 0x{int(frame_id[k]):03X} at {t[k]:.6f} s"
         return FrameCounts(
             base.accepted + 2 * done, base.rejected + int(cum_drop[i]), by_reason, last
         )
 
-    # Merge ticks and samples in frame order; a tick at a frame comes before that frame's sample.
-    ticks: list[int] = sorted(set(periods) | set(lost_at))
-    session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
+    return counts_before
+
+
+def _samples_and_ticks(session, trace, progress, samples, verdicts, f, ticks, t, counts_before):
+    """A round's samples through the session in frame order, ticks merged in (a tick at a
+    frame before that frame's sample), then the ticks after its last sample; the trace."""
+    m = len(samples)
+    n = len(t)
+    ts = samples.time_s
+    if progress is not None:
+        progress.total = m
+        progress.unit = "samples"
+        progress.update(0, label="DTCs, events, trace")
     ti = 0
     # The trace is written in bulk; the session sees every sample, but a sample without a
     # detection while nothing is open (DTCs settled, no detection/isolation edge pending) only
@@ -255,9 +401,6 @@ def _segment(
         k = ticks[ti]
         session.tick(float(t[k]), counts_before(k))
         ti += 1
-    if at_end is not None:
-        at_end(float(t[-1]))
-    session.tick(float(t[-1]), counts_before(n))
 
 
-__all__ = ["ReplayInterrupted", "replay_batch", "segment_starts"]
+__all__ = ["CHUNK_FRAMES", "ReplayInterrupted", "replay_batch", "segment_starts"]

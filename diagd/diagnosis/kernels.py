@@ -1,0 +1,275 @@
+"""Compiled per-sample recursions (numba): the free-running model, eq. 8, the online step.
+
+The numpy code in ``model.py``, ``detect.py``, ``classify.py`` and ``pipeline.py`` is the
+reference; these kernels compute the same recursions in compiled loops (equal to within
+round-off, ~1e-15; eq. 8 bit for bit) and are used only where they pay: ``Diagnoser.run`` on
+``BATCH_MIN_SAMPLES`` samples or more (below that, importing numba costs more than it saves)
+or once the kernels are loaded anyway, and ``Diagnoser.step`` after ``use_compiled()``.
+Training never uses them, so a model file rebuilds byte for byte with or without numba.
+
+Loading (:func:`load`) imports numba, compiles (first run: seconds) or loads the compiled code
+from numba's cache (``cache=True``: next to this file, or, where the package folder is
+read-only, ``$NUMBA_CACHE_DIR`` or ``$XDG_CACHE_HOME/diagd/numba``), and runs every kernel on a
+tiny input. ``DIAGD_NO_JIT=1`` forces the numpy path; a missing or broken numba gives the numpy
+path with one warning line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import sys
+import tempfile
+import threading
+import types
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# Diagnoser.run loads the kernels for batches at least this long: importing numba and loading
+# its cached code takes 0.4-1.2 s (4x importing numpy), the numpy model loop 7-30 us a sample.
+BATCH_MIN_SAMPLES = 30_000
+ENV_OFF = "DIAGD_NO_JIT"
+
+_lock = threading.Lock()
+_kernels: types.SimpleNamespace | None = None
+_failed: str | None = None  # why the kernels are unavailable (warned once)
+
+
+def disabled() -> bool:
+    """True when ``DIAGD_NO_JIT`` is set to anything but '' or '0'."""
+    return os.environ.get(ENV_OFF, "") not in ("", "0")
+
+
+def loaded() -> types.SimpleNamespace | None:
+    """The kernels if :func:`load` has loaded them (and they are not disabled), else None."""
+    return None if disabled() else _kernels
+
+
+def failure() -> str | None:
+    """Why loading failed (None: not tried, disabled, or loaded)."""
+    return _failed
+
+
+def for_batch(n: int) -> types.SimpleNamespace | None:
+    """The kernels for a batch of n samples: loaded, or loaded now when n is large enough."""
+    if disabled():
+        return None
+    if _kernels is not None or n < BATCH_MIN_SAMPLES:
+        return _kernels
+    return load()
+
+
+# -- the compile cache ---------------------------------------------------------------------------
+def _writable(folder: Path) -> bool:
+    """Can files be created in ``folder`` (created if missing)? Tried, as numba does: as root,
+    permission bits say nothing, only a read-only file system refuses."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".diagd-probe-"):
+            pass
+    except OSError:
+        return False
+    return True
+
+
+def user_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/diagd/numba`` (``~/.cache/diagd/numba`` without it)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "diagd" / "numba"
+
+
+def cache_dir(package_dir: Path | None = None) -> Path | None:
+    """Where the compiled code is cached: None for numba's own place next to this file (when
+    it is writable), else ``$NUMBA_CACHE_DIR`` or :func:`user_cache_dir`. Sets
+    ``NUMBA_CACHE_DIR`` for the user folder, so numba (imported later) uses it."""
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    if env:
+        return Path(env)
+    pkg = package_dir if package_dir is not None else Path(__file__).resolve().parent
+    if _writable(pkg / "__pycache__"):
+        return None
+    d = user_cache_dir()
+    os.environ["NUMBA_CACHE_DIR"] = str(d)
+    return d
+
+
+# -- the kernels, as plain Python (compiled by load()) ---------------------------------------
+def _free_run(Qu, MyT, Gt, gy, src, k_rbf, incr, lo, hi, out, k0):
+    """FreeRunner.run_scaled's loop: out[k] for k >= k0 (rows before: the start); src holds
+    [y(k-1) (3), zy(k-1)] and is updated in place. MyT: the fed-back terms' columns of M,
+    transposed, so that q = My [zy*zy, zy] is summed column by column (the same order as a
+    row-by-row dot product, and vectorised across rows)."""
+    n = Qu.shape[0]
+    nq = MyT.shape[1]
+    ny = gy.shape[0]
+    zy = np.empty(ny)
+    q = np.empty(nq)
+    ex = np.empty(k_rbf)
+    for k in range(k0, n):
+        for i in range(ny):
+            zy[i] = src[gy[i]]
+        for r in range(nq):
+            q[r] = 0.0
+        for i in range(ny):
+            w = zy[i] * zy[i]
+            for r in range(nq):
+                q[r] += MyT[i, r] * w
+        for i in range(ny):
+            w = zy[i]
+            for r in range(nq):
+                q[r] += MyT[ny + i, r] * w
+        for r in range(nq):
+            q[r] += Qu[k, r]
+        for i in range(k_rbf):
+            ex[i] = math.exp(q[i])
+        for c in range(3):
+            acc = 0.0
+            for i in range(k_rbf):
+                acc += Gt[c, i] * ex[i]
+            y = acc + q[k_rbf + c]
+            if incr:
+                y += src[c]
+            y = min(max(y, lo), hi)
+            out[k, c] = y
+        for c in range(3):
+            src[c] = out[k, c]
+        for i in range(ny):
+            src[3 + i] = zy[i]
+
+
+def _eq8(a, fx, e0, out):
+    """eq. 8 down each column of a (n, c) from e0 (c,): e = (1 - X) r + X e, as
+    detect._eq8_loop."""
+    yf = 1.0 - fx
+    for c in range(a.shape[1]):
+        e = e0[c]
+        for i in range(a.shape[0]):
+            e = yf * a[i, c] + fx * e
+            out[i, c] = e
+
+
+# -- loading ---------------------------------------------------------------------------------
+def _jit(numba):
+    """numba.njit with the cache (without it when no cache folder works: one warning)."""
+    warned = []
+
+    def jit(fn, signature=None):
+        args = () if signature is None else (signature,)
+        try:
+            return numba.njit(*args, cache=True, nogil=True)(fn)
+        except RuntimeError as exc:  # no cache locator works: compile on each run
+            if not warned:
+                log.warning("diagd: numba cannot cache compiled code (%s): compiling each run", exc)
+                warned.append(exc)
+            return numba.njit(*args, nogil=True)(fn)
+
+    return jit
+
+
+def _compile(numba) -> types.SimpleNamespace:
+    jit = _jit(numba)
+    ns = types.SimpleNamespace()
+    ns.jit = jit
+    ns.free_run_loop = jit(_free_run)
+    ns.eq8_loop = jit(_eq8)
+    ns.numba_version = numba.__version__
+    ns.step = None  # step_kernel() compiles it on demand
+
+    def eq8(x, filter_x, e0=None):
+        a = np.asarray(x, dtype=float)
+        flat = np.ascontiguousarray(a.reshape(len(a), -1))
+        out = np.empty(flat.shape)
+        z = np.zeros(flat.shape[1]) if e0 is None else np.asarray(e0, dtype=float).reshape(-1)
+        ns.eq8_loop(flat, float(filter_x), np.ascontiguousarray(z), out)
+        return out.reshape(a.shape)
+
+    ns.eq8 = eq8
+    return ns
+
+
+def _smoke(ns: types.SimpleNamespace) -> None:
+    """Run every kernel once on a tiny input (compiles them, or loads them from the cache)."""
+    a = np.arange(6.0).reshape(3, 2)
+    out = ns.eq8(a, 0.5)
+    if not np.allclose(out[:, 0], [0.0, 1.0, 2.5]):
+        raise RuntimeError(f"eq8 kernel gives {out[:, 0]}")
+    q = np.zeros((3, 4))
+    res = np.zeros((3, 3))
+    ns.free_run_loop(q, np.zeros((2, 4)), np.zeros((3, 1)), np.zeros(1, np.int64),
+                     np.zeros(4), 1, True, -1.0, 2.0, res, 1)  # fmt: skip
+
+
+@contextlib.contextmanager
+def _without_scipy_blas():
+    """While numba loads its array-math registry: its BLAS probe imports scipy.linalg (0.5 s),
+    which no kernel here needs. Not hidden when scipy.linalg is loaded already."""
+    name = "scipy.linalg.cython_blas"
+    if name in sys.modules or "numba.np.arraymath" in sys.modules:
+        yield
+        return
+    sys.modules[name] = None  # an import of it raises ImportError
+    try:
+        yield
+    finally:
+        if sys.modules.get(name, 0) is None:
+            del sys.modules[name]
+
+
+def load() -> types.SimpleNamespace | None:
+    """Import numba and compile (or load) the kernels; None (one warning) when that fails."""
+    global _kernels, _failed
+    if disabled():
+        return None
+    if _kernels is not None or _failed is not None:
+        return _kernels
+    with _lock:
+        if _kernels is not None or _failed is not None:
+            return _kernels
+        try:
+            where = cache_dir()
+            import numba
+
+            if where is not None:  # numba may have been imported before NUMBA_CACHE_DIR was set
+                setattr(numba.config, "CACHE_DIR", str(where))  # noqa: B010
+            ns = _compile(numba)
+            with _without_scipy_blas():
+                _smoke(ns)
+        except Exception as exc:  # ImportError, a numba/numpy mismatch, a compile error
+            _failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            log.warning("diagd: compiled kernels unavailable (%s): using the numpy path", _failed)
+            return None
+        _kernels = ns
+        return ns
+
+
+def step_kernel():
+    """The compiled ``Diagnoser.step`` (``diagd.diagnosis.stepkernel``), compiled or loaded
+    from the cache on first use; None (one warning) when the kernels are unavailable."""
+    global _failed
+    ns = load()
+    if ns is None:
+        return None
+    if ns.step is None:
+        with _lock:
+            if ns.step is None:
+                from diagd.diagnosis import stepkernel
+
+                try:
+                    ns.step = stepkernel.compile_step(ns.jit)
+                except Exception as exc:
+                    _failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
+                    log.warning("diagd: compiled step unavailable (%s): using numpy", _failed)
+                    ns.step = False
+    return ns.step or None
+
+
+def forget() -> None:
+    """Forget a load or a failure (tests)."""
+    global _kernels, _failed
+    _kernels = None
+    _failed = None
