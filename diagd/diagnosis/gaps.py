@@ -33,6 +33,10 @@ def _reconcile(n_time: int, n_ctr: int, max_gap: int) -> int:
     """Missing samples from the time gap and the counter gap (module docstring of _missing)."""
     if n_time > COUNTER_TRUST_SAMPLES:
         return max_gap + 1
+    if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
+        # The same counter again with no time gap: a repeated frame pair, not 15 lost samples.
+        # (Only a stream faster than 16x real time that lost exactly 15 samples looks the same.)
+        return 0
     if n_time >= COUNTER_MODULUS and (n_time - n_ctr) % COUNTER_MODULUS == 0:
         return n_time
     return n_ctr
@@ -112,6 +116,7 @@ def batch_gaps(
     n_ctr[1:] = (c[1:] - c[:-1] - 1) % COUNTER_MODULUS
     m = COUNTER_MODULUS
     out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, n_ctr)
+    out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # a repeat (see _reconcile)
     out = np.where(exact > COUNTER_TRUST_SAMPLES, cap, out)
     out[0] = 0
     return out

@@ -124,6 +124,8 @@ def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
     n_ctr = (counter - lc - 1) % COUNTER_MODULUS
     if n_time > COUNTER_TRUST_SAMPLES:
         return max_gap + 1
+    if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
+        return 0  # a repeated sample (gaps._reconcile)
     if n_time >= COUNTER_MODULUS and (n_time - n_ctr) % COUNTER_MODULUS == 0:
         return n_time
     return n_ctr

@@ -88,7 +88,12 @@ def test_replay_interrupted_keeps_a_consistent_trace(recorded, tmp_path):
         [BIN / "diagd", "replay", big, "--stream", "--trace", trace],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(2.0)
+    # interrupt once rows are being written (a loaded machine may take seconds to start)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and p.poll() is None:
+        if trace.exists() and trace.read_text().count("\n") > 100:
+            break
+        time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=60)
     if p.returncode == 0:
@@ -106,7 +111,12 @@ def test_demo_interrupted_says_what_it_did(tmp_path):
         [BIN / "diagd", "demo", "--speed", "5", "--out", tmp_path / "d"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(4.0)
+    trace = tmp_path / "d" / "trace.csv"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and p.poll() is None:  # wait until it diagnoses
+        if trace.exists() and trace.stat().st_size > 4096:
+            break
+        time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, err
