@@ -25,6 +25,7 @@ from diagd.diagnosis import kernels
 from diagd.diagnosis.detect import _eq8_loop
 from diagd.diagnosis.pipeline import Diagnoser
 from diagd.schema import FAULTS, Sample
+from tests.diagnosis.test_gaps import _samples
 
 pytest.importorskip("numba")
 simulate = pytest.importorskip("virtual_ecu.simulate").simulate
@@ -105,21 +106,6 @@ def _gapped(r):
     a["speed_rpm"][3000] = math.inf
     a["time_s"][3400] = math.nan  # a sample with no time: diagnosed as consecutive
     return {f: v[keep] for f, v in a.items()}
-
-
-def _samples(a):
-    return [
-        Sample(
-            a["time_s"][k],
-            int(a["counter"][k]),
-            a["map_kpa"][k],
-            a["mat_degc"][k],
-            a["speed_rpm"][k],
-            a["throttle_deg"][k],
-            a["fuel_gps"][k],
-        )  # fmt: skip
-        for k in range(len(a["time_s"]))
-    ]
 
 
 def _same_batch(v, w):
