@@ -9,13 +9,18 @@ With ``loop`` the next loop is simulated in a background thread while the curren
 samples up to ~10 ms late while it ran; ``virtual-ecu run`` lowers the interval to 0.5 ms
 (measured: within ~2.5 ms). Library callers wanting the same can call
 ``sys.setswitchinterval(0.0005)``.
+
+With a ``vehicle`` (:class:`virtual_ecu.vehicle.VehicleEncoder`) the frames are the vehicle's
+messages: step j of the session (the encoder's ``step_s``, e.g. 10 ms) is due at
+``t0 + j * step_s / speed`` and sends the messages due at that step, back to back in the map's
+message order; ``BroadcastStats.samples`` then counts steps.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
@@ -27,7 +32,8 @@ from diagd.errors import DiagdError
 from virtual_ecu.engine import Engine
 from virtual_ecu.frames import FrameEncoder, iter_payloads
 from virtual_ecu.scenario import Scenario
-from virtual_ecu.simulate import simulate
+from virtual_ecu.simulate import SimResult, simulate
+from virtual_ecu.vehicle import VehicleEncoder, iter_steps, to_message
 
 MAX_CONSECUTIVE_SEND_ERRORS = 50
 
@@ -57,6 +63,7 @@ def broadcast(
     stop: threading.Event | None = None,
     on_loop: Callable[[int, Scenario], None] | None = None,
     engine: Engine | None = None,
+    vehicle: VehicleEncoder | None = None,
 ) -> BroadcastStats:
     """Broadcast ``scenario`` on ``bus``; ``speed`` x real time (None = as fast as possible).
 
@@ -65,32 +72,61 @@ def broadcast(
     engine's parameters and sensors (default: Set A, the scenario's sensors). Returns when the
     scenario ends or ``stop`` is set. Send errors (e.g. a full SocketCAN queue) are counted and
     the frame is dropped; ``MAX_CONSECUTIVE_SEND_ERRORS`` in a row raise BroadcastError.
+    ``vehicle``: send a vehicle's messages instead of engine.dbc's (module docstring).
     """
     if speed is not None and not speed > 0:
         raise ValueError(f"speed must be > 0 or None, got {speed!r}")
     stop = stop if stop is not None else threading.Event()
     stats = BroadcastStats()
-    enc = FrameEncoder()
-    period = scenario.sample_time / speed if speed is not None else 0.0
+    enc = FrameEncoder() if vehicle is None else vehicle
+    clipped0 = enc.clipped
+    step = scenario.sample_time if vehicle is None else vehicle.step_s
+    period = step / speed if speed is not None else 0.0
     # the next loop is simulated in the background so that a loop boundary does not stall pacing
     pool = ThreadPoolExecutor(max_workers=1) if loop else None
+    sim: Callable[[Scenario], SimResult]
+    frames: Callable[[SimResult, int], Iterator[Sequence[can.Message]]]
     try:
-        sim = (
-            partial(simulate, params=engine.params, sensors=engine.sensors) if engine else simulate
-        )
-        return _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool, sim)
+        if vehicle is not None:
+            vehicle.reset()
+            sim = partial(vehicle.simulate, engine=engine)
+            frames = partial(_vehicle_steps, vehicle)
+        else:
+            sim = (
+                partial(simulate, params=engine.params, sensors=engine.sensors)
+                if engine
+                else simulate
+            )
+            frames = partial(_default_steps, enc)
+        args = (speed, period, loop, stop, on_loop, stats, pool, sim, frames)
+        return _run(bus, scenario, *args)
     finally:
-        stats.clipped = enc.clipped
+        stats.clipped = enc.clipped - clipped0
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool, sim):
+def _default_steps(enc, result, first):
+    """Per sample the two engine.dbc frames."""
+    for _k, ap, ac in iter_payloads(result, enc, first_sample=first):
+        yield (
+            can.Message(arbitration_id=AIRPATH_ID, is_extended_id=False, data=ap),
+            can.Message(arbitration_id=ACTUATION_ID, is_extended_id=False, data=ac),
+        )
+
+
+def _vehicle_steps(vehicle, result, first):
+    """Per step of a vehicle run the frames due (possibly none)."""
+    for _j, frames in iter_steps(result, vehicle, first_step=first):
+        yield [to_message(m, data) for m, data in frames]
+
+
+def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, pool, sim, frames):
     consecutive = 0
     i = 0
     sc = scenario
     result = sim(sc)
-    t0 = time.monotonic()  # after the first simulation: sample 0 is due now
+    t0 = time.monotonic()  # after the first simulation: sample (step) 0 is due now
     while True:
         if on_loop is not None:
             on_loop(i, sc)
@@ -98,7 +134,7 @@ def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool, si
         if pool is not None:
             nxt = scenario.with_seed(scenario.seed + i + 1)
             upcoming = (nxt, pool.submit(sim, nxt))
-        for _k, ap, ac in iter_payloads(result, enc, first_sample=stats.samples):
+        for step_frames in frames(result, stats.samples):
             if speed is not None:
                 due = t0 + stats.samples * period
                 delay = due - time.monotonic()
@@ -111,9 +147,9 @@ def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, enc, pool, si
             if stop.is_set():
                 stats.stopped = True
                 return stats
-            for fid, data in ((AIRPATH_ID, ap), (ACTUATION_ID, ac)):
+            for fr in step_frames:
                 try:
-                    bus.send(can.Message(arbitration_id=fid, is_extended_id=False, data=data))
+                    bus.send(fr)
                 except can.CanError as exc:
                     stats.send_errors += 1
                     stats.last_error = str(exc)

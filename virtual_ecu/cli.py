@@ -1,7 +1,8 @@
 """`virtual-ecu`: the simulated engine ECU on a CAN bus, or recorded to a log file.
 
 Exit codes: 0 done (also after Ctrl-C/SIGTERM), 1 bus or file trouble, 2 usage or scenario error.
-Errors are one line on stderr, never a traceback.
+Errors are one line on stderr, never a traceback. ``run``/``record`` take ``--signals FILE --dbc
+DBC`` to encode the engine into a vehicle's own messages (:mod:`virtual_ecu.vehicle`).
 """
 
 from __future__ import annotations
@@ -29,9 +30,13 @@ examples:
   virtual-ecu record --scenario paper --out run.log --truth truth.csv
   virtual-ecu run --interface virtual --channel diagd --speed max
   virtual-ecu run --channel vcan0 --scenario my.toml --loop
+  virtual-ecu record --signals docs/examples/vehicle/vehicle.signals.toml \\
+      --dbc docs/examples/vehicle/vehicle.dbc --out vehicle.log --truth vehicle-truth.csv
 
 Frames follow dbc/engine.dbc: every 20 ms ECM_AirPath (0x100) then ECM_Actuation (0x101),
-both AUTOSAR E2E profile 2 protected. `virtual-ecu COMMAND --help` for details.
+both AUTOSAR E2E profile 2 protected. With --signals FILE --dbc DBC they are a vehicle's own
+messages instead, each at its DBC cycle time (docs/scenarios.md, "A vehicle's own DBC").
+`virtual-ecu COMMAND --help` for details.
 """
 
 EPILOG_RUN = """\
@@ -44,6 +49,7 @@ examples:
   virtual-ecu run --interface udp_multicast --scenario healthy --loop
   virtual-ecu run --channel vcan0 --speed 10 --seed 7    10x real time, another excitation
   CAN_INTERFACE=udp_multicast virtual-ecu run --speed max
+  virtual-ecu run --signals vehicle.signals.toml --dbc vehicle.dbc   a vehicle's messages
 
 Ctrl-C or SIGTERM stops cleanly (the bus is shut down, a summary is printed).
 """
@@ -54,10 +60,17 @@ The log gets the timestamps the frames would have had (ECM_AirPath of sample k a
 The suffix picks the format: .log candump -L (.log.gz compressed), else any python-can format
 (.asc .blf .csv .trc .db).
 
+With --signals FILE --dbc DBC the log holds the vehicle's messages the map reads, each at its
+GenMsgCycleTime (else the map's sample_time), simulated on a step that serves every period
+(the gcd, e.g. 10 ms); message i of a step is stamped i x 300 us after the step. The truth CSV
+stays on the map's sample_time grid: row k at time_s = k x sample_time.
+
 examples:
   virtual-ecu record --scenario paper --out paper.log --truth paper-truth.csv
   virtual-ecu record --scenario healthy --seed 11 --out train11.log
   virtual-ecu record --scenario my.toml --out run.blf
+  virtual-ecu record --signals docs/examples/vehicle/vehicle.signals.toml \\
+      --dbc docs/examples/vehicle/vehicle.dbc --out vehicle.log --truth vehicle-truth.csv
 """
 
 
@@ -108,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "A virtual engine ECU: a Hendricks mean value engine model (random throttle,\n"
             "feed-forward fuel, optional faults) whose sensor readings are broadcast as CAN\n"
-            "frames per dbc/engine.dbc, live on any python-can bus or recorded to a log file."
+            "frames per dbc/engine.dbc (or a vehicle's DBC and signal map), live on any\n"
+            "python-can bus or recorded to a log file."
         ),
         epilog=EPILOG_MAIN + "\n" + exit_codes(),
         formatter_class=HelpFormatter,
@@ -152,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="repeat forever, loop i with seed + i (fresh excitation)",
     )
+    _add_vehicle_options(run)
     run.add_argument("--quiet", "-q", action="store_true", help="no start/stop lines on stderr")
     run.set_defaults(func=cmd_run)
 
@@ -183,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="timestamp of the first frame, s since the epoch, or 'now' (default 1700000000)",
     )
+    _add_vehicle_options(rec)
     rec.set_defaults(func=cmd_record)
 
     sc = sub.add_parser(
@@ -196,6 +212,49 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--show", metavar="SCENARIO", help="print this scenario as TOML")
     sc.set_defaults(func=cmd_scenarios)
     return parser
+
+
+def _add_vehicle_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--signals",
+        metavar="FILE",
+        help="signal map TOML of a vehicle (e.g. docs/examples/vehicle/vehicle.signals.toml): "
+        "encode the engine into the "
+        "vehicle's messages it names instead of engine.dbc's; needs --dbc",
+    )
+    p.add_argument(
+        "--dbc",
+        metavar="DBC",
+        help="the vehicle's DBC file whose messages and signals --signals names",
+    )
+
+
+class UsageError(DiagdError):
+    """A wrong combination of options."""
+
+
+def _vehicle(args: argparse.Namespace, engine):
+    """The VehicleEncoder of --signals/--dbc, or None without them (errors exit 2)."""
+    signals, dbc = getattr(args, "signals", None), getattr(args, "dbc", None)
+    if signals is None and dbc is None:
+        return None
+    if dbc is None:
+        raise UsageError("--signals needs --dbc DBC: the vehicle's DBC whose signals the map names")
+    if signals is None:
+        raise UsageError("--dbc needs --signals FILE: the signal map saying which signals to send")
+    from virtual_ecu.mvem import SET_A
+    from virtual_ecu.vehicle import VehicleEncoder, load_vehicle
+
+    smap, db = load_vehicle(signals, dbc)
+    return VehicleEncoder(smap, db, engine.params if engine else SET_A)
+
+
+def _describe_vehicle(args: argparse.Namespace, veh) -> str:
+    periods = "/".join(f"{m.period_s * 1000:g}" for m in veh.messages)
+    return (
+        f"vehicle {args.dbc} ({len(veh.messages)} messages at {periods} ms, "
+        f"{veh.step_s * 1000:g} ms step)"
+    )
 
 
 def _err(msg: str) -> None:
@@ -231,6 +290,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     sc = _load(args)
     engine = _engine(args)
+    veh = _vehicle(args, engine)
     t = time.perf_counter()
     from diagd.views.progress import Progress
 
@@ -238,7 +298,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         with Progress(sc.samples, "simulating", unit="samples") as bar:
             summary = record(
                 sc, args.out, args.truth, channel=args.channel, start_time=args.start_time,
-                progress=bar.update, engine=engine,
+                progress=bar.update, engine=engine, vehicle=veh,
             )  # fmt: skip
     except RecordError as exc:
         _err(str(exc))
@@ -246,9 +306,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t
     extra = f", truth {summary.truth_path}" if summary.truth_path else ""
     clip = f", {summary.clipped} values clipped to the DBC range" if summary.clipped else ""
+    where = f", {_describe_vehicle(args, veh)}" if veh is not None else ""
     print(
         f"{PROG}: wrote {summary.frames} frames ({summary.samples} samples, scenario "
-        f"{sc.name}, seed {sc.seed}, engine {engine.name if engine else 'set_a'}) to "
+        f"{sc.name}, seed {sc.seed}, engine {engine.name if engine else 'set_a'}{where}) to "
         f"{summary.out_path}{extra}{clip} in {wall:.2f} s",
         file=sys.stderr,
     )
@@ -259,7 +320,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from virtual_ecu.broadcast import BroadcastError, broadcast
 
     sc = _load(args)
-    _engine(args)  # a bad engine file is an error before the bus opens
+    engine = _engine(args)  # a bad engine file is an error before the bus opens
+    veh = _vehicle(args, engine)  # so is a bad map or DBC
     cfg = resolve_bus_config(**bus_args(args))
     bus = open_bus(cfg)
     stop = threading.Event()
@@ -279,7 +341,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(
             f"{PROG}: scenario {sc.name} (seed {sc.seed}, {sc.samples} samples, "
-            f"{sc.duration_s:g} s) on {describe(cfg)} at {pace}{', looping' if args.loop else ''}",
+            f"{sc.duration_s:g} s) on {describe(cfg)} at {pace}{', looping' if args.loop else ''}"
+            + (f", {_describe_vehicle(args, veh)}" if veh is not None else ""),
             file=sys.stderr,
         )
     t = time.monotonic()
@@ -291,7 +354,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     sys.setswitchinterval(0.0005)
     try:
         stats = broadcast(
-            bus, sc, speed=args.speed, loop=args.loop, stop=stop, engine=_engine(args)
+            bus, sc, speed=args.speed, loop=args.loop, stop=stop, engine=engine, vehicle=veh
         )
     except KeyboardInterrupt:
         stop.set()
@@ -308,7 +371,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"{PROG}: stopped", file=sys.stderr)
         else:
             print(
-                f"{PROG}: sent {stats.frames} frames ({stats.samples} samples) in "
+                f"{PROG}: sent {stats.frames} frames ({stats.samples} "
+                f"{'samples' if veh is None else f'steps of {veh.step_s * 1000:g} ms'}) in "
                 f"{time.monotonic() - t:.1f} s"
                 + (f", {stats.send_errors} send errors" if stats.send_errors else "")
                 + (

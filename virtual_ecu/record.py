@@ -10,6 +10,11 @@ goes through ``can.Logger``; those writers may stamp headers with the wall clock
 The truth CSV has the columns ``sample,time_s,fault,magnitude``: the 0-based sample index, the
 sample's time in seconds since the start of the run (its ECM_AirPath frame is stamped
 ``start_time + time_s``), the fault kind or ``none``, and the fault's relative magnitude.
+
+With a ``vehicle`` (:class:`virtual_ecu.vehicle.VehicleEncoder`) the frames are the vehicle's
+messages at their own periods, simulated on the encoder's step; the truth CSV stays on the signal
+map's ``sample_time`` grid: row k is diagnosis period k at ``time_s = k * sample_time`` (the
+frames of that step are stamped from ``start_time + time_s`` on).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from virtual_ecu.frames import (
 )
 from virtual_ecu.scenario import Scenario
 from virtual_ecu.simulate import SimResult, simulate
+from virtual_ecu.vehicle import VehicleEncoder, frame_time, iter_frames, vehicle_messages
 
 
 class RecordError(DiagdError):
@@ -49,6 +55,7 @@ class RecordSummary:
     samples: int
     frames: int
     clipped: int  # values clipped into their DBC range while encoding
+    step_s: float | None = None  # with a vehicle: the simulation step (else the sample time)
 
 
 def iter_candump_lines(
@@ -95,6 +102,46 @@ def truth_lines(result: SimResult) -> Iterator[str]:
         yield f"{k},{t:.6f},{f},{m:.6g}\n"
 
 
+def vehicle_candump_lines(
+    result: SimResult,
+    encoder: VehicleEncoder,
+    start_time: float = DEFAULT_START_TIME,
+    channel: str = DEFAULT_CHANNEL,
+    chunk: int = 4096,
+    counter: list[int] | None = None,
+) -> Iterator[str]:
+    """A vehicle run (``encoder.simulate``) as candump -L text in chunks of ``chunk`` frames:
+    3-digit standard IDs, 8-digit extended IDs, ``ID##1DATA`` for CAN FD (bit rate switch).
+    ``counter``, when given, gets the number of frames appended."""
+    heads = {}
+    for m in encoder.messages:
+        fid = f"{m.frame_id:08X}" if m.is_extended else f"{m.frame_id:03X}"
+        heads[m.slot] = f") {channel} {fid}#" + ("#1" if m.is_fd else "")
+    lines: list[str] = []
+    append = lines.append
+    n = 0
+    for j, m, data in iter_frames(result, encoder):
+        append(f"({frame_time(encoder, j, m, start_time):.6f}{heads[m.slot]}{data.hex().upper()}\n")
+        if len(lines) >= chunk:
+            n += len(lines)
+            yield "".join(lines)
+            lines.clear()
+    n += len(lines)
+    if counter is not None:
+        counter.append(n)
+    if lines:
+        yield "".join(lines)
+
+
+def vehicle_truth_lines(result: SimResult, encoder: VehicleEncoder) -> Iterator[str]:
+    """The truth CSV of a vehicle run on the map's ``sample_time`` grid (one row a period)."""
+    yield ",".join(TRUTH_COLUMNS) + "\n"
+    ts = encoder.sample_time_s
+    fault, mag = result.fault.tolist(), result.magnitude.tolist()
+    for k, j in enumerate(encoder.diagnosis_samples(result)):
+        yield f"{k},{k * ts:.6f},{fault[j]},{mag[j]:.6g}\n"
+
+
 def _write_atomically(path: Path, lines: Iterable[str], gz: bool = False) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
@@ -129,13 +176,20 @@ def record(
     result: SimResult | None = None,
     progress=None,
     engine: Engine | None = None,
+    vehicle: VehicleEncoder | None = None,
 ) -> RecordSummary:
     """Simulate ``scenario`` (unless ``result`` is given) and write its frames and ground truth.
 
-    ``progress``: optional callable taking the sample index, called during the simulation."""
+    ``progress``: optional callable taking the sample index, called during the simulation.
+    ``vehicle``: encode into a vehicle's messages instead of engine.dbc (module docstring); a
+    given ``result`` must then come from ``vehicle.simulate``."""
     out = Path(out_path)
     if out.is_dir():
         raise RecordError(f"cannot write {out}: it is a directory (give a file name, e.g. run.log)")
+    if vehicle is not None:
+        return _record_vehicle(
+            scenario, out, truth_path, vehicle, start_time, channel, result, progress, engine
+        )
     if result is not None:
         res = result
     elif engine is not None:
@@ -148,23 +202,53 @@ def record(
         lines = iter_candump_lines(res, start_time, channel, enc)
         _write_atomically(out, lines, gz=name.endswith(".gz"))
     else:
-        try:
-            logger = can.Logger(str(out))
-        except ValueError as exc:
-            raise RecordError(
-                f"cannot write {out}: {exc} (use .log for candump -L, or .asc .blf .csv .trc ...)"
-            ) from None
-        except OSError as exc:
-            raise RecordError(f"cannot write {out}: {exc.strerror or exc}") from None
-        except (ImportError, NotImplementedError) as exc:  # e.g. .mf4 without asammdf
-            raise RecordError(f"cannot write {out}: {exc}") from None
-        try:
-            for msg in messages(res, start_time, channel, enc):
-                logger.on_message_received(msg)
-        finally:
-            logger.stop()
+        _log_messages(out, messages(res, start_time, channel, enc))
     tpath = None
     if truth_path is not None:
         tpath = Path(truth_path)
         _write_atomically(tpath, truth_lines(res))
     return RecordSummary(out, tpath, len(res), 2 * len(res), enc.clipped)
+
+
+def _log_messages(out: Path, msgs: Iterable[can.Message]) -> int:
+    """Write ``msgs`` with python-can's writer for ``out``'s suffix; the number written."""
+    try:
+        logger = can.Logger(str(out))
+    except ValueError as exc:
+        raise RecordError(
+            f"cannot write {out}: {exc} (use .log for candump -L, or .asc .blf .csv .trc ...)"
+        ) from None
+    except OSError as exc:
+        raise RecordError(f"cannot write {out}: {exc.strerror or exc}") from None
+    except (ImportError, NotImplementedError) as exc:  # e.g. .mf4 without asammdf
+        raise RecordError(f"cannot write {out}: {exc}") from None
+    n = 0
+    try:
+        for msg in msgs:
+            logger.on_message_received(msg)
+            n += 1
+    finally:
+        logger.stop()
+    return n
+
+
+def _record_vehicle(
+    scenario, out, truth_path, vehicle, start_time, channel, result, progress, engine
+) -> RecordSummary:
+    vehicle.reset()
+    clipped0 = vehicle.clipped
+    res = result if result is not None else vehicle.simulate(scenario, engine, progress)
+    name = out.name.lower()
+    if name.endswith(".log") or name.endswith(".log.gz"):
+        count: list[int] = []
+        lines = vehicle_candump_lines(res, vehicle, start_time, channel, counter=count)
+        _write_atomically(out, lines, gz=name.endswith(".gz"))
+        frames = count[0]
+    else:
+        frames = _log_messages(out, vehicle_messages(res, vehicle, start_time, channel))
+    tpath = None
+    if truth_path is not None:
+        tpath = Path(truth_path)
+        _write_atomically(tpath, vehicle_truth_lines(res, vehicle))
+    rows = len(vehicle.diagnosis_samples(res))
+    return RecordSummary(out, tpath, rows, frames, vehicle.clipped - clipped0, vehicle.step_s)
