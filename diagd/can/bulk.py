@@ -20,6 +20,7 @@ from diagd.can.checks import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE, De
 from diagd.can.decoder import FrameDecoder
 from diagd.can.logerrors import SHOWN_BAD_LINES, LogStats, OnBad, report_bad
 from diagd.can.logs import candump_parsed, check_source, is_candump, python_can_messages, sources_of
+from diagd.can.mapped import MappedDecoder
 
 _ZERO16 = "0" * 16
 
@@ -133,7 +134,7 @@ class ReadStats:
 def iter_sample_arrays(
     paths,
     *,
-    decoder: FrameDecoder,
+    decoder: FrameDecoder | MappedDecoder,
     on_bad: OnBad | None = None,
     strict: bool = False,
     stats: LogStats | None = None,
@@ -164,7 +165,7 @@ def read_samples(
     *,
     strict: bool = False,
     on_bad: OnBad | None = None,
-    decoder: FrameDecoder | None = None,
+    decoder: FrameDecoder | MappedDecoder | None = None,
     limits=None,
 ) -> tuple[SampleArrays, ReadStats]:
     """Decode one or more logs into sample arrays.

@@ -8,6 +8,8 @@ The DBC file is the single source of truth for frame IDs, signal layout and the 
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -20,6 +22,8 @@ from diagd.resources import DBC_NAME, dbc_sha256, default_dbc_path
 
 __all__ = ["DBC_NAME", "DbcError", "dbc_sha256", "default_dbc_path"]  # re-exported
 
+logger = logging.getLogger(__name__)
+
 
 AIRPATH_ID = 0x100
 ACTUATION_ID = 0x101
@@ -29,28 +33,51 @@ STATUS_ID = 0x6F2
 
 
 @lru_cache(maxsize=8)
-def _load_cached(path: str) -> cantools.database.can.Database:
-    db = cantools.database.load_file(path, strict=True)
+def _load_cached(path: str) -> tuple[cantools.database.can.Database, str | None]:
+    """(database, None), or (database, why strict loading failed) for a DBC that cantools
+    loads only with ``strict=False`` (overlapping or out-of-range signals: vehicle DBCs as
+    they come)."""
+    problem = None
+    try:
+        db = cantools.database.load_file(path, strict=True)
+    except Exception as exc:
+        try:
+            db = cantools.database.load_file(path, strict=False)
+        except Exception:
+            raise exc from None
+        problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     if not isinstance(db, cantools.database.can.Database):  # e.g. a .cdd diagnostics file
         raise ValueError(f"not a CAN database but a {type(db).__module__}.{type(db).__name__}")
-    return db
+    return db, problem
 
 
-def load_database(path: str | Path | None = None) -> cantools.database.can.Database:
-    """Load a DBC (default: the shipped one) with cantools, raising DbcError with the path on failure."""
+def load_database(
+    path: str | Path | None = None, *, warn: Callable[[str], None] | None = None
+) -> cantools.database.can.Database:
+    """Load a DBC (default: the shipped one) with cantools, raising DbcError with the path on failure.
+
+    A DBC that loads only without cantools' strict checks is used, and ``warn`` (default: the
+    module logger) gets one line naming the problem."""
     p = Path(path) if path is not None else default_dbc_path()
     if not p.is_file():
         raise DbcError(f"DBC file not found: {p}")
     try:
-        db = _load_cached(str(p.resolve()))
+        db, problem = _load_cached(str(p.resolve()))
     except Exception as exc:  # cantools raises several parser exception types
         raise DbcError(f"cannot parse DBC file {p}: {exc}") from exc
-    for name in ("ECM_AirPath", "ECM_Actuation"):
+    if problem is not None:
+        (warn or logger.warning)(f"{p}: loaded without cantools' strict checks: {problem}")
+    return db
+
+
+def require_messages(db, names, path: str | Path | None = None) -> None:
+    """DbcError unless ``db`` has every message of ``names`` (what the paired decoder reads)."""
+    for name in names:
         try:
             db.get_message_by_name(name)
         except KeyError:
-            raise DbcError(f"DBC file {p} has no message {name}") from None
-    return db
+            where = f" {path}" if path is not None else ""
+            raise DbcError(f"DBC file{where} has no message {name}") from None
 
 
 @dataclass(frozen=True)

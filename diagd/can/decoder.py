@@ -121,6 +121,8 @@ class FrameDecoder:
     counting.
     """
 
+    bulk_replay = True  # the bulk replay path gives the same result (tested)
+
     def __init__(
         self,
         db=None,
@@ -160,6 +162,10 @@ class FrameDecoder:
     def consumes(self, frame_id: int, is_extended: bool = False) -> bool:
         """True for the (standard) IDs this decoder checks; others are ignored."""
         return not is_extended and frame_id in self.layouts
+
+    def frame_filters(self) -> list[dict]:
+        """python-can ``can_filters`` passing exactly the frames this decoder checks."""
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.layouts]
 
     # ------------------------------------------------------------------ one frame
 

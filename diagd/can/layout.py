@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles
+from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, e2e_profiles, require_messages
 from diagd.errors import DbcError
 from diagd.schema import SIGNAL_OF_FIELD
 
@@ -182,6 +182,7 @@ def _values_function(unpack, conv):
 
 def compile_layouts(db, limits: Mapping[str, tuple[float, float] | None]) -> dict[int, FrameLayout]:
     """Frame ID -> layout of ECM_AirPath and ECM_Actuation; DbcError when the DBC does not fit."""
+    require_messages(db, ("ECM_AirPath", "ECM_Actuation"))
     profiles = e2e_profiles(db)
     layouts = {}
     for fid, name in ((AIRPATH_ID, "ECM_AirPath"), (ACTUATION_ID, "ECM_Actuation")):

@@ -298,7 +298,7 @@ def _crc(raw: Any, key: str, counter: str | None, fail) -> CrcSpec:
         raise fail(f"{key}.data_id must be one ID 0..255 or a list of 16 (one per counter value)")
     if counter is None:
         raise fail(f'{key}: kind "autosar-p2" needs the message\'s counter = ... too')
-    return CrcSpec(kind, tuple(ids), raw.get("signal"))
+    return CrcSpec(kind, tuple(i for i in ids if isinstance(i, int)), raw.get("signal"))
 
 
 def _ids(raw: Any, sect: str, defaults: Mapping[str, int], fail) -> dict[str, int]:

@@ -6,10 +6,11 @@ the encoder raise; counters documented as modulo 2^20 wrap.
 
 from __future__ import annotations
 
-import can
-import cantools
+from collections.abc import Mapping
 
-from diagd.can.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID
+import can
+
+from diagd.can.dbc import load_database
 from diagd.schema import FAULTS
 
 FAULT_CLASS = {
@@ -21,11 +22,37 @@ FAULT_CLASS = {
 DAEMON_STATES = {"starting": 0, "running": 1, "no_communication": 2, "stopping": 3}
 
 
+# diagd's own messages (engine.dbc declares them) and the ``[tx]`` key that moves each
+TX_MESSAGES: dict[str, str] = {
+    "dtc_id": "DIAG_DTC",
+    "residuals_id": "DIAG_Residuals",
+    "status_id": "DIAG_Status",
+}
+
+
+def tx_ids(db=None, moved: Mapping[str, int] | None = None) -> dict[str, int]:
+    """``[tx]`` key -> frame ID: ``moved`` (the signal map's / command line's) over the DBC's."""
+    own = _own_messages(db)
+    return {k: int((moved or {}).get(k, own[k].frame_id)) for k in TX_MESSAGES}
+
+
+def _own_messages(db) -> dict:
+    """The DIAG_* messages: from ``db`` where it declares them, else from diagd's engine.dbc
+    (a vehicle's DBC does not know diagd's frames)."""
+    names = {m.name for m in db.messages} if db is not None else set()
+    if not set(TX_MESSAGES.values()) <= names:
+        db = load_database()
+    return {k: db.get_message_by_name(n) for k, n in TX_MESSAGES.items()}
+
+
 class TxEncoder:
-    def __init__(self, db: cantools.database.can.Database) -> None:
-        self._msgs = {
-            fid: db.get_message_by_frame_id(fid) for fid in (DTC_ID, RESIDUALS_ID, STATUS_ID)
-        }
+    """Encodes diagd's frames; ``ids`` moves them (``[tx]`` of the signal map)."""
+
+    def __init__(self, db=None, ids: Mapping[str, int] | None = None) -> None:
+        own = _own_messages(db)
+        moved = tx_ids(db, ids)
+        self._ids = moved
+        self._msgs = {moved[k]: own[k] for k in TX_MESSAGES}
         self._ranges = {
             fid: {s.name: (s.minimum, s.maximum) for s in m.signals}
             for fid, m in self._msgs.items()
@@ -59,7 +86,7 @@ class TxEncoder:
         timestamp: float = 0.0,
     ) -> can.Message:
         return self._encode(
-            DTC_ID,
+            self._ids["dtc_id"],
             {
                 "DTC": dtc,
                 "DTCStatus": status,
@@ -78,7 +105,7 @@ class TxEncoder:
     ) -> can.Message:
         rs, rp, rt = residuals
         return self._encode(
-            RESIDUALS_ID,
+            self._ids["residuals_id"],
             {"ResSpeed": rs, "ResPressure": rp, "ResTemperature": rt, "ResCombined": combined},
             timestamp,
         )
@@ -93,7 +120,7 @@ class TxEncoder:
         timestamp: float = 0.0,
     ) -> can.Message:
         return self._encode(
-            STATUS_ID,
+            self._ids["status_id"],
             {
                 "DaemonState": DAEMON_STATES[state],
                 "ActiveDTCs": min(active_dtcs, 15),

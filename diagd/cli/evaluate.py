@@ -135,13 +135,24 @@ def gap_restarts(time_s: np.ndarray, gap_s: float = RESTART_GAP_S) -> list[int]:
     return [int(i) + 1 for i in np.flatnonzero(np.diff(np.asarray(time_s)) > gap_s)]
 
 
-def load_log(paths, dbc=None):
-    """Decode logs with diagd.can.bulk; raises diagd.can.logerrors.LogError."""
+def load_log(paths, dbc=None, signals=None):
+    """Decode logs with diagd.can.bulk through the decoder the signal map calls for (a
+    SignalMap, the plain data a model file stores, or None: engine.dbc's).
+
+    :raises diagd.can.logerrors.LogError: unreadable, or (vehicle maps) no sample, naming why.
+    :raises DbcError, SignalMapError: the DBC or the map."""
     from diagd.can.bulk import read_samples
     from diagd.can.dbc import load_database
+    from diagd.can.logerrors import LogError
+    from diagd.can.signalmap import SignalMap
+    from diagd.can.sources import decoder_for, signal_map_of
 
-    db = load_database(dbc) if dbc is not None else None
-    arrays, stats = read_samples([str(p) for p in paths], db)
+    smap = signals if isinstance(signals, SignalMap) else signal_map_of(signals)
+    decoder = decoder_for(load_database(dbc), smap)
+    arrays, stats = read_samples([str(p) for p in paths], decoder=decoder)
+    why = getattr(decoder, "why_no_samples", lambda: None)()
+    if why is not None:
+        raise LogError(f"{', '.join(map(str, paths))}: no sample: {why}")
     return arrays, stats
 
 
@@ -172,6 +183,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from diagd.can.dbc import DbcError
     from diagd.can.logerrors import LogError
+    from diagd.can.signalmap import SignalMapError
     from diagd.diagnosis.metrics import format_report, score
     from diagd.diagnosis.modelfile import ModelFileError
     from diagd.diagnosis.pipeline import Diagnoser
@@ -182,13 +194,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         diag = Diagnoser.from_file(args.model, dbc_path=args.dbc)
-        arrays, stats = load_log(logs, args.dbc)
+        arrays, stats = load_log(logs, args.dbc, diag.signals)
         if len(arrays) == 0:
             raise TruthError(f"no valid samples decoded from {', '.join(map(str, logs))}")
         labels, mags = align_truth(
             arrays.time_s, args.truth, read_truth(args.truth), counter=arrays.counter
         )
-    except (ModelFileError, LogError, DbcError, TruthError) as exc:
+    except (ModelFileError, LogError, DbcError, SignalMapError, TruthError) as exc:
         print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
     verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
-from diagd.can.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID, DbcError, load_database
+from diagd.can.dbc import DbcError, load_database
 from diagd.cli import service_config
 from diagd.cli.options import Parser, add_bus_options, add_duration, bus_args
 from diagd.dtc.status import STATUS_REPORTED
@@ -68,16 +68,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     uds = parser.add_argument_group("UDS / OBD-II server (ISO-TP, see docs/uds.md)")
     uds.add_argument("--no-uds", action="store_true", help="do not answer UDS/OBD requests")
     uds.add_argument(
-        "--uds-rx", type=_can_id, default=0x7E1, metavar="ID",
-        help="physical request ID (default 0x7E1)",
+        "--uds-rx", type=_can_id, metavar="ID",
+        help="physical request ID (default: the model's signal map [uds], else 0x7E1)",
     )  # fmt: skip
     uds.add_argument(
-        "--uds-tx", type=_can_id, default=0x7E9, metavar="ID",
-        help="response ID (default 0x7E9)",
+        "--uds-tx", type=_can_id, metavar="ID",
+        help="response ID (default: the signal map's, else 0x7E9)",
     )  # fmt: skip
     uds.add_argument(
-        "--uds-functional", type=_can_id, default=0x7DF, metavar="ID",
-        help="functional (OBD-II) request ID (default 0x7DF)",
+        "--uds-functional", type=_can_id, metavar="ID",
+        help="functional (OBD-II) request ID (default: the signal map's, else 0x7DF)",
     )  # fmt: skip
     uds.add_argument(
         "--uds-secret-file",
@@ -153,16 +153,22 @@ def _err(msg: str) -> int:
 
 
 def build_components(args: argparse.Namespace, *, store_default: bool = True) -> dict[str, Any]:
-    """DBC, decoder, diagnoser, DTC manager (+ store) from the common options; raise SystemExit
-    with a clear message on any of the newcomer errors (no model, wrong DBC, bad store)."""
-    from diagd.can.decoder import FrameDecoder
+    """DBC, signal map, decoder, diagnoser, DTC manager (+ store) from the common options; raise
+    SystemExit with a clear message on any of the newcomer errors (no model, wrong DBC, bad
+    store). The model's signal map says what to read; diagd's own IDs come from the command
+    line, else the map, else the defaults (``ids``; ``args.uds_*`` are filled in)."""
+    from diagd.can.signalmap import SignalMapError
+    from diagd.can.sources import bus_ids, decoder_for, signal_map_of
     from diagd.diagnosis.modelfile import ModelFileError
     from diagd.diagnosis.pipeline import Diagnoser
     from diagd.dtc.manager import DtcManager
     from diagd.dtc.store import DtcStore, StoreError
 
+    def warn(msg: str) -> None:
+        print(f"diagd: warning: {msg}", file=sys.stderr)
+
     try:
-        db = load_database(getattr(args, "dbc", None))
+        db = load_database(getattr(args, "dbc", None), warn=warn)
     except DbcError as exc:
         raise SystemExit(_err(str(exc))) from None
     try:
@@ -173,6 +179,15 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
         raise SystemExit(_err(str(exc))) from None
     for warning in diagnoser.meta.get("warnings") or ():  # e.g. trained with --force
         print(f"diagd: warning: the model file says: {warning}", file=sys.stderr)
+    try:
+        smap = signal_map_of(diagnoser.signals)
+        decoder = decoder_for(db, smap)
+    except (SignalMapError, DbcError) as exc:
+        raise SystemExit(_err(str(exc))) from None
+    ids = bus_ids(smap, {k: getattr(args, a, None) for k, a in _ID_OPTIONS.items()})
+    for k, a in _ID_OPTIONS.items():
+        if hasattr(args, a):
+            setattr(args, a, ids[k])
     store = None
     moved = None
     store_path = getattr(args, "store", None)
@@ -184,12 +199,18 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
     dtc = DtcManager(store=store)
     return {
         "db": db,
-        "decoder": FrameDecoder(db),
+        "signals": smap,
+        "ids": ids,
+        "decoder": decoder,
         "diagnoser": diagnoser,
         "dtc": dtc,
         "store": store,
         "store_moved": moved,
     }
+
+
+# signal map [uds] key -> the option that overrides it
+_ID_OPTIONS = {"physical_rx": "uds_rx", "physical_tx": "uds_tx", "functional_rx": "uds_functional"}
 
 
 def make_session(parts: dict[str, Any], events: Any, *, send: Any = None, **kw: Any) -> Any:
@@ -203,7 +224,7 @@ def make_session(parts: dict[str, Any], events: Any, *, send: Any = None, **kw: 
         diagnoser=parts["diagnoser"],
         dtc=parts["dtc"],
         events=events,
-        tx=TxEncoder(parts["db"]) if send is not None else None,
+        tx=TxEncoder(parts["db"], parts["ids"]) if send is not None else None,
         send=send,
         **kw,
     )
@@ -239,14 +260,14 @@ def run(args: argparse.Namespace) -> int:
 
     # Receive only what the daemon consumes: on SocketCAN the kernel then drops the rest of a
     # busy vehicle bus (and our own frames) before they wake us; elsewhere python-can filters.
-    wanted = [
-        parts["db"].get_message_by_name(name).frame_id for name in ("ECM_AirPath", "ECM_Actuation")
-    ]
+    ids = parts["ids"]
+    wanted = []
     if not args.no_uds:
         wanted += [args.uds_rx, args.uds_functional]
-    watch = frozenset({STATUS_ID})  # another daemon sends DIAG_Status too (OwnFrames)
+    watch = frozenset({ids["status_id"]})  # another daemon sends DIAG_Status too (OwnFrames)
     wanted += sorted(watch)
-    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in wanted]
+    filters = parts["decoder"].frame_filters()
+    filters += [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in wanted]
     try:
         bus = ResilientBus(
             lambda: open_bus(cfg, can_filters=filters),
@@ -259,7 +280,7 @@ def run(args: argparse.Namespace) -> int:
     session = make_session(parts, events, send=own.send, clock=time.time)
     _subscribe_lines(events, quiet=args.quiet)
     parts["dtc"].start_operation_cycle(time.time())
-    own_ids = frozenset({DTC_ID, RESIDUALS_ID, STATUS_ID, args.uds_tx})
+    own_ids = frozenset({ids["dtc_id"], ids["residuals_id"], ids["status_id"], args.uds_tx})
     metrics = None
     if args.metrics_port is not None:
         metrics = _metrics(args, session, bus, parts["diagnoser"])

@@ -97,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
             )
 
     try:
-        bulk = not args.stream and "-" not in args.logs
+        # a vehicle's map is sampled on a grid frame by frame (MappedDecoder): streaming only
+        bulk = not args.stream and "-" not in args.logs and parts["decoder"].bulk_replay
         with Progress(
             None, "replay", unit="frames", enabled=None if not args.quiet else False
         ) as bar:
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         events.close()
     if summary is None or rc == 130:
         return rc
-    problem = _input_problem(summary, parts["db"], keep_going=args.keep_going)
+    problem = _input_problem(summary, parts, keep_going=args.keep_going)
     if problem:
         print(f"diagd: error: {problem}", file=sys.stderr)
         return 2
@@ -167,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     return rc
 
 
-def _input_problem(summary, db, *, keep_going: bool) -> str | None:
+def _input_problem(summary, parts, *, keep_going: bool) -> str | None:
     """Why the input cannot be diagnosed (one line), or None. A file with bad lines and no
     frame at all is not a CAN log; logs without one complete sample hold no engine frames."""
     for fs in summary.per_file:
@@ -182,10 +183,10 @@ def _input_problem(summary, db, *, keep_going: bool) -> str | None:
             print(f"diagd: warning: {msg}; going on (--keep-going)", file=sys.stderr)
     if summary.samples:
         return None
-    from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
-
+    db = parts["db"]
     want = ", ".join(
-        f"{db.get_message_by_frame_id(i).name} (0x{i:03X})" for i in (AIRPATH_ID, ACTUATION_ID)
+        f"{m.name} (0x{m.frame_id:03X})"
+        for m in (db.get_message_by_name(n) for n in parts["signals"].message_names)
     )
     if not summary.frames:
         held = "no frames at all"

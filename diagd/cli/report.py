@@ -209,11 +209,12 @@ def rerun(trace: Trace, log_paths, diagnoser, dbc=None):
     """
     from diagd.can.dbc import DbcError
     from diagd.can.logerrors import LogError
+    from diagd.can.signalmap import SignalMapError
     from diagd.cli.evaluate import gap_restarts, load_log
 
     try:
-        arrays, _ = load_log(log_paths, dbc)
-    except (LogError, DbcError) as exc:
+        arrays, _ = load_log(log_paths, dbc, diagnoser.signals)
+    except (LogError, DbcError, SignalMapError) as exc:
         raise ReportInputError(str(exc)) from None
     names = ", ".join(map(str, log_paths))
     if len(arrays) != len(trace):

@@ -1,6 +1,6 @@
-"""`diagd train --healthy LOG [--faults LOG --truth CSV] [--preset paper|default] --out MODEL`.
+"""`diagd train --healthy LOG [--faults LOG --truth CSV] [--signals FILE --dbc DBC] --out MODEL`.
 
-Decodes candump logs with the DBC, trains the independent engine model on the healthy log(s)
+Decodes candump logs with the DBC (read through the signal map, default engine.dbc's), trains the independent engine model on the healthy log(s)
 (the last third of each held out for validation and thresholds), the fault classifier on the
 labelled fault log, and writes MODEL (.npz + .json).
 """
@@ -24,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog="examples:\n"
         "  diagd train --healthy drive1.log drive2.log --faults faults.log --truth faults.csv "
         "--out my\n"
-        "  diagd train --healthy short.log --out my --force      train on too little data anyway\n\n"
+        "  diagd train --healthy short.log --out my --force      train on too little data anyway\n"
+        "  diagd train --signals car.toml --dbc car.dbc --healthy car.log --out car\n"
+        "                                     a vehicle's own DBC (docs/vehicles.md)\n\n"
         "Healthy logs: their last third is held out to choose the structure and the thresholds.\n"
         "Too little healthy driving for the threshold fit, or fault runs in an operating range\n"
         "the healthy logs do not cover, stop training with one line saying what is missing.\n\n"
@@ -51,7 +53,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MODEL",
         help="output model (.npz; .json beside it)",
     )
-    p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument(
+        "--dbc",
+        type=Path,
+        help="CAN database of the logs (default: the shipped engine.dbc); the model keeps its "
+        "SHA-256 and refuses any other DBC",
+    )
+    p.add_argument(
+        "--signals",
+        type=Path,
+        metavar="FILE",
+        help="signal map: which of the DBC's signals are speed, manifold pressure and "
+        "temperature, throttle and fuel (docs/vehicles.md; `diagd signals suggest` drafts "
+        "one); stored in the model (default: engine.dbc's map)",
+    )
     p.add_argument(
         "--budget",
         type=int,
@@ -79,8 +94,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diagd.can.dbc import DbcError
+    from diagd.can.dbc import DbcError, load_database
     from diagd.can.logerrors import LogError
+    from diagd.can.signalmap import SignalMapError, default_signal_map, load_signal_map
     from diagd.cli.evaluate import TruthError, align_truth, load_log, read_truth
     from diagd.diagnosis.calibrate import CalibrationError
     from diagd.diagnosis.train import coverage_gaps, describe_config, train_diagnoser
@@ -98,17 +114,19 @@ def run(args: argparse.Namespace) -> int:
 
     bar = Progress(len(args.healthy) + len(faults) + 1, "reading logs", unit="steps")
     try:
+        smap = load_signal_map(args.signals) if args.signals else default_signal_map()
+        smap.check_against(load_database(args.dbc))
         healthy = []
         for path in args.healthy:
             bar.update(label=f"reading {path}")
-            arrays, _ = load_log([path], args.dbc)
+            arrays, _ = load_log([path], args.dbc, smap)
             if len(arrays) < 100:
                 raise TruthError(f"{path}: only {len(arrays)} valid samples, need at least 100")
             healthy.append(arrays)
         labelled = []
         for path, tpath in zip(faults, truths, strict=True):
             bar.update(label=f"reading {path}")
-            arrays, _ = load_log([path], args.dbc)
+            arrays, _ = load_log([path], args.dbc, smap)
             labels, _ = align_truth(arrays.time_s, tpath, read_truth(tpath), counter=arrays.counter)
             labelled.append((arrays, labels))
         gaps = coverage_gaps(healthy, [a for a, _ in labelled])
@@ -130,6 +148,9 @@ def run(args: argparse.Namespace) -> int:
             false_alarms_per_hour=args.false_alarms_per_hour if args.preset != "paper" else None,
             force=args.force,
         )
+        if args.signals:  # without: engine.dbc's map (null), so the shipped model rebuilds as is
+            diag.signals = smap.to_dict()
+            diag.meta["sample_time_s"] = smap.sample_time_s
         if coverage_warning:
             diag.meta.setdefault("warnings", []).append(
                 coverage_warning + " (trained with --force)"
@@ -139,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
             diag.meta["detectability"] = report
         out = diag.save(args.out, dbc_path=args.dbc)
         bar.close()
-    except (LogError, DbcError, TruthError, CalibrationError) as exc:
+    except (LogError, DbcError, SignalMapError, TruthError, CalibrationError) as exc:
         bar.close()
         print(f"diagd: error: {exc}", file=sys.stderr)
         return 2

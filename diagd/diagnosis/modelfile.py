@@ -4,8 +4,9 @@
 format version, diagd version, preset, scaling, model/classifier settings, detector thresholds
 and filter constants, the SHA-256 of the DBC the model was trained for and of the ``.npz``, and
 (format 2) ``json_sha256``, the SHA-256 of the canonical JSON of all its other keys
-(:func:`canonical_json`), so an edited setting is caught like a corrupt array. The ``.npz`` is
-written with fixed zip timestamps so a rebuild from the same data is byte-identical.
+(:func:`canonical_json`), so an edited setting is caught like a corrupt array, and (format 3)
+``signals``, the signal map of the vehicle's DBC (null: engine.dbc's). The ``.npz`` is written
+with fixed zip timestamps so a rebuild from the same data is byte-identical.
 
 Nothing is used before it is checked (format 1 files, without ``json_sha256``, are checked the
 same way otherwise): the ``.json`` is at most 1 MiB and 32 levels deep, every number in it is
@@ -41,8 +42,8 @@ from diagd.resources import dbc_sha256, default_model_path
 from diagd.schema import CHANNELS, FAULTS
 
 FORMAT = "diagd-model"
-FORMAT_VERSION = 2  # written; format 1 (no json_sha256) is still read
-READ_VERSIONS = (1, 2)
+FORMAT_VERSION = 3  # written; 1 (no json_sha256) and 2 (no signal map) are still read
+READ_VERSIONS = (1, 2, 3)
 
 MAX_JSON_BYTES = 1 << 20
 MAX_JSON_DEPTH = 32
@@ -72,7 +73,7 @@ _HEX64 = re.compile(r"[0-9a-f]{64}")
 _STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
 _TOP_KEYS = set(
     "format format_version diagd_version preset dbc_sha256 npz_sha256 scaling model detector "  # noqa: SIM905
-    "classifier class_filter_x warmup_samples info".split()
+    "classifier class_filter_x warmup_samples info signals".split()
 )
 
 
@@ -97,9 +98,7 @@ def _paths(path: str | Path) -> tuple[Path, Path]:
 def canonical_json(meta: dict) -> str:
     """The text ``json_sha256`` hashes: every key but ``json_sha256``, sorted, no spaces."""
     body = {k: v for k, v in meta.items() if k != "json_sha256"}
-    return json.dumps(
-        body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
-    )
+    return json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
 def json_sha256(meta: dict) -> str:
@@ -142,6 +141,7 @@ def save_diagnoser(diag, path: str | Path, dbc_path: str | Path | None = None) -
         "class_filter_x": diag.class_filter_x,
         "warmup_samples": diag.warmup_samples,
         "info": diag.meta,
+        "signals": getattr(diag, "signals", None),  # the signal map; None: engine.dbc's
     }
     try:
         meta = json.loads(json.dumps(meta, allow_nan=False))  # plain JSON types, as loaded
@@ -196,10 +196,8 @@ def _read_json(js: Path) -> dict:
         text = raw.decode("utf-8")
         depth = _json_depth(text)
         if depth > MAX_JSON_DEPTH:
-            raise ModelFileError(
-                f"{js}: not a diagd model description (nested {depth} levels deep, "
-                f"at most {MAX_JSON_DEPTH})"
-            )
+            msg = f"nested {depth} levels deep, at most {MAX_JSON_DEPTH}"
+            raise ModelFileError(f"{js}: not a diagd model description ({msg})")
         meta = json.loads(text)
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         msg = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
@@ -246,9 +244,7 @@ def _choice(d: dict, key: str, path: str, choices: tuple) -> None:
 
 def _text(d: dict, key: str, path: str) -> None:
     if type(d[key]) is not str or len(d[key]) > 64:
-        raise _Bad(
-            f"{path}{key}", f"must be a string of at most 64 characters, got {_show(d[key])}"
-        )
+        raise _Bad(f"{path}{key}", f"must be a string of <= 64 characters, got {_show(d[key])}")
 
 
 def _numbers(d: dict, key: str, path: str, n: int, lo: float, hi: float, lo_open=False) -> list:
@@ -353,7 +349,9 @@ def _check_classifier(meta: dict) -> None:
 def _check_meta(meta: dict) -> None:
     """Every setting of a parsed model description: type, range, finiteness (raises _Bad)."""
     _finite_everywhere(meta, "")
-    required = _TOP_KEYS - {"classifier", "info"}
+    required = _TOP_KEYS - {"classifier", "info", "signals"}
+    if meta.get("signals") is not None and type(meta["signals"]) is not dict:
+        raise _Bad("signals", "must be the signal map (a table) or null (engine.dbc's)")
     if meta["format_version"] >= 2:
         required = required | {"json_sha256"}
     for k in sorted(required - meta.keys()):
@@ -559,7 +557,7 @@ def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = Non
     if meta["dbc_sha256"] != want:
         raise ModelFileError(
             f"{js}: made for another DBC (sha256 {str(meta.get('dbc_sha256'))[:12]}..., "
-            f"this one is {want[:12]}...); retrain with `diagd train`"
+            f"this one is {want[:12]}...): pass the model's DBC with --dbc, or retrain"
         )
     specs = _array_specs(meta)
     # no bigger than its arrays at most can be (stored, not compressed), plus zip overhead
@@ -585,6 +583,7 @@ def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = Non
             warmup_samples=int(meta["warmup_samples"]),
             preset=str(meta["preset"]),
             meta=meta.get("info") or {},
+            signals=meta.get("signals"),
         )
         compiled = [model.stack_.M, model.stack_.Gt]
         if clf is not None:

@@ -97,7 +97,7 @@ class Diagnoser:
     classifier : a fitted ``FaultClassifier`` or None (detection only: faults stay "none").
     class_filter_x : eq. 8 constant for the classifier outputs.
     warmup_samples : samples after a (re)start flagged ``warming_up``.
-    preset, meta : recorded in model files.
+    preset, meta, signals : recorded in model files (signals: the signal map, plain data).
     sample_time_s : the model's step, s (``meta["sample_time_s"]`` if given, else 0.02 s).
     max_gap_samples : up to this many missing samples are bridged; more restart the model.
     gap_step_tol, gap_hold_base, gap_hold_per : after a bridged gap of m samples across which an
@@ -122,6 +122,7 @@ class Diagnoser:
         warmup_samples: int = 50,
         preset: str = "custom",
         meta: dict | None = None,
+        signals: dict | None = None,
         sample_time_s: float | None = None,
         max_gap_samples: int = MAX_GAP_SAMPLES,
         gap_step_tol: float = 0.05,
@@ -135,6 +136,7 @@ class Diagnoser:
         self.warmup_samples = int(warmup_samples)
         self.preset = preset
         self.meta = dict(meta or {})
+        self.signals = signals  # the signal map (plain data) of the model's DBC; None: engine.dbc's
         st = sample_time_s if sample_time_s is not None else self.meta.get("sample_time_s")
         self.sample_time_s = float(st if st is not None else SAMPLE_TIME_S)
         if not (math.isfinite(self.sample_time_s) and self.sample_time_s > 0.0):

@@ -76,6 +76,8 @@ class DiagSession:
         clock: Callable[[], float] | None = None,
     ) -> None:
         self.decoder = decoder
+        # a decoder on a sampling grid (MappedDecoder) can complete several samples per frame
+        self._feed_all = getattr(decoder, "feed_all", None)
         self.diagnoser = diagnoser
         self.dtc = dtc
         self.events = events or EventLog()
@@ -138,6 +140,11 @@ class DiagSession:
                 self.events.set_origin(msg.timestamp)
             if self.clock is None:
                 self.tick(msg.timestamp)
+            if self._feed_all is not None:
+                verdict = None
+                for sample in self._feed_all(msg):
+                    verdict = self.on_sample(sample)
+                return verdict
             sample = self.decoder.feed(msg)
             if sample is None:
                 return None

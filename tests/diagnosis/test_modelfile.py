@@ -41,7 +41,8 @@ def _inputs(n=400, seed=0):
 
 def test_shipped_default_model_loads_with_metadata(shipped):
     meta = json.loads(default_model_path().with_suffix(".json").read_text())
-    assert meta["preset"] == "default" and meta["format_version"] == 2
+    assert meta["preset"] == "default" and meta["format_version"] == modelfile.FORMAT_VERSION == 3
+    assert meta["signals"] is None  # engine.dbc's map
     assert meta["json_sha256"] == modelfile.json_sha256(meta)
     assert shipped.preset == "default" and shipped.classifier is not None
     assert meta["detector"]["hi"] == list(shipped.detector.hi)
@@ -127,7 +128,7 @@ def test_inconsistent_metadata_is_one_clear_error(tmp_path):
 
 
 def _rehash(meta):
-    if meta.get("format_version") == 2:
+    if meta.get("format_version", 1) >= 2:
         try:
             meta["json_sha256"] = modelfile.json_sha256(meta)
         except ValueError:  # NaN/inf: no canonical form; the loader names the key instead
@@ -187,6 +188,22 @@ def test_format_1_file_loads_and_runs_like_format_2(shipped, tmp_path):
     _refused(p, "warmup_samples")
     _edit(p, lambda m: m.update(json_sha256="0" * 64, warmup_samples=150))  # v1 has none
     _refused(p, "json_sha256", "unknown key")
+
+
+def test_format_2_file_without_signal_map_loads_like_format_3(shipped, tmp_path):
+    p = _copy(tmp_path)
+
+    def to_v2(m):
+        m["format_version"] = 2
+        del m["signals"]
+
+    _edit(p, to_v2)
+    old = load_diagnoser(p)
+    x = _inputs()
+    np.testing.assert_array_equal(old.run(x).residuals, shipped.run(x).residuals)
+    assert old.signals is None
+    _edit(p, lambda m: m.update(signals=[1, 2]))
+    _refused(p, "signals", "signal map")
 
 
 @pytest.mark.parametrize(
