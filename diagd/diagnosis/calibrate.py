@@ -31,6 +31,7 @@ BASE_QUANTILES = (0.98, 0.95, 0.9)
 EPISODE_GAP = 25  # samples (0.5 s at 20 ms): exceedances closer than this are one episode
 N_BOOT = 500
 MAX_SHAPE = 0.0  # GPD shape cap: exponential at most (see gpd_pwm)
+MIN_SHAPE = -0.2  # GPD shape floor: about one standard error of xi from 25-60 peaks below 0
 SIDES = ("speed hi", "speed lo", "pressure hi", "pressure lo", "temperature hi",
          "temperature lo", "combined")  # fmt: skip
 
@@ -114,11 +115,15 @@ def gpd_pwm(excess: np.ndarray) -> tuple[float, float]:
         return 0.0, max(a0, 1e-12)  # degenerate sample: exponential tail
     k = a0 / d - 2.0  # Hosking's k = -xi
     xi, sigma = float(-k), float(2.0 * a0 * a1 / d)
-    if xi > MAX_SHAPE:
+    if xi > MAX_SHAPE or xi < MIN_SHAPE:
         # A heavy tail estimated from a few dozen peaks is the sample's noise: the filtered
-        # residual of a model over a bounded operating range has a light or bounded tail.
-        # Refit the scale with the shape held at the cap (the first moment: sigma = mean (1-xi)).
-        xi, sigma = MAX_SHAPE, a0 * (1.0 - MAX_SHAPE)
+        # residual of a model over a bounded operating range has a light or bounded tail. A
+        # strongly bounded one is noise too, and a dangerous one: it puts the threshold at the
+        # largest peak seen (measured: xi = -0.74 from 26 peaks of 10 minutes, threshold 0.0142,
+        # then 0.0167 reached in a 20-minute healthy run). Refit the scale with the shape held
+        # at the bound (the first moment: sigma = mean (1 - xi)).
+        xi = MAX_SHAPE if xi > MAX_SHAPE else MIN_SHAPE
+        sigma = a0 * (1.0 - xi)
     return xi, sigma
 
 
