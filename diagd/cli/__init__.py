@@ -17,7 +17,7 @@ from diagd.errors import DiagdError
 
 # Subcommand modules, in the order --help lists them.
 SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor", "config",
-               "fleet", "fleet-report")  # fmt: skip
+               "fleet", "fleet-report", "signals")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
