@@ -348,27 +348,9 @@ class MappedDecoder:
                 "length", fid, t,
                 f"{plan.name} has {n} data bytes (dlc {dlc}), the DBC says {plan.length}",
             )  # fmt: skip
-        crc = plan.crc
-        if crc is not None:
-            if crc.kind == "xor8":
-                x = 0
-                for j, b in enumerate(data):
-                    if j != plan.xor_byte:
-                        x ^= b
-                if x != data[plan.xor_byte]:
-                    return self._count(
-                        "crc", fid, t,
-                        f"{plan.name} XOR checksum 0x{data[plan.xor_byte]:02X}, expected 0x{x:02X}",
-                    )  # fmt: skip
-            else:
-                did = crc.data_id_for(data[1] & 0x0F)
-                want = profile2_crc(data, did)
-                if want != data[0]:
-                    return self._count(
-                        "crc", fid, t,
-                        f"{plan.name} E2E CRC 0x{data[0]:02X}, expected 0x{want:02X} "
-                        f"(data ID 0x{did:02X})",
-                    )  # fmt: skip
+        problem = checksum_problem(plan, data)
+        if problem is not None:
+            return self._count("crc", fid, t, problem)
         try:
             decoded = plan.message.decode(data, decode_choices=False, scaling=True)
         except Exception as exc:
@@ -482,6 +464,29 @@ class MappedDecoder:
         return _arrays(samples), self.stats
 
 
+def checksum_problem(plan: MessagePlan, data: bytes) -> str | None:
+    """What is wrong with a frame's CRC or checksum (one line), or None when it checks out (or
+    the map configures none)."""
+    crc = plan.crc
+    if crc is None:
+        return None
+    if crc.kind == "xor8":
+        pos = plan.xor_byte
+        assert pos is not None
+        x = 0
+        for j, b in enumerate(data):
+            if j != pos:
+                x ^= b
+        if x != data[pos]:
+            return f"{plan.name} XOR checksum 0x{data[pos]:02X}, expected 0x{x:02X}"
+        return None
+    did = crc.data_id_for(data[1] & 0x0F)
+    want = profile2_crc(data, did)
+    if want != data[0]:
+        return f"{plan.name} E2E CRC 0x{data[0]:02X}, expected 0x{want:02X} (data ID 0x{did:02X})"
+    return None
+
+
 def _arrays(samples: list[tuple[Sample, int]]) -> SampleArrays:
     n = len(samples)
     cols = {name: np.empty(n, dtype=dt) for name, dt in SAMPLE_DTYPES.items()}
@@ -493,4 +498,6 @@ def _arrays(samples: list[tuple[Sample, int]]) -> SampleArrays:
     return SampleArrays(**cols)
 
 
-__all__ = ["ALL_ROLES", "MappedDecoder", "MessagePlan", "RoleRead", "SAMPLE_ROLES"]
+__all__ = [
+    "ALL_ROLES", "MappedDecoder", "MessagePlan", "RoleRead", "SAMPLE_ROLES", "checksum_problem",
+]  # fmt: skip

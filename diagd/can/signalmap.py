@@ -43,6 +43,17 @@ DEFAULT_TX = {"dtc_id": 0x6F0, "residuals_id": 0x6F1, "status_id": 0x6F2}
 DEFAULT_UDS = {"physical_rx": 0x7E1, "physical_tx": 0x7E9, "functional_rx": 0x7DF}
 
 
+# diagd's own messages as engine.dbc declares them, by [tx]/[uds] key: no collision
+DIAGD_OWN: dict[str, str] = {
+    "dtc_id": "DIAG_DTC",
+    "residuals_id": "DIAG_Residuals",
+    "status_id": "DIAG_Status",
+    "physical_rx": "UDS_PhysicalRequest",
+    "physical_tx": "UDS_Response",
+    "functional_rx": "UDS_FunctionalRequest",
+}
+
+
 class SignalMapError(DiagdError):
     """A signal map that cannot be read or does not fit its DBC; the message names the key."""
 
@@ -381,22 +392,11 @@ def check_against(smap: SignalMap, db) -> None:
     ids = {m.frame_id: m.name for m in db.messages if not m.is_extended_frame}
     for sect, table in (("tx", smap.tx), ("uds", smap.uds)):
         for k, v in table.items():
-            if v in ids and ids[v] not in _DIAGD_OWN.get(k, ()):
+            if v in ids and ids[v] != DIAGD_OWN.get(k):
                 raise SignalMapError(
                     f"{src}: {sect}.{k} = 0x{v:03X} is the vehicle's message {ids[v]}: "
                     f"move it in [{sect}] {k} = ..."
                 )
-
-
-# engine.dbc declares diagd's own frames; an ID of them is no collision
-_DIAGD_OWN: dict[str, tuple[str, ...]] = {
-    "dtc_id": ("DIAG_DTC",),
-    "residuals_id": ("DIAG_Residuals",),
-    "status_id": ("DIAG_Status",),
-    "physical_rx": ("UDS_PhysicalRequest",),
-    "physical_tx": ("UDS_Response",),
-    "functional_rx": ("UDS_FunctionalRequest",),
-}
 
 
 def to_toml(smap: SignalMap) -> str:
@@ -442,6 +442,7 @@ def _inline(d: Mapping[str, Any]) -> str:
 
 __all__ = [
     "CrcSpec",
+    "DIAGD_OWN",
     "INPUT_ROLES",
     "MessageChecks",
     "OUTPUT_ROLES",

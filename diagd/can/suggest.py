@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from diagd.can.signalmap import (
     DEFAULT_TX,
     DEFAULT_UDS,
+    DIAGD_OWN,
     INPUT_ROLES,
     OUTPUT_ROLES,
     REQUIRED_ROLES,
@@ -194,10 +195,6 @@ ROLE_SPECS: dict[str, RoleSpec] = {
 }
 
 # engine.dbc declares diagd's own frames; their IDs are no collision (as signalmap checks)
-DIAGD_OWN: dict[str, str] = {"dtc_id": "DIAG_DTC", "residuals_id": "DIAG_Residuals",
-                             "status_id": "DIAG_Status", "physical_rx": "UDS_PhysicalRequest",
-                             "physical_tx": "UDS_Response",
-                             "functional_rx": "UDS_FunctionalRequest"}  # fmt: skip
 
 
 def tokens(text: str | None) -> list[str]:

@@ -32,11 +32,11 @@ TX_MESSAGES: dict[str, str] = {
 
 def tx_ids(db=None, moved: Mapping[str, int] | None = None) -> dict[str, int]:
     """``[tx]`` key -> frame ID: ``moved`` (the signal map's / command line's) over the DBC's."""
-    own = _own_messages(db)
+    own = own_messages(db)
     return {k: int((moved or {}).get(k, own[k].frame_id)) for k in TX_MESSAGES}
 
 
-def _own_messages(db) -> dict:
+def own_messages(db) -> dict:
     """The DIAG_* messages: from ``db`` where it declares them, else from diagd's engine.dbc
     (a vehicle's DBC does not know diagd's frames)."""
     names = {m.name for m in db.messages} if db is not None else set()
@@ -49,7 +49,7 @@ class TxEncoder:
     """Encodes diagd's frames; ``ids`` moves them (``[tx]`` of the signal map)."""
 
     def __init__(self, db=None, ids: Mapping[str, int] | None = None) -> None:
-        own = _own_messages(db)
+        own = own_messages(db)
         moved = tx_ids(db, ids)
         self._ids = moved
         self._msgs = {moved[k]: own[k] for k in TX_MESSAGES}

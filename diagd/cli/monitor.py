@@ -71,7 +71,8 @@ def _err(msg: str) -> int:
 
 
 def load_thresholds(model_path: Path | None, dbc_path: Path | None):
-    """Thresholds of a model file: (Thresholds, None), or (None, reason) when unavailable."""
+    """Thresholds of a model file and its signal map (plain data, None: engine.dbc's):
+    (Thresholds, None, signals), or (None, reason, None) when unavailable."""
     from diagd.diagnosis.modelfile import ModelFileError
     from diagd.diagnosis.pipeline import Diagnoser
     from diagd.views.monitor import Thresholds
@@ -79,10 +80,10 @@ def load_thresholds(model_path: Path | None, dbc_path: Path | None):
     try:
         diag = Diagnoser.from_file(model_path, dbc_path=dbc_path)
     except ModelFileError as exc:
-        return None, str(exc)
+        return None, str(exc), None
     name = str(model_path) if model_path is not None else "the shipped model"
     spans = diag.model.scaling_.y_span
-    return Thresholds.from_detector(diag.detector, source=name, spans=spans), None
+    return Thresholds.from_detector(diag.detector, source=name, spans=spans), None, diag.signals
 
 
 def watch(
@@ -157,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
         db = load_database(args.dbc)
     except DbcError as exc:
         return _err(str(exc))
-    thresholds, why = load_thresholds(args.model, args.dbc)
+    thresholds, why, stored_map = load_thresholds(args.model, args.dbc)
     if thresholds is None and args.model is not None:
         return _err(why)
     try:
@@ -172,7 +173,15 @@ def run(args: argparse.Namespace) -> int:
     duration = (
         args.duration if args.duration is not None else (ONCE_DEFAULT_S if args.once else None)
     )
-    monitor = BusMonitor(db, thresholds, bus=describe(cfg), now_s=time.time())
+    from diagd.can.signalmap import SignalMapError
+    from diagd.can.sources import signal_map_of
+
+    try:  # the model's signal map: a vehicle's messages and diagd's moved IDs
+        smap = signal_map_of(stored_map)
+        monitor = BusMonitor(db, thresholds, bus=describe(cfg), now_s=time.time(), signals=smap)
+    except (SignalMapError, DbcError) as exc:
+        bus.shutdown()
+        return _err(str(exc))
     monitor.state.no_thresholds_why = why or ""
     stop = threading.Event()
 

@@ -27,9 +27,13 @@ from diagd.can.dbc import (
     STATUS_ID,
     e2e_profiles,
 )
+from diagd.can.mapped import MappedDecoder
+from diagd.can.signalmap import SignalMap
+from diagd.can.sources import is_paired_layout
+from diagd.can.txframes import own_messages, tx_ids
 from diagd.dtc.status import Status
 from diagd.dtc.table import DEFAULT_TABLE, decode_dtc
-from diagd.schema import RESIDUAL_UNITS
+from diagd.schema import RESIDUAL_UNITS, SIGNAL_OF_FIELD
 from diagd.views.status_text import status_short
 
 RESIDUAL_NAMES = ("speed", "pressure", "temperature")
@@ -118,14 +122,34 @@ class MonitorState:
 class BusMonitor:
     """Decodes frames into a `MonitorState` (river style: `feed` updates it in place)."""
 
-    def __init__(self, db, thresholds: Thresholds | None = None, bus: str = "", now_s=0.0):
+    def __init__(
+        self,
+        db,
+        thresholds: Thresholds | None = None,
+        bus: str = "",
+        now_s=0.0,
+        signals: SignalMap | None = None,
+    ):
+        """``signals``: the model's signal map (None: engine.dbc's). A vehicle's map: its
+        messages are checked and sampled as the daemon does (MappedDecoder), and diagd's
+        frames are looked for on the map's [tx] IDs."""
         self.db = db
         self._msgs = {}
-        for fid in (AIRPATH_ID, ACTUATION_ID, DTC_ID, RESIDUALS_ID, STATUS_ID):
-            try:
-                self._msgs[fid] = db.get_message_by_frame_id(fid)
-            except KeyError:
-                pass  # an older DBC without the DIAG frames: those IDs count as other
+        self._mapped: MappedDecoder | None = None
+        if signals is not None and not is_paired_layout(signals):
+            self._mapped = MappedDecoder(db, signals)
+        else:
+            for fid in (AIRPATH_ID, ACTUATION_ID):
+                try:
+                    self._msgs[fid] = db.get_message_by_frame_id(fid)
+                except KeyError:
+                    pass  # a DBC without the ECM frames: those IDs count as other
+        own = own_messages(db)
+        ids = tx_ids(db, signals.tx if signals is not None else None)
+        self._kind = {ids["dtc_id"]: DTC_ID, ids["residuals_id"]: RESIDUALS_ID}
+        self._kind[ids["status_id"]] = STATUS_ID
+        for key, fid in ids.items():
+            self._msgs[fid] = own[key]
         self._e2e = e2e_profiles(db)
         self.state = MonitorState(bus=bus, thresholds=thresholds, started_s=now_s)
 
@@ -149,6 +173,9 @@ class BusMonitor:
             st.other_frames += 1
             return
         fid = msg.arbitration_id
+        if self._mapped is not None and self._mapped.consumes(fid, msg.is_extended_id):
+            self._feed_mapped(msg, now_s)
+            return
         m = None if msg.is_extended_id else self._msgs.get(fid)
         if m is None:
             st.other_frames += 1
@@ -167,20 +194,37 @@ class BusMonitor:
             self._bad(fid, f"{m.name}: cannot decode ({exc})")
             return
         st.frames[fid] += 1
-        if fid in (AIRPATH_ID, ACTUATION_ID):
+        if self._mapped is None and fid in (AIRPATH_ID, ACTUATION_ID):
             for name, v in values.items():
                 if name not in ("CRC", "AliveCounter"):
                     st.signals[name] = float(v)
             if fid == AIRPATH_ID:
                 st.counter = int(values["AliveCounter"])
             st.signals_s = now_s
-        elif fid == RESIDUALS_ID:
+            return
+        kind = self._kind.get(fid)
+        if kind == RESIDUALS_ID:
             self._residuals(values, now_s)
-        elif fid == DTC_ID:
+        elif kind == DTC_ID:
             self._dtc(values, now_s)
-        elif fid == STATUS_ID:
+        elif kind == STATUS_ID:
             st.status = {k: (str(v) if k == "DaemonState" else int(v)) for k, v in values.items()}
             st.status_s = now_s
+
+    def _feed_mapped(self, msg: can.Message, now_s: float) -> None:
+        dec = self._mapped
+        assert dec is not None
+        before = dec.stats_.rejected
+        samples = dec.feed_all(msg)
+        if dec.stats_.rejected > before and dec.last_rejection is not None:
+            self._bad(msg.arbitration_id, dec.last_rejection.detail)
+            return
+        self.state.frames[msg.arbitration_id] += 1
+        for s in samples:  # shown under engine.dbc's names, in the roles' units
+            for fname, sig in SIGNAL_OF_FIELD.items():
+                self.state.signals[sig] = float(getattr(s, fname))
+            self.state.counter = s.counter
+            self.state.signals_s = now_s
 
     def _residuals(self, values, now_s: float) -> None:
         st = self.state
