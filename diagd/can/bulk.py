@@ -19,7 +19,14 @@ from diagd.can.arrays import FrameArrays, SampleArrays, frame_arrays, slice_fram
 from diagd.can.checks import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE, DecoderStats
 from diagd.can.decoder import FrameDecoder
 from diagd.can.logerrors import SHOWN_BAD_LINES, LogStats, OnBad, report_bad
-from diagd.can.logs import candump_parsed, check_source, is_candump, python_can_messages, sources_of
+from diagd.can.logs import (
+    candump_parsed,
+    check_source,
+    is_candump,
+    iter_log_frames,
+    python_can_messages,
+    sources_of,
+)
 from diagd.can.mapped import MappedDecoder
 
 _ZERO16 = "0" * 16
@@ -189,6 +196,12 @@ def read_samples(
     """
     dec = decoder if decoder is not None else FrameDecoder(db, limits=limits)
     log_stats = LogStats()
+    if isinstance(dec, MappedDecoder):  # frame by frame: CAN FD payloads (> 8 bytes) kept whole
+        got = []
+        for src in sources_of(paths):
+            for msg in iter_log_frames(src, on_bad=on_bad, strict=strict, stats=log_stats):
+                got += dec.feed_all(msg)
+        return SampleArrays.from_samples(got), ReadStats(log=log_stats, decoder=dec.stats)
     parts = list(
         iter_sample_arrays(paths, decoder=dec, on_bad=on_bad, strict=strict, stats=log_stats)
     )

@@ -221,6 +221,8 @@ def run(args: argparse.Namespace) -> int:
     }
     for ev in s["events"]:
         ev["start_s"] = ev["start"] * SAMPLE_TIME_S  # engine time since the first sample
+    if diag.meta.get("detectability"):
+        s["detectability"] = diag.meta["detectability"]
     warning = truth_mismatch(s, len(arrays), len(read_truth(args.truth)[0]))
     if warning:
         s["warning"] = warning
@@ -244,7 +246,27 @@ def run(args: argparse.Namespace) -> int:
         )
         for ev in s["events"]:
             print(f"  {ev['fault']:<13s} starts at t={ev['start_s']:.2f} s")
+        for line in detectability_lines(s.get("detectability")):
+            print(line)
     return 0
+
+
+def detectability_lines(det: dict | None) -> list[str]:
+    """The model file's detectability estimate (``diagd train`` made it), as printed lines."""
+    if not det:
+        return []
+    out = [
+        "detectability (sensor faults injected into held-out healthy data, from the model file):"
+    ]
+    for ch in det["channels"]:
+        m, d = ch["min_fault"], ch.get("delay_s")
+        out.append(
+            f"  {ch['channel']:<12} smallest fault detected "
+            + ("none up to 20 %" if m is None else f"{m:.0%}")
+            + ("" if m is None or d is None else f" after {d:.2f} s (median)")
+            + f", healthy p99 at {ch['p99'] / ch['threshold']:.0%} of its threshold"
+        )
+    return out
 
 
 def truth_mismatch(s: dict, n_samples: int, n_truth: int) -> str | None:

@@ -97,7 +97,13 @@ def run(args: argparse.Namespace) -> int:
     from diagd.can.dbc import DbcError, load_database
     from diagd.can.logerrors import LogError
     from diagd.can.signalmap import SignalMapError, default_signal_map, load_signal_map
-    from diagd.cli.evaluate import TruthError, align_truth, load_log, read_truth
+    from diagd.cli.evaluate import (
+        TruthError,
+        align_truth,
+        detectability_lines,
+        load_log,
+        read_truth,
+    )
     from diagd.diagnosis.calibrate import CalibrationError
     from diagd.diagnosis.train import coverage_gaps, describe_config, train_diagnoser
 
@@ -195,16 +201,8 @@ def run(args: argparse.Namespace) -> int:
                 f"  {f.side:<15} {f.threshold:.4f} ({f.low:.4f}..{f.high:.4f}), "
                 f"{f.peaks} episodes above {f.base:.4f}"
             )
-    det = diag.meta.get("detectability")
-    if det:
-        print("detectability (sensor faults injected into held-out healthy data):")
-        for ch in det["channels"]:
-            m = ch["min_fault"]
-            print(
-                f"  {ch['channel']:<12} smallest fault detected "
-                + ("none up to 20 %" if m is None else f"{m:.0%}")
-                + f", healthy p99 at {ch['p99'] / ch['threshold']:.0%} of its threshold"
-            )
+    for line in detectability_lines(diag.meta.get("detectability"), where=""):
+        print(line)
     for w in rep.warnings + ([] if not coverage_warning else [coverage_warning]):
         print(f"diagd: warning: {w}", file=sys.stderr)
     return 0
@@ -230,7 +228,7 @@ def _detectability(diag, healthy) -> dict | None:
         "magnitudes": list(rep.magnitudes),
         "channels": [
             {"channel": c.channel, "p99": c.p99, "threshold": c.threshold, "side": c.side,
-             "min_fault": c.min_fault}
+             "min_fault": c.min_fault, "delay_s": c.delay_s}
             for c in rep.channels
         ],
     }  # fmt: skip

@@ -13,6 +13,8 @@ takes them with the running model and detector settings and reports per residual
   ``magnitudes`` (measured value x (1 + m), from the end of the warm-up on) that the detector
   would report in at least half of the samples (``alarms`` of `diagd.diagnosis.detect`:
   any channel outside its band or the combined residual above its threshold); None if none is.
+- ``delay_s``: at ``min_fault``, the median over the stretches of the time from the fault's
+  start (the end of the warm-up) to the first alarm.
 
 Method: the samples are cut into stretches without a gap (time step within half a sample of
 ``sample_time_s`` and, where samples carry one, the alive counter + 1), each diagnosed as the
@@ -103,6 +105,7 @@ class ChannelDetectability:
     threshold: float  # that side's threshold
     side: str  # "hi" (above zero) or "lo" (below)
     min_fault: float | None  # smallest detected multiplicative sensor fault, None: none
+    delay_s: float | None = None  # median time to the first alarm at min_fault, s
 
     @property
     def margin(self) -> float:
@@ -200,6 +203,7 @@ def estimate_detectability(
         )
     e = np.concatenate(healthy)
     s = np.concatenate(shift)
+    bounds = np.cumsum([len(x) for x in healthy])[:-1]  # where each stretch starts in e
     hi, lo = np.asarray(detector.hi, dtype=float), np.asarray(detector.lo, dtype=float)
     p_hi = np.quantile(np.maximum(e, 0.0), 0.99, axis=0)
     p_lo = np.quantile(np.maximum(-e, 0.0), 0.99, axis=0)
@@ -208,12 +212,15 @@ def estimate_detectability(
         if cancelled is not None and cancelled():
             raise Cancelled
         use_hi = p_hi[c] / hi[c] >= p_lo[c] / lo[c]
-        found = None
+        found, delay = None, None
         for m in mags:
             ef = e.copy()
             ef[:, c] += m * s[:, c]
-            if alarms(detector, ef, combined_residual(ef)).mean() >= DETECTED_FRACTION:
+            al = alarms(detector, ef, combined_residual(ef))
+            if al.mean() >= DETECTED_FRACTION:
                 found = m
+                firsts = [int(np.argmax(part)) for part in np.split(al, bounds) if part.any()]
+                delay = float(np.median(firsts)) * sample_time_s if firsts else None
                 break
         out.append(
             ChannelDetectability(
@@ -222,6 +229,7 @@ def estimate_detectability(
                 threshold=float(hi[c] if use_hi else lo[c]),
                 side="hi" if use_hi else "lo",
                 min_fault=found,
+                delay_s=delay,
             )
         )
     return DetectabilityReport(n, len(healthy), mags, tuple(out))

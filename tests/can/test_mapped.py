@@ -198,3 +198,21 @@ def test_monitor_shows_a_vehicles_signals_and_diagds_moved_frames(frames):
     assert st.bad_frames == 0 and st.signals["EngineSpeed"] > 500
     assert 10 < st.signals["ManifoldPressure"] < 110
     assert 0x033600 in st.dtcs
+
+
+def test_can_fd_and_extended_ids_read_as_the_dbc_declares_them_from_a_log(tmp_path):
+    """A 12-byte CAN FD message and an extended (29-bit) one in the map: read from a recorded
+    log frame by frame, whole (the batch arrays hold 8 bytes: not used for such maps)."""
+    from diagd.can.bulk import read_samples
+    from tests.virtual_ecu.test_vehicle_frames import _fd_vehicle
+    from virtual_ecu.record import record
+    from virtual_ecu.scenario import Scenario
+
+    smap, _, dbc = _fd_vehicle(tmp_path)
+    record(Scenario(name="fd", samples=250, seed=1), tmp_path / "fd.log",
+           vehicle=vehicle.VehicleEncoder(smap, load_database(dbc)))  # fmt: skip
+    dec = MappedDecoder(load_database(dbc), smap)
+    arrays, stats = read_samples([str(tmp_path / "fd.log")], decoder=dec)
+    assert stats.decoder.rejected == 0 and dec.used["Ambient"] == dec.seen["Ambient"] == 50
+    assert dec.used["CCVS"] == 50 and len(arrays) >= 240
+    assert dec.consumes(0x18FEF100, True) and not dec.consumes(0x18FEF100, False)
