@@ -251,13 +251,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def detectability_lines(det: dict | None) -> list[str]:
+def detectability_lines(det: dict | None, where: str = ", from the model file") -> list[str]:
     """The model file's detectability estimate (``diagd train`` made it), as printed lines."""
     if not det:
         return []
-    out = [
-        "detectability (sensor faults injected into held-out healthy data, from the model file):"
-    ]
+    out = [f"detectability (sensor faults injected into held-out healthy data{where}):"]
     for ch in det["channels"]:
         m, d = ch["min_fault"], ch.get("delay_s")
         out.append(

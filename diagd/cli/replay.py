@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
 
     parts = build_components(args, store_default=False)
     spans = parts["diagnoser"].model.scaling_.y_span
-    trace = TraceWriter(args.trace, spans=spans) if args.trace else None
+    grid = getattr(parts["decoder"], "sample_time_s", None)  # a vehicle map's sampling grid
+    trace = TraceWriter(args.trace, spans=spans, grid_s=grid) if args.trace else None
     events = EventLog(args.events)
     session = make_session(parts, events)
 

@@ -30,9 +30,13 @@ class TraceError(DiagdError):
 
 class TraceWriter:
     """Writes trace rows. ``spans``: the model's output spans (rpm, kPa, K per scaled unit),
-    for the physical residual columns (NaN without them)."""
+    for the physical residual columns (NaN without them). ``grid_s``: the sampling grid of a
+    vehicle's signal map (s); ``sample`` then counts grid steps from each cycle's first sample,
+    missing steps included, so it lines up with a truth CSV in the same period."""
 
-    def __init__(self, path: str | Path, spans: Sequence[float] | None = None) -> None:
+    def __init__(
+        self, path: str | Path, spans: Sequence[float] | None = None, grid_s: float | None = None
+    ) -> None:
         if str(path) == "-":
             self._fh: IO[str] | None = sys.stdout
             self._own = False
@@ -49,12 +53,16 @@ class TraceWriter:
         self._spans = tuple(float(v) for v in spans) if spans is not None else (np.nan,) * 3
         self.origin_s: float | None = None
         self.rows = 0
+        self._grid_s = grid_s
+        self._grid: tuple[int, float] | None = None  # (sample number, time) of the cycle start
+        self._last_sample = -1
         self.broken = False
         self._put(",".join(TRACE_HEADER) + "\n")
 
     def set_origin(self, t: float) -> None:
         """Frame time (s) ``elapsed_s`` counts from: the first frame of the cycle."""
         self.origin_s = float(t)
+        self._grid = None  # a new cycle: the grid starts afresh at its first sample
 
     def _put(self, text: str) -> None:
         if self._fh is None:
@@ -71,8 +79,14 @@ class TraceWriter:
         t = sample.time_s
         if self.origin_s is None:
             self.origin_s = t
+        k = self.rows
+        if self._grid_s is not None:
+            if self._grid is None:
+                self._grid = (self._last_sample + 1, t)
+            k = self._grid[0] + round((t - self._grid[1]) / self._grid_s)
+            self._last_sample = k
         self._put(
-            f"{self.rows},{t:.6f},{rs:.6g},{rp:.6g},{rt:.6g},{v.combined:.6g},"
+            f"{k},{t:.6f},{rs:.6g},{rp:.6g},{rt:.6g},{v.combined:.6g},"
             f"{int(v.detected)},{v.fault},{v.confidence:.4f},"
             f"{t - self.origin_s:.6f},{rs * ks:.6g},{rp * kp:.6g},{rt * kt:.6g}\n"
         )

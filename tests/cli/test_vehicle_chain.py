@@ -252,3 +252,22 @@ def test_live_daemon_on_the_virtual_bus_speaks_the_moved_ids(vehicle, tmp_path):
     assert confirmed == {"P0336"}
     assert "P0336" in answers["dtcs"] and answers["dtcs"] <= {"P0336", "U0100"}  # U0100: a race
     assert not [r for r in recs if r["event"] == "bad_frames"]
+
+
+def test_trace_counts_grid_steps_across_missing_samples(vehicle, capsys, tmp_path):
+    """EngineAir silent for 0.5 s: those grid steps are missing, and the trace's ``sample``
+    still counts grid steps, so it lines up with the truth CSV row for row."""
+    lines = (vehicle / "run.log").read_text().splitlines()
+    t0 = float(lines[0][1:18])
+    keep = [ln for ln in lines if not (" 6F0#" in ln and 30.0 <= float(ln[1:18]) - t0 < 30.5)]
+    (tmp_path / "gap.log").write_text("\n".join(keep) + "\n")
+    trace = tmp_path / "t.csv"
+    rc, out, err = _replay_json(
+        capsys, "--dbc", DBC, "--model", vehicle / "veh", tmp_path / "gap.log", "--trace", trace
+    )
+    assert rc == 0, err
+    rows = [r.split(",") for r in trace.read_text().splitlines()[1:]]
+    samples = [int(r[0]) for r in rows]
+    times = [float(r[1]) for r in rows]
+    assert len(rows) < 6000 - 20 and samples[-1] == 5999  # steps missing, numbering kept
+    assert all(k == round((t - times[0]) / 0.02) for k, t in zip(samples, times, strict=True))
