@@ -83,7 +83,7 @@ def build_session(model: str | Path | None = None, dbc: str | Path | None = None
     """(session, dtc manager, diagnoser) for one log, as ``diagd replay`` builds them: DTCs in
     memory only, nothing transmitted."""
     from diagd.can.dbc import load_database
-    from diagd.can.decoder import FrameDecoder
+    from diagd.can.sources import decoder_for, signal_map_of
     from diagd.diagnosis.pipeline import Diagnoser
     from diagd.dtc.manager import DtcManager
     from diagd.runtime.events import EventLog
@@ -94,7 +94,7 @@ def build_session(model: str | Path | None = None, dbc: str | Path | None = None
     # Any, as diagd.cli.live.make_session passes them: the session's ports are narrower
     # protocols than these classes' own signatures spell out
     dtc: Any = DtcManager(store=None)
-    decoder: Any = FrameDecoder(db)
+    decoder: Any = decoder_for(db, signal_map_of(diagnoser.signals))  # a vehicle's map too
     session = DiagSession(decoder=decoder, diagnoser=diagnoser, dtc=dtc, events=EventLog())
     return session, dtc, diagnoser
 
@@ -117,6 +117,7 @@ def diagnose_log(
     from diagd.dtc.status import STATUS_REPORTED
     from diagd.fleet.minutes import MinuteStats
     from diagd.runtime.bulk_replay import replay_batch
+    from diagd.runtime.replay import replay
 
     t_start = time.perf_counter()
     shown = name or os.fspath(path)
@@ -141,9 +142,10 @@ def diagnose_log(
 
     session.events.subscribe(on_event)
     dtc.start_operation_cycle()
-    summary = replay_batch([os.fspath(path)], session, trace=sink, strict=strict)  # type: ignore[arg-type]
+    run = replay_batch if session.decoder.bulk_replay else replay  # a vehicle map: streamed
+    summary = run([os.fspath(path)], session, trace=sink, strict=strict)  # type: ignore[arg-type]
     sink.close()
-    _check(summary, shown)
+    _check(summary, shown, session.decoder)
     dec = summary.decoder
     res = LogResult(
         path=shown,
@@ -169,7 +171,7 @@ def diagnose_log(
     return res
 
 
-def _check(summary: Any, shown: str) -> None:
+def _check(summary: Any, shown: str, decoder: Any = None) -> None:
     """NotDiagnosable where ``diagd replay`` says the input cannot be diagnosed."""
     fs = summary.per_file[0]
     if fs.frames == 0 and fs.bad_lines:
@@ -186,6 +188,9 @@ def _check(summary: Any, shown: str) -> None:
         held = f"{summary.frames} frames with IDs " + ", ".join(f"0x{i:X}" for i, _ in top)
         if len(summary.frame_ids) > len(top):
             held += f" and {len(summary.frame_ids) - len(top)} more"
+    why = getattr(decoder, "why_no_samples", lambda: None)()
+    if why is not None:  # a vehicle's map names the message or signal that is missing
+        raise NotDiagnosable(f"{shown}: no complete engine sample: {why}")
     from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 
     want = f"0x{AIRPATH_ID:03X} and 0x{ACTUATION_ID:03X}"

@@ -271,3 +271,11 @@ def test_trace_counts_grid_steps_across_missing_samples(vehicle, capsys, tmp_pat
     times = [float(r[1]) for r in rows]
     assert len(rows) < 6000 - 20 and samples[-1] == 5999  # steps missing, numbering kept
     assert all(k == round((t - times[0]) / 0.02) for k, t in zip(samples, times, strict=True))
+
+
+def test_fleet_diagnoses_a_vehicle_log_with_its_model(vehicle):
+    from diagd.fleet.diagnose import diagnose_log
+
+    res = diagnose_log(vehicle / "run.log", model=vehicle / "veh", dbc=DBC)
+    assert {d["code"] for d in res.dtcs} == FIVE and res.samples == 6000 and res.rejected == 0
+    assert res.minutes  # the per-minute residual rows of the Parquet table
