@@ -42,9 +42,10 @@ from pathlib import Path
 import can
 import cantools
 
+from diagd.can.dbc import load_database
 from diagd.can.e2e import profile2_crc
 from diagd.can.signalmap import SignalMap, load_signal_map
-from diagd.errors import DbcError, DiagdError
+from diagd.errors import DiagdError
 from virtual_ecu.engine import Engine
 from virtual_ecu.frames import ACTUATION_OFFSET_S, DEFAULT_CHANNEL, DEFAULT_START_TIME
 from virtual_ecu.mvem import SET_A, Params
@@ -65,15 +66,7 @@ def load_vehicle(
 ) -> tuple[SignalMap, cantools.database.can.Database]:
     """Read a signal map and its DBC and check that they fit; SignalMapError or DbcError."""
     smap = load_signal_map(signals_path)
-    p = Path(dbc_path)
-    if not p.is_file():
-        raise DbcError(f"DBC file not found: {p}")
-    try:
-        db = cantools.database.load_file(str(p), strict=True)
-    except Exception as exc:  # cantools raises several parser exception types
-        raise DbcError(f"cannot parse DBC file {p}: {str(exc).splitlines()[0]}") from None
-    if not isinstance(db, cantools.database.can.Database):
-        raise DbcError(f"{p} is not a CAN database")
+    db = load_database(Path(dbc_path))  # a vehicle's DBC as it comes: lenient, with a warning
     smap.check_against(db)
     return smap, db
 
