@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import os
 import socket
-from typing import Any
-
-import can
-import can.util
+from typing import TYPE_CHECKING, Any
 
 from diagd.errors import DiagdError
+
+if TYPE_CHECKING:
+    import can
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "vcan0"
@@ -35,6 +35,8 @@ class BusOpenError(DiagdError):
 
 def _configured_interface() -> bool:
     """True when the environment or a python-can config file names an interface."""
+    import can.util
+
     sources = [can.rc, can.util.load_environment_config()]
     try:
         sources.append(can.util.load_file_config())
@@ -50,6 +52,8 @@ def resolve_bus_config(
     **extra: Any,
 ) -> dict[str, Any]:
     """Merge command-line values with python-can's configuration sources and our defaults."""
+    import can.util
+
     given: dict[str, Any] = {k: v for k, v in extra.items() if v is not None}
     if interface is not None:
         given["interface"] = interface
@@ -92,6 +96,8 @@ def describe(cfg: dict[str, Any]) -> str:
 
 def open_bus(cfg: dict[str, Any], **kwargs: Any) -> can.BusABC:
     """Open a bus from a resolved config; failures become BusOpenError with a helpful message."""
+    import can
+
     params = {**cfg, **kwargs}
     try:
         bus = can.Bus(**params)

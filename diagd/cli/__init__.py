@@ -3,6 +3,12 @@
 Each subcommand lives in ``diagd/cli/<name>.py`` and exposes ``register(subparsers)``,
 which adds its parser and sets ``func`` to a ``run(args) -> int``. The live daemon's options are
 the top-level options (``diagd --channel vcan0``).
+
+Start-up stays light: only the chosen subcommand's module is imported (``diagd replay ...``
+imports ``diagd.cli.replay`` and nothing of train, fleet or report), and `diagd --help` lists the
+subcommands from ``SUBCOMMANDS`` without importing any (tests/cli/test_startup.py checks that the
+table says what each module registers). The heavy libraries (python-can, cantools, numpy, numba)
+are imported by the code that uses them, when it runs.
 """
 
 from __future__ import annotations
@@ -10,19 +16,35 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from collections.abc import Iterable
 
 from diagd import __version__
 from diagd.cli.options import HelpFormatter, Parser, exit_codes
 from diagd.errors import DiagdError
 
-# Subcommand modules, in the order --help lists them.
-SUBCOMMANDS = ("demo", "replay", "train", "evaluate", "report", "monitor", "config",
-               "fleet", "fleet-report", "signals")  # fmt: skip
+# Subcommands, in the order --help lists them, each with the line --help shows for it (the
+# `help=` its module's register() gives).
+SUBCOMMANDS = {
+    "demo": "run the virtual ECU and the daemon together on an embedded bus (start here)",
+    "replay": "diagnose recorded CAN logs (candump -L and python-can formats)",
+    "train": "train a model file from recorded logs",
+    "evaluate": "score a model on a recorded log against its ground truth",
+    "report": "PNG figures of a run (residuals, thresholds, classifier, confusion matrix)",
+    "monitor": "live terminal view of the bus: signals, residuals vs thresholds, DTCs",
+    "config": "check a configuration file (TOML), or print a commented example",
+    "fleet": "diagnose many vehicles' logs on a Dask cluster, results as Parquet",
+    "fleet-report": "figures of `diagd fleet` results (DTCs, drift, vehicles x faults)",
+    "signals": "draft (suggest) or check a vehicle's signal map against its DBC and logs",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentParser:
+    """The `diagd` parser. ``commands``: the subcommands whose modules are imported and whose
+    parsers are built (default: all); the others are listed by name and help line only, which
+    is all `diagd --help` shows of them."""
     from diagd.cli import live
 
+    real = set(SUBCOMMANDS if commands is None else commands)
     parser = Parser(
         prog="diagd",
         description=(
@@ -40,7 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_arguments(parser)
     parser.set_defaults(func=live.run)
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for name in SUBCOMMANDS:
+    for name, help_line in SUBCOMMANDS.items():
+        if name not in real:
+            sub.add_parser(name, help=help_line, add_help=False)  # never parsed: see main()
+            continue
         module = f"diagd.cli.{name.replace('-', '_')}"  # fleet-report: diagd/cli/fleet_report.py
         try:
             mod = importlib.import_module(module)
@@ -52,9 +77,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    """Parse the command line, importing only the chosen subcommand's module: a first pass with
+    every subcommand a stub finds which one is chosen (and answers `diagd --help` and
+    `--version` itself), the second parses with that one's real parser."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(())
+    first, _ = parser.parse_known_args(argv)
+    if first.command is not None:
+        parser = build_parser((first.command,))
+    return parser.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse(argv)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

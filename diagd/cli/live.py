@@ -1,4 +1,8 @@
-"""`diagd` with no subcommand: the daemon on a live bus."""
+"""`diagd` with no subcommand: the daemon on a live bus.
+
+Imported for every `diagd` command line (the top-level options are the daemon's), so at the
+top it imports only what the options need: the bus, the DBC, the model and the diagnosis
+libraries are imported when the daemon starts (`run`, `build_components`)."""
 
 from __future__ import annotations
 
@@ -8,13 +12,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
-from diagd.can.dbc import DbcError, load_database
 from diagd.cli import service_config
 from diagd.cli.options import Parser, add_bus_options, add_duration, bus_args
 from diagd.dtc.status import STATUS_REPORTED
 from diagd.errors import DiagdError
-from diagd.runtime.settings import SettingsApplier
 from diagd.views.status_text import dtc_change_line, status_short
 
 LIVE_EPILOG = """\
@@ -157,6 +158,7 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
     SystemExit with a clear message on any of the newcomer errors (no model, wrong DBC, bad
     store). The model's signal map says what to read; diagd's own IDs come from the command
     line, else the map, else the defaults (``ids``; ``args.uds_*`` are filled in)."""
+    from diagd.can.dbc import DbcError, load_database
     from diagd.can.signalmap import SignalMapError
     from diagd.can.sources import bus_ids, decoder_for, signal_map_of
     from diagd.diagnosis.modelfile import ModelFileError
@@ -231,6 +233,7 @@ def make_session(parts: dict[str, Any], events: Any, *, send: Any = None, **kw: 
 
 
 def run(args: argparse.Namespace) -> int:
+    from diagd.can.busconfig import BusOpenError, describe, open_bus, resolve_bus_config
     from diagd.can.reconnect import ResilientBus
     from diagd.runtime.daemon import Daemon, OwnFrames
     from diagd.runtime.events import EventLog
@@ -419,6 +422,8 @@ class LiveService:
     """What SIGHUP does to a running daemon (`reload`), and the calibration layers."""
 
     def __init__(self, args, cli_view, session, parts, events, metrics, calibration) -> None:
+        from diagd.runtime.settings import SettingsApplier
+
         self.args = args
         self.cli_view = cli_view
         self.session = session

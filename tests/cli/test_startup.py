@@ -1,0 +1,94 @@
+"""Start-up stays light: `diagd --help` and `diagd replay --help` import none of the heavy
+libraries (python-can, cantools and numpy included), `virtual-ecu --help` none of numba, scipy,
+matplotlib, dask, pyarrow; and the lazily built parser says what the full one says.
+
+Each check runs in a fresh interpreter (a subprocess) and looks at ``sys.modules`` after the
+command line was parsed, so what an earlier test imported does not hide an import.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+import pytest
+
+from diagd.cli import SUBCOMMANDS, build_parser
+
+# What no help text needs (numba: 0.8 s, scipy 0.5 s, matplotlib, dask, pyarrow: each more
+# than the whole of `diagd --help`); python-can, cantools and numpy are only needed once a bus,
+# a DBC or a model is used.
+NEVER = ("numba", "scipy", "matplotlib", "dask", "pyarrow", "pandas")
+NOT_FOR_HELP = ("can", "cantools", "numpy", "msgpack", "prometheus_client", "isotp", "udsoncan")
+
+PROBE = """
+import json, sys
+{main}
+try:
+    main({argv!r})
+except SystemExit:
+    pass
+print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}})), file=sys.stderr)
+"""
+
+
+def imported(argv: list[str], main: str = "from diagd.cli import main") -> set[str]:
+    r = subprocess.run(
+        [sys.executable, "-c", PROBE.format(main=main, argv=argv)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip(), "printed no help"
+    return set(json.loads(r.stderr.strip().splitlines()[-1]))
+
+
+@pytest.mark.parametrize(
+    "argv", [["--help"], ["replay", "--help"], ["--version"], ["train", "--help"]]
+)
+def test_help_imports_none_of_the_heavy_libraries(argv):
+    mods = imported(argv)
+    assert not mods & set(NEVER), sorted(mods & set(NEVER))
+    assert not mods & set(NOT_FOR_HELP), sorted(mods & set(NOT_FOR_HELP))
+
+
+def test_virtual_ecu_help_imports_none_of_the_heaviest():
+    mods = imported(["--help"], main="from virtual_ecu.cli import main")
+    assert not mods & set(NEVER), sorted(mods & set(NEVER))
+
+
+def test_help_lists_each_subcommand_as_its_module_registers_it():
+    full = build_parser()
+    sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
+    registered = {a.dest: a.help for a in sub._choices_actions}
+    assert registered == SUBCOMMANDS  # same names, order and help lines
+    assert list(registered) == list(SUBCOMMANDS)
+    # the lazy parser prints the same help, word for word
+    assert build_parser(()).format_help() == full.format_help()
+
+
+def test_only_the_chosen_subcommand_module_is_imported():
+    mods = subprocess.run(
+        [sys.executable, "-c",
+         "import sys\nfrom diagd.cli import parse\nparse(['replay', 'x.log'])\n"
+         "print(' '.join(m for m in sys.modules if m.startswith('diagd.cli.')))"],
+        capture_output=True, text=True, timeout=60,
+    ).stdout.split()  # fmt: skip
+    assert "diagd.cli.replay" in mods
+    for other in ("train", "evaluate", "report", "monitor", "fleet", "demo", "signals"):
+        assert f"diagd.cli.{other}" not in mods
+
+
+def test_parse_gives_the_chosen_subcommand_its_own_options():
+    from diagd.cli import parse
+
+    args = parse(["-i", "virtual", "replay", "--stream", "a.log"])
+    assert args.command == "replay" and args.stream and args.logs == ["a.log"]
+    assert args.interface == "virtual"  # a top-level option before the subcommand
+    args = parse(["-i", "virtual", "--no-uds"])
+    assert args.command is None and args.no_uds
+    with pytest.raises(SystemExit):
+        parse(["replay", "--no-such-option", "a.log"])
+    with pytest.raises(SystemExit):
+        parse(["no-such-command"])
