@@ -8,7 +8,6 @@ bytes; CAN FD and extended IDs; the CLI's errors.
 
 import csv
 import threading
-import time
 import uuid
 from collections import defaultdict
 from functools import reduce
@@ -22,6 +21,7 @@ import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 
 from diagd.can.signalmap import SignalMapError, load_signal_map, parse_signal_map
+from tests.virtual_ecu.test_ecu_bus import receive
 from virtual_ecu.broadcast import broadcast
 from virtual_ecu.cli import main
 from virtual_ecu.frames import DEFAULT_START_TIME
@@ -338,15 +338,6 @@ def test_map_that_does_not_fit_raises_signal_map_error():
         load_vehicle(SIGNALS, ENGINE_DBC)
 
 
-def _receive(bus, n, timeout=10.0):
-    out, deadline = [], time.monotonic() + timeout
-    while len(out) < n and time.monotonic() < deadline:
-        m = bus.recv(0.2)
-        if m is not None:
-            out.append(m)
-    return out
-
-
 def test_broadcast_sends_the_recorded_frames_paced_per_step(vehicle):
     ch = f"vveh-{uuid.uuid4().hex[:8]}"
     sc = Scenario(name="live", samples=25, seed=3)  # 0.5 s, 50 steps, 125 frames
@@ -358,7 +349,7 @@ def test_broadcast_sends_the_recorded_frames_paced_per_step(vehicle):
         can.Bus(interface="virtual", channel=ch) as tx,
     ):
         stats = broadcast(tx, sc, speed=1.0, vehicle=enc)
-        got = _receive(rx, len(want))
+        got = receive(rx, len(want))
     assert stats.frames == len(want) == 125 and stats.samples == 50 and stats.send_errors == 0
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
         (m.arbitration_id, bytes(m.data)) for m in want
@@ -385,7 +376,7 @@ def test_cli_run_loops_with_counters_running_on(vehicle):
             )
         )
         th.start()
-        got = _receive(rx, 200, timeout=5.0)
+        got = receive(rx, 200, timeout=5.0)
         stop.set()
         th.join(timeout=5.0)
     assert out["s"].loops >= 3
