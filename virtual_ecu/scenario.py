@@ -78,13 +78,16 @@ class Scenario:
     sensor_rel_sd: float = 0.002  # relative standard deviation of the sensor noise
     # [sensor]
     mat_lag_s: float = 0.1  # manifold temperature sensor first-order time constant, s
+    # [ambient]: (start, end) of a linear ramp over the run; None: the engine's own, constant
+    ambient_kpa: tuple[float, float] | None = None  # ambient pressure, kPa
+    ambient_degc: tuple[float, float] | None = None  # ambient temperature, degC
     # [[fault]]
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     description: str = ""
 
     def __post_init__(self) -> None:
         # lists are welcome from callers (replace(sc, faults=[...])); store tuples (hashable)
-        for name in ("throttle_deg", "hold_s", "fuel_gps", "faults"):
+        for name in ("throttle_deg", "hold_s", "fuel_gps", "faults", "ambient_kpa", "ambient_degc"):
             value = getattr(self, name)
             if isinstance(value, list):
                 object.__setattr__(self, name, tuple(value))
@@ -125,6 +128,10 @@ class Scenario:
             "[sensor]",
             f"mat_lag_s = {self.mat_lag_s!r}",
         ]
+        amb = [(k, v) for k, v in (("pressure_kpa", self.ambient_kpa),
+                                   ("temperature_degc", self.ambient_degc)) if v is not None]  # fmt: skip
+        if amb:
+            lines += ["", "[ambient]"] + [f"{k} = [{v[0]!r}, {v[1]!r}]" for k, v in amb]
         for f in self.faults:
             lines += [
                 "",
@@ -193,6 +200,14 @@ def _validate(sc: Scenario) -> None:
         raise ScenarioError(
             f"key 'sensor.mat_lag_s': must be a number of seconds in 0..100, got {sc.mat_lag_s!r}"
         )
+    for key, v, lo, hi in (("ambient.pressure_kpa", sc.ambient_kpa, 50.0, 110.0),
+                           ("ambient.temperature_degc", sc.ambient_degc, -40.0, 60.0)):  # fmt: skip
+        if v is not None and not (
+            isinstance(v, tuple) and len(v) == 2 and all(_is_num(x) and lo <= x <= hi for x in v)
+        ):
+            raise ScenarioError(
+                f"key '{key}': must be [start, end] of a ramp, numbers in {lo:g}..{hi:g}, got {v!r}"
+            )
     if not isinstance(sc.faults, tuple):
         raise ScenarioError("key 'fault': faults must be a tuple of FaultSpec")
     for i, f in enumerate(sc.faults, start=1):
@@ -258,6 +273,7 @@ _TABLES: dict[str, dict[str, str]] = {
     },
     "noise": {"sensor_rel_sd": "sensor_rel_sd"},
     "sensor": {"mat_lag_s": "mat_lag_s"},
+    "ambient": {"pressure_kpa": "ambient_kpa", "temperature_degc": "ambient_degc"},
 }
 _FAULT_KEYS = ("kind", "start", "stop", "magnitude")
 

@@ -28,6 +28,7 @@ fuel and noise, so changing the noise level does not change the excitation.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -75,6 +76,8 @@ class SimResult:
     true_air_throttle_gps: np.ndarray
     true_air_port_gps: np.ndarray
     refined_samples: int = 0  # samples integrated with finer steps (stiff, near wide-open throttle)
+    ambient_kpa: np.ndarray | None = None  # ambient pressure per sample, kPa
+    ambient_degc: np.ndarray | None = None  # ambient temperature per sample, degC
 
     def __len__(self) -> int:
         return len(self.time_s)
@@ -193,10 +196,19 @@ def simulate(
     leak = np.where(kind == "air_leak", mag, 0.0)
     inj_gain = np.where(kind == "injector", 1.0 - mag, 1.0)
 
+    # ambient per sample: the scenario's ramp, else the engine's constant
+    pa_bar = np.full(n_samp, params.p_a_bar)
+    ta_k = np.full(n_samp, params.t_a_k)
+    if sc.ambient_kpa is not None:
+        pa_bar = np.linspace(*sc.ambient_kpa, n_samp) / 100.0
+    if sc.ambient_degc is not None:
+        ta_k = np.linspace(*sc.ambient_degc, n_samp) + KELVIN
+    ramp = sc.ambient_kpa is not None or sc.ambient_degc is not None
+    params = dataclasses.replace(params, p_a_bar=float(pa_bar[0]), t_a_k=float(ta_k[0]))
     # throttle flow at choked flow per sample (the angle is held over a sample)
-    thr_factor = (
-        params.m_at1_kg_sqrtk_per_s_bar * params.p_a_bar / math.sqrt(params.t_a_k)
-    ) * throttle_opening(throttle, params)
+    thr_factor = (params.m_at1_kg_sqrtk_per_s_bar * pa_bar / np.sqrt(ta_k)) * throttle_opening(
+        throttle, params
+    )
 
     first_fuel_gps = None if fuel_ras_kgps is None else float(fuel_ras_kgps[0]) * 1e3
     try:
@@ -227,6 +239,7 @@ def simulate(
         inj_gain.tolist(),
         leak.tolist(),
         progress,
+        list(zip(pa_bar.tolist(), ta_k.tolist(), strict=True)) if ramp else None,
     )
     *arrays, refined = out
     p_bar, t_k, n_krpm, lam, t_sens, fuel_cmd, fuel_eng, m_at, m_ap = (
@@ -258,6 +271,8 @@ def simulate(
         true_air_throttle_gps=m_at * 1e3,
         true_air_port_gps=m_ap * 1e3,
         refined_samples=refined,
+        ambient_kpa=pa_bar * 100.0,
+        ambient_degc=ta_k - KELVIN,
     )
 
 
@@ -267,8 +282,9 @@ def _port(x, params: Params) -> float:
 
 
 def _integrate(
-    x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l, leak_l, progress=None
-):
+    x0, params, substeps, ts, mat_lag_s, thr_l, fuel_l, trim_l, inj_l, leak_l, progress=None,
+    ambient_l=None,
+):  # fmt: skip
     """The hot loop: scalar math only, everything local. Returns per-sample lists.
 
     Each sample takes ``substeps`` RK4 steps, or ``substeps * r`` when an estimate of the fastest
@@ -326,6 +342,10 @@ def _integrate(
     for k in range(N):
         if progress is not None and not k & 4095:
             progress(k)
+        if ambient_l is not None and ambient_l[k] != (p_a, t_a):  # a ramp: this sample's ambient
+            p_a, t_a = ambient_l[k]
+            inv_pa = 1.0 / p_a
+            rhs = make_rhs(dataclasses.replace(params, p_a_bar=p_a, t_a_k=t_a))
         thr = thr_l[k]
         m_ap = c_ap * (s_i * p - y_i) * n / T
         if m_ap < 0.0:

@@ -275,8 +275,9 @@ class VehicleEncoder:
     def role_values(self, result: SimResult, k: int) -> dict[str, float]:
         """Every role's physical value at step ``k`` of a run on this encoder's step."""
         v = {r: float(getattr(result, r)[k]) for r in SIM_ROLES}
-        v["ambient_kpa"] = self.ambient_kpa
-        v["ambient_degc"] = self.ambient_degc
+        for r in ("ambient_kpa", "ambient_degc"):  # the run's (a ramp), else the engine's
+            col = getattr(result, r, None)
+            v[r] = float(col[k]) if col is not None else getattr(self, r)
         return v
 
     def encode_frame(self, slot: int, values: Mapping[str, float]) -> bytes:
@@ -368,6 +369,10 @@ def iter_steps(
             f"{encoder.step_s:g} s: simulate with encoder.simulate()"
         )
     cols = [getattr(result, r).tolist() for r in SIM_ROLES]
+    amb_cols = {
+        r: (col.tolist() if (col := getattr(result, r, None)) is not None else None)
+        for r in ("ambient_kpa", "ambient_degc")
+    }
     amb = {"ambient_kpa": encoder.ambient_kpa, "ambient_degc": encoder.ambient_degc}
     plans = encoder.messages
     encode = encoder.encode_frame
@@ -379,6 +384,7 @@ def iter_steps(
             continue
         values = {r: c[k] for r, c in zip(SIM_ROLES, cols, strict=True)}
         values.update(amb)
+        values.update({r: c[k] for r, c in amb_cols.items() if c is not None})  # a ramp
         yield j, [(m, encode(m.slot, values)) for m in due]
 
 
