@@ -181,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in rep.notes:
         print(f"note: {note}")
+    print(f"note: {ambient_note(smap)}")
     if rep.selection is not None:
         sel = rep.selection
         print(
@@ -206,6 +207,23 @@ def run(args: argparse.Namespace) -> int:
     for w in rep.warnings + ([] if not coverage_warning else [coverage_warning]):
         print(f"diagd: warning: {w}", file=sys.stderr)
     return 0
+
+
+def ambient_note(smap) -> str:
+    """What the model knows of the ambient: a drive at another altitude moves the manifold
+    pressure like a sensor fault (measured: a climb from 101.3 to 84.5 kPa over 20 minutes set a
+    false P2279 at about 97 kPa, 400 m, with the model of `diagd train`)."""
+    if "ambient_kpa" not in smap.roles:
+        return (
+            "ambient pressure not known (no [inputs] ambient_kpa in the signal map): the model "
+            "holds for the altitude it was trained at; about 400 m higher or lower moves the "
+            "manifold pressure like a fault (docs/vehicles.md, ambient)"
+        )
+    ref = smap.roles["ambient_kpa"]
+    return (
+        f"ambient pressure {ref.message}.{ref.signal} is read and checked but not yet "
+        "compensated: the model holds for the altitude it was trained at"
+    )
 
 
 def _detectability(diag, healthy) -> dict | None:
