@@ -1,9 +1,33 @@
 """Missing samples: how many a time gap and the E2E alive counter say are missing before a sample.
 
-Used by the diagnoser online (``_missing``, per sample) and in batch (:func:`batch_gaps`), so
-both see the same gaps (rules in ``diagd.diagnosis.pipeline``'s docstring): time decides for
-gaps of ``COUNTER_MODULUS`` samples or more, and only where it agrees with the counter modulo
-16; the counter decides shorter ones; beyond ``COUNTER_TRUST_SAMPLES`` the model restarts.
+Used by the diagnoser online (``_missing``, per sample), compiled (``diagd.diagnosis.stepkernel``)
+and in batch (:func:`batch_gaps`), so all three see the same gaps. Time and counter must agree
+before the model is run ahead; the rules, in order (q: the time since the latest sample in
+sample times, ``n_time = round(q) - 1`` the samples that time says are missing, ``n_ctr =
+(counter - previous - 1) mod 16`` those the counter says are missing):
+
+1. ``n_time > COUNTER_TRUST_SAMPLES`` (the counter has wrapped twice and cannot tell): restart.
+2. ``n_time >= 16`` and ``n_time = n_ctr`` modulo 16: ``n_time`` (a restart beyond max_gap).
+3. the same counter again with no time gap (``n_ctr = 15, n_time = 0``): a repeated sample,
+   nothing missing (only a stream faster than 16x real time that lost exactly 15 looks the same).
+4. no usable time (duplicated, backward or non-finite stamps): the counter's word.
+5. the counter says consecutive (``n_ctr = 0``): nothing missing (a frame held in a queue looks
+   like a gap in time only), except a counter at 0 after a silence (``n_time >= 2``): the ECU
+   restarted (its counter began again at 0 from 15): restart.
+6. a step shorter than ``FAST_STEP`` sample times, which no real-time schedule makes (a stream
+   replayed or generated faster than real time, the demo; or a second sender's frame): time
+   cannot judge the jump, the counter's word; a jump to 0 is an ECU restart: restart.
+7. time confirms the jump (``n_time >= 1`` and within one sample of ``n_ctr``, the jitter):
+   ``n_ctr``, the exact count.
+8. a jump that time does not confirm, to counter 0: the ECU restarted (time continuous, its
+   counter began again at 0): restart.
+9. any other jump that time does not confirm is a counter glitch (the decoder counts it as a
+   ``counter_jump``): the smaller count, ``min(n_time, n_ctr)``: a jump on a frame that comes on
+   time is the next sample, not a gap.
+
+Restart (rules 1, 5, 6, 8) means ``max_gap + 1``: the model starts again from this sample. The
+ECU-restart rules need time moving forward (rule 4 first), so a restart is never at a time before
+the latest one (the batch keeps that latest time across a restart, as ``step`` does).
 """
 
 from __future__ import annotations
@@ -27,19 +51,34 @@ COUNTER_MODULUS = 16  # E2E profile 2 alive counter
 # Longer than this (in time) is a restart even when the counter cannot confirm it: the counter
 # has wrapped at least twice, so it can no longer tell how many samples are missing.
 COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
+# A step shorter than this many sample times comes from no real-time schedule (jitter is a few
+# ms of 20): the stream runs faster than real time (or a second sender sent the frame).
+FAST_STEP = 0.75
+# A counter at 0 after a time gap of at least this many missing samples is an ECU restart.
+RESTART_SILENCE_SAMPLES = 2
 
 
-def _reconcile(n_time: int, n_ctr: int, max_gap: int) -> int:
-    """Missing samples from the time gap and the counter gap (module docstring of _missing)."""
+def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) -> int:
+    """Missing samples from the time gap (q sample times, 0 when unusable; n_time by time) and
+    the counter gap n_ctr before a sample with alive counter ``counter`` (module docstring)."""
+    restart = max_gap + 1
     if n_time > COUNTER_TRUST_SAMPLES:
-        return max_gap + 1
-    if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
-        # The same counter again with no time gap: a repeated frame pair, not 15 lost samples.
-        # (Only a stream faster than 16x real time that lost exactly 15 samples looks the same.)
-        return 0
+        return restart
     if n_time >= COUNTER_MODULUS and (n_time - n_ctr) % COUNTER_MODULUS == 0:
         return n_time
-    return n_ctr
+    if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
+        return 0  # a repeated sample
+    if not q > 0.0:
+        return n_ctr  # no usable time
+    if n_ctr == 0:
+        return restart if counter == 0 and n_time >= RESTART_SILENCE_SAMPLES else 0
+    if q < FAST_STEP:
+        return restart if counter == 0 else n_ctr
+    if n_time >= 1 and abs(n_time - n_ctr) <= 1:
+        return n_ctr
+    if counter == 0:
+        return restart
+    return min(n_time, n_ctr)
 
 
 def _counter_of(sample) -> int | None:
@@ -78,14 +117,16 @@ def missing_before(
 ) -> int:
     """Samples missing before one at time t with alive counter ``counter`` (None: none), the
     previous diagnosed sample's counter ``last_c`` and the latest finite time ``last_t`` since
-    the (re)start (``Diagnoser._missing``, ``pipeline``'s docstring); max_gap + 1 = restart."""
+    the (re)start (``Diagnoser._missing``, the module docstring); max_gap + 1 = restart."""
     if last_t is None or not math.isfinite(t):
         return 0
     dt = t - last_t
     if counter is None or last_c is None:
         return _time_gap(dt, sample_time_s, max_gap)
     n_time = _time_gap(dt, sample_time_s, 1 << 40)
-    return _reconcile(n_time, (int(counter) - last_c - 1) % COUNTER_MODULUS, max_gap)
+    q = dt / sample_time_s if dt > 0.0 and math.isfinite(dt) else 0.0
+    n_ctr = (int(counter) - last_c - 1) % COUNTER_MODULUS
+    return _reconcile(q, n_time, n_ctr, int(counter), max_gap)
 
 
 def batch_gaps(
@@ -93,7 +134,8 @@ def batch_gaps(
 ) -> np.ndarray:
     """Missing samples before each of the diagnosed samples at times tv (one start), with
     alive counters cv (or None), as the online diagnoser sees them (latest finite time so far
-    as the reference, the previous diagnosed sample's counter); max_gap + 1 = restart."""
+    as the reference, the previous diagnosed sample's counter); max_gap + 1 = restart. The
+    rules of :func:`_reconcile`, over the whole batch at once (the last applies first)."""
     if len(tv) == 0:
         return np.zeros(0, dtype=np.int64)
     tm = np.where(np.isfinite(tv), tv, -np.inf)
@@ -115,8 +157,16 @@ def batch_gaps(
     n_ctr = np.zeros(len(c), dtype=np.int64)
     n_ctr[1:] = (c[1:] - c[:-1] - 1) % COUNTER_MODULUS
     m = COUNTER_MODULUS
-    out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, n_ctr)
-    out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # a repeat (see _reconcile)
-    out = np.where(exact > COUNTER_TRUST_SAMPLES, cap, out)
+    zero = c == 0
+    agree = (exact >= 1) & (np.abs(exact - n_ctr) <= 1)
+    out = np.where(agree, n_ctr, np.where(zero, cap, np.minimum(exact, n_ctr)))  # rules 7-9
+    out = np.where(q < FAST_STEP, np.where(zero, cap, n_ctr), out)  # 6
+    out = np.where(n_ctr == 0, np.where(zero & (exact >= RESTART_SILENCE_SAMPLES), cap, 0), out)
+    out = np.where(ok, out, n_ctr)  # 4
+    out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # 3: a repeat
+    out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, out)  # 2
+    out = np.where(exact > COUNTER_TRUST_SAMPLES, cap, out)  # 1
+    # no time of its own, or none before it: taken as consecutive (as missing_before does)
+    out = np.where(np.isfinite(tv) & (prev > -np.inf), out, 0)
     out[0] = 0
     return out

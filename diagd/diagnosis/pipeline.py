@@ -21,7 +21,10 @@ classifier filters see real samples only (a missing sample has no measurement, s
 neither evidence of a fault nor of health: the filters hold), and the warm-up counts real
 samples. When an input stepped inside the gap, when it stepped is unknown, so the model's
 transient is off for a few samples: the filters also hold (last values, alarms and isolation
-from them) for ``min(3 + 2 m, max_gap_samples)`` real samples after it. A longer gap restarts the model (as ``reset()``). ``dt <= 0`` or a
+from them) for ``min(3 + 2 m, max_gap_samples)`` real samples after it. A longer gap restarts the model (as ``reset()``), and so does an ECU restart (its alive counter
+back at 0 where time does not confirm the jump); how many are missing, from time and the alive
+counter together, is ``diagd.diagnosis.gaps``' (a counter jump that time does not confirm is a
+glitch: nothing missing). ``dt <= 0`` or a
 non-finite time is taken as consecutive; the reference time is the latest one seen since the
 (re)start. A sample with a non-finite signal is not diagnosed: its verdict is ``warming_up``,
 not detected, with the filters' held values, and the model state is untouched (the next good
@@ -228,10 +231,11 @@ class Diagnoser:
     def _missing(self, t: float, counter: int | None = None) -> int:
         """Samples missing before one at time t (s) with alive counter ``counter`` (0..15).
 
-        The counter is the witness for short gaps: a stream replayed or generated faster than
-        real time has time stamps that say nothing about missing samples, and a frame delayed
-        in a queue looks like a gap in time only. Time decides for gaps of 16 or more samples
-        (the counter wraps), and only where it agrees with the counter modulo 16.
+        Time and counter must agree (``diagd.diagnosis.gaps``): a jump of the counter on a
+        frame that comes on time is a glitch, not a gap; a counter back at 0 that time does not
+        confirm is an ECU restart (the model restarts); a stream faster than real time has
+        time stamps that say nothing, so there the counter decides; time decides for gaps of 16
+        or more samples (the counter wraps), and only where it agrees with the counter modulo 16.
         """
         return missing_before(
             t, counter, self._last_t, self._last_c, self.sample_time_s, self.max_gap_samples

@@ -31,8 +31,13 @@ N_PAR = 31
 C_STARTED, C_LAST_T, C_LAST_C, C_LAST_U, C_HOLD, C_SINCE = 0, 1, 2, 3, 5, 6
 N_CTL = 7
 N_OUT = 15  # (skipped, t, e0, e1, e2, re, detected, warming, fault, conf, co (5)) floats
+# diagd.diagnosis.gaps' constants, repeated (not imported): numba freezes a global into the
+# cached code, and its cache notices changes to this file only (tests/diagnosis/test_kernels.py
+# checks that they agree).
 COUNTER_MODULUS = 16
 COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
+FAST_STEP = 0.75
+RESTART_SILENCE_SAMPLES = 2
 
 
 def _model_step(fb, ib, u0, u1):
@@ -112,7 +117,7 @@ time_gap_c = _time_gap
 
 
 def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
-    """Diagnoser._missing (counter -1: none)."""
+    """Diagnoser._missing (counter -1: none): gaps.missing_before and gaps._reconcile."""
     last = fb[ctl + C_LAST_T]
     if math.isnan(last) or not math.isfinite(t):
         return 0
@@ -122,13 +127,24 @@ def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
         return time_gap_c(dt, sample_time_s, max_gap)
     n_time = time_gap_c(dt, sample_time_s, 1 << 40)
     n_ctr = (counter - lc - 1) % COUNTER_MODULUS
+    restart = max_gap + 1
     if n_time > COUNTER_TRUST_SAMPLES:
-        return max_gap + 1
-    if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
-        return 0  # a repeated sample (gaps._reconcile)
+        return restart
     if n_time >= COUNTER_MODULUS and (n_time - n_ctr) % COUNTER_MODULUS == 0:
         return n_time
-    return n_ctr
+    if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
+        return 0  # a repeated sample
+    if not (dt > 0.0 and math.isfinite(dt)):
+        return n_ctr  # no usable time
+    if n_ctr == 0:
+        return restart if counter == 0 and n_time >= RESTART_SILENCE_SAMPLES else 0
+    if dt / sample_time_s < FAST_STEP:
+        return restart if counter == 0 else n_ctr
+    if n_time >= 1 and abs(n_time - n_ctr) <= 1:
+        return n_ctr
+    if counter == 0:
+        return restart
+    return min(n_time, n_ctr)
 
 
 missing_c = _missing

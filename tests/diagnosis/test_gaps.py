@@ -183,14 +183,76 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
     its time stamps say nothing about missing samples; the alive counter does."""
     a = _arrays(healthy, np.ones(len(healthy), dtype=bool))
     t = 0.001 * np.arange(len(a["time_s"]))
-    t[2000:] += 0.5  # a pause that, in time, looks like 24 missing samples
-    t[4000:] += 0.03
+    t[2003:] += 0.5  # a pause that, in time, looks like 24 missing samples
+    t[4000:] += 0.03  # a short one, at counter 0
     a["time_s"] = t
     v = _agree(diag, a)
     assert not v.detected.any() and not v.warming_up[diag.warmup_samples :].any()
+    # the same long pause before a counter at 0 is what an ECU restarting from 15 looks like:
+    # the model restarts (a warm-up, no alarm)
+    t[2000:2003] += 0.5
+    v = _agree(diag, a)
+    assert v.warming_up[2000] and not v.warming_up[2000 + diag.warmup_samples :].any()
+    assert not v.detected.any()
     # and with real samples missing, the counter shows them however fast the stream runs
     keep = _keep_bursts(len(healthy), 40, 21)
     b = _arrays(healthy, keep)
     b["time_s"] = 0.001 * np.arange(len(b["time_s"]))
     w = diag.run(b)
     assert not w.detected.any()
+
+
+@pytest.mark.parametrize(
+    "dt, counter, last_c, want, why",
+    [
+        (0.02, 6, 5, 0, "the next sample"),
+        (0.06, 8, 5, 2, "two lost: time and counter agree"),
+        (0.07, 8, 5, 2, "two lost, 10 ms of jitter"),
+        (0.02, 10, 5, 0, "+5 on a frame on time: a counter glitch, nothing lost"),
+        (0.06, 15, 5, 2, "the counter says 9 lost, time 2: time's count"),
+        (0.01, 5, 5, 0, "the same counter 10 ms later: a repeat"),
+        (0.02, 0, 9, 26, "a jump to 0 on time: the ECU restarted"),
+        (0.12, 0, 15, 26, "0 after 15 after a 0.1 s silence: the ECU restarted"),
+        (0.04, 0, 15, 0, "0 after 15, 20 ms late: a delay"),
+        (0.06, 0, 13, 2, "two lost, landing on 0: time agrees"),
+        (0.005, 9, 5, 3, "5 ms: faster than any real-time schedule, the counter's word"),
+        (0.005, 0, 5, 26, "... where a jump to 0 is an ECU restart"),
+        (0.34, 5, 4, 16, "16 lost: time decides, agreeing modulo 16"),
+        (0.70, 5, 4, 26, "more than 32 by time: restart"),
+        (-0.01, 9, 5, 3, "a stamp going back: no time, the counter's word"),
+    ],
+)
+def test_time_and_counter_reconciled(dt, counter, last_c, want, why):
+    from diagd.diagnosis.gaps import batch_gaps, missing_before
+
+    assert missing_before(1.0 + dt, counter, 1.0, last_c, 0.02, 25) == want, why
+    got = batch_gaps(np.array([1.0, 1.0 + dt]), np.array([last_c, counter]), 0.02, 25)
+    assert got.tolist() == [0, want], why
+
+
+def _glitched(r):
+    """A healthy run's samples with alive-counter faults on frames that come on time: a +5
+    jump (the counter goes on from there), a single corrupted counter, a jump to 0 (an ECU
+    restart), and a counter back at 0 after 0.1 s of silence (an ECU restarting from 15)."""
+    a = _arrays(r, np.ones(len(r), dtype=bool))
+    c = a["counter"]
+    c[1000:] = (c[1000:] + 5) % 16
+    c[1500] = (c[1500] + 7) % 16
+    c[2500:] = (c[2500:] - c[2500]) % 16
+    c[3500:] = (c[3500:] - c[3600] + 16) % 16  # so that 3600 is a 0 after a 15 ...
+    a["time_s"][3600:] += 0.1  # ... after a silence
+    assert c[3599] == 15 and c[3600] == 0 and c[1500] != 0 and c[1499] != 15
+    return a
+
+
+def test_a_counter_glitch_on_time_bridges_nothing_and_an_ecu_restart_restarts(diag, healthy):
+    clean = diag.run(_arrays(healthy, np.ones(len(healthy), dtype=bool)))
+    a = _glitched(healthy)
+    v = _agree(diag, a)
+    assert not v.detected.any()
+    w = diag.warmup_samples
+    # the glitches moved the model not at all: the same predictions as without them
+    np.testing.assert_array_equal(v.predicted[:2500], clean.predicted[:2500])
+    # the ECU restarts restarted the model: a warm-up each, nothing else
+    assert v.warming_up[2500 : 2500 + w].all() and v.warming_up[3600 : 3600 + w].all()
+    assert v.warming_up.sum() == 3 * w

@@ -93,7 +93,8 @@ def _fields(r):
 def _gapped(r):
     """The paper run with every kind of irregularity the step handles: dropped samples (1, 3,
     12, 20, 40 in a row: bridged, counter-decided, time-decided, restart), repeated and
-    backward time stamps, non-finite signals."""
+    backward time stamps, non-finite signals, alive-counter glitches on time (a +5 jump, one
+    corrupted counter), ECU restarts (a jump to 0 on time; 0 after 15 after a silence)."""
     n = len(r)
     keep = np.ones(n, dtype=bool)
     for a, m in ((700, 1), (1300, 3), (2100, 12), (3150, 20), (3700, 40), (4410, 2), (5000, 7)):
@@ -105,6 +106,12 @@ def _gapped(r):
     a["map_kpa"][900] = math.nan  # skipped samples
     a["speed_rpm"][3000] = math.inf
     a["time_s"][3400] = math.nan  # a sample with no time: diagnosed as consecutive
+    c = a["counter"]
+    c[1600:] = (c[1600:] + 5) % 16  # a +5 glitch on time (the counter goes on from there)
+    c[1800] = (c[1800] + 7) % 16  # one corrupted counter
+    c[2800:] = (c[2800:] - c[2800]) % 16  # an ECU restart on time
+    c[4500:] = (c[4500:] - c[4800] + 16) % 16  # (a glitch) so that 4800 is a 0 after a 15 ...
+    a["time_s"][4800:] += 0.1  # ... after a silence: an ECU restart
     return {f: v[keep] for f, v in a.items()}
 
 
@@ -131,6 +138,15 @@ def _same_steps(ref, got):
     assert [v.sample - ref[0].sample for v in ref] == [w.sample - got[0].sample for w in got]
     for v, w in zip(ref, got, strict=True):
         _same_step(v, w)
+
+
+def test_the_gap_constants_are_those_of_gaps():
+    """The compiled step repeats diagd.diagnosis.gaps' constants (its docstring: why)."""
+    from diagd.diagnosis import gaps, stepkernel
+
+    for name in ("COUNTER_MODULUS", "COUNTER_TRUST_SAMPLES", "FAST_STEP",
+                 "RESTART_SILENCE_SAMPLES"):  # fmt: skip
+        assert getattr(stepkernel, name) == getattr(gaps, name), name
 
 
 def test_eq8_kernel_is_bit_identical_to_the_loop(kern):
