@@ -55,9 +55,16 @@ def scenarios(seeds=SCENARIO_SEEDS):
     return out
 
 
-def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED) -> dict:
+def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED, engine=None) -> dict:
+    """Score ``diag`` on the scenarios of ``seeds`` and a 20-minute fault-free run, simulated on
+    ``engine`` (a virtual_ecu Engine; None: Set A)."""
+    from functools import partial
+
     from virtual_ecu.scenario import load_scenario
     from virtual_ecu.simulate import simulate
+
+    if engine is not None:
+        simulate = partial(simulate, params=engine.params, sensors=engine.sensors)
 
     events, det_f, cor_f, iso_f = [], {True: 0, False: 0}, {True: 0, False: 0}, {True: 0, False: 0}
     n_f = {True: 0, False: 0}
@@ -191,6 +198,91 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+TRAIN_SEEDS = (100, 101, 102, 103, 104)  # 5 x 2 minutes of healthy driving per engine
+
+
+def train_on_engine(engine, minutes: int = 10):
+    """A model trained as `diagd train` trains (budget 40, 0.1 false alarms/h) on ``minutes``
+    of ``engine``'s healthy driving (2-minute runs) and its paper-scenario fault run."""
+    from diagd.diagnosis.train import train_diagnoser
+    from virtual_ecu.scenario import load_scenario
+    from virtual_ecu.simulate import simulate
+
+    def sim(sc):
+        return simulate(sc, engine.params, sensors=engine.sensors)
+
+    h = load_scenario("healthy")
+    healthy = [sim(dataclasses.replace(h, seed=s)) for s in TRAIN_SEEDS[: max(1, minutes // 2)]]
+    run = sim(load_scenario("paper"))
+    return train_diagnoser(healthy, [(run, run.fault)], budget=40, false_alarms_per_hour=0.1)
+
+
+def engine_rows(names, as_json: bool = False) -> int:
+    """One row per engine (module docstring of --engine)."""
+    from diagd.diagnosis.calibrate import CalibrationError
+    from virtual_ecu.engine import load_engine, shipped_engines
+
+    if names == ["all"]:
+        names = ["set_a", *shipped_engines()]
+    rows = []
+    if not as_json:
+        print(ROW_HEADER, flush=True)
+    for name in names:
+        engine = load_engine(name)
+        t0 = time.perf_counter()
+        diag, rep = train_on_engine(engine)
+        train_s = time.perf_counter() - t0
+        res = evaluate(diag, engine=engine)
+        try:
+            short, _ = train_on_engine(engine, minutes=2)
+            r2 = _far_only(short, engine)
+            two = f"FAR {r2:.5f}"
+        except CalibrationError as exc:
+            two = f"refused: {str(exc)[:80]}"
+        per_fault = {f: _fault_tdr(res, f) for f in FAULTS}
+        rows.append({"engine": name, "train_s": train_s, "mae": list(rep.validation_mae),
+                     "two_minutes": two, "per_fault_tdr_ge_0.10": per_fault, **res})  # fmt: skip
+        if not as_json:
+            print(_row(rows[-1]), flush=True)
+    if as_json:
+        print(json.dumps(rows, indent=2))
+    return 0
+
+
+def _far_only(diag, engine) -> float:
+    from virtual_ecu.scenario import load_scenario
+    from virtual_ecu.simulate import simulate
+
+    h = load_scenario("healthy")
+    r = simulate(dataclasses.replace(h, seed=FAR_SEED, samples=FAR_SAMPLES), engine.params,
+                 sensors=engine.sensors)  # fmt: skip
+    v = diag.run(r)
+    return float(v.detected[~v.warming_up].mean())
+
+
+def _fault_tdr(res: dict, fault: str) -> float | None:
+    """Mean per-sample TDR of ``fault``'s events with m >= 0.10, weighted by their count."""
+    cells = [c for m, c in res["per_fault_magnitude"][fault].items() if float(m) >= 0.1 - 1e-9]
+    n = sum(c["events"] for c in cells)
+    return sum(c["tdr"] * c["events"] for c in cells) / n if n else None
+
+
+ROW_HEADER = (
+    "| engine | TDR m>=0.10 | isolation | per fault TDR (speed, MAP, MAT, injector, leak) "
+    "| FAR 20 min | median delay | 2 min healthy | validation MAE |\n|---|---|---|---|---|---|---|---|"
+)
+
+
+def _row(r: dict) -> str:
+    pf = ", ".join("-" if v is None else f"{v:.2f}" for v in r["per_fault_tdr_ge_0.10"].values())
+    d = r["median_delay_s"]
+    return (
+        f"| {r['engine']} | {r['tdr_ge_0.10']:.3f} | {r['isolation_ge_0.10']:.3f} | {pf} "
+        f"| {r['far_20min']:.5f} | {'-' if d is None else f'{d:.2f} s'} | {r['two_minutes']} "
+        f"| {', '.join(f'{m:.4f}' for m in r['mae'])} |"
+    )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="generalisation of a diagd model on unseen scenarios")
     ap.add_argument("--model", help="model file (default: the shipped model)")
@@ -200,7 +292,18 @@ def main(argv=None) -> int:
         action="store_true",
         help="score the validation seeds (400-423, 500) instead",
     )
+    ap.add_argument(
+        "--engine",
+        nargs="+",
+        metavar="ENGINE",
+        help="per engine (a shipped name, a TOML file, or 'all': Set A and the shipped family): "
+        "train on 10 minutes of its healthy driving and one labelled fault run (as `diagd train` "
+        "does: structure search, GPD thresholds for 0.1 false alarms/h), score, one row each; "
+        "also trains on 2 minutes and reports its FAR or the refusal",
+    )
     args = ap.parse_args(argv)
+    if args.engine:
+        return engine_rows(args.engine, as_json=args.json)
     diag = Diagnoser.from_file(args.model)
     if args.validation:
         res = evaluate(diag, VALIDATION_SEEDS, VALIDATION_FAR_SEED)
