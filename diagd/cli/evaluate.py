@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagd.cli.options import HelpFormatter, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, exit_codes
 from diagd.errors import DiagdError
 from diagd.schema import (
     CHANNELS,
@@ -175,7 +175,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--truth", required=True, metavar="CSV", help="its truth CSV (virtual-ecu record --truth)"
     )
     p.add_argument("--model", type=Path, help="model file (default: the shipped model)")
-    p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument("--dbc", type=Path, help=DBC_HELP)
     p.add_argument("--json", action="store_true", help="print the scores as JSON")
     p.set_defaults(func=run)
 

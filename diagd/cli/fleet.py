@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from diagd.cli.options import HelpFormatter, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, exit_codes
 
 EPILOG = """\
 examples:
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="per-vehicle models: DIR/{vehicle}.npz where there is one, else --model",
     )
-    p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument("--dbc", type=Path, help=DBC_HELP)
     where = p.add_mutually_exclusive_group()
     where.add_argument(
         "--workers", type=_positive, metavar="N", help="local worker processes (default: cores)"

@@ -20,7 +20,7 @@ from typing import TextIO
 
 import can
 
-from diagd.cli.options import HelpFormatter, add_bus_options, add_duration, bus_args
+from diagd.cli.options import DBC_HELP, HelpFormatter, add_bus_options, add_duration, bus_args
 
 BUS_ERROR_BACKOFF_S = 0.5  # between receive attempts while the bus raises errors
 REFRESH_S = 0.25  # 4 redraws a second: readable, and cheap next to 150 frames/s
@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
     )
     add_bus_options(p, suppress=True)
-    p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument("--dbc", type=Path, help=DBC_HELP)
     p.add_argument("--model", type=Path, help="model file for the thresholds (default: shipped)")
     p.add_argument(
         "--once",

@@ -22,6 +22,13 @@ exit status:
 """
 
 
+DBC_HELP = (
+    "CAN database (default: the shipped engine.dbc); a model trained on a vehicle's own DBC "
+    "(`diagd train --signals`) reads the vehicle through its signal map and refuses any DBC "
+    "but that one"
+)
+
+
 def exit_codes(demo: bool = False) -> str:
     extra = "; for demo also: an expected fault was missed" if demo else ""
     return EXIT_CODES.format(demo=extra)

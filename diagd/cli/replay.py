@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from diagd.cli.options import HelpFormatter, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, exit_codes
 from diagd.dtc.status import STATUS_REPORTED, status_names
 from diagd.views.status_text import STATUS_LEGEND, status_short
 
@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="a file that is not a CAN log is a warning, not an error: go on with the others",
     )
-    p.add_argument("--dbc", type=Path, help="CAN database (default: the shipped engine.dbc)")
+    p.add_argument("--dbc", type=Path, help=DBC_HELP)
     p.add_argument("--model", type=Path, help="model file (default: the shipped model)")
     p.add_argument("--store", type=Path, help="persist DTCs to this SQLite file (default: memory)")
     p.add_argument(

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagd.cli.options import HelpFormatter
+from diagd.cli.options import DBC_HELP, HelpFormatter
 from diagd.errors import DiagdError
 from diagd.schema import (
     CHANNELS,
@@ -260,7 +260,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the log the trace came from: re-run the model for all five classifier outputs",
     )
     p.add_argument("--model", type=Path, help="model file for thresholds (default: shipped)")
-    p.add_argument("--dbc", type=Path, help="CAN database for --log (default: shipped)")
+    p.add_argument("--dbc", type=Path, help=DBC_HELP)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the PNGs")
     p.add_argument("--quiet", "-q", action="store_true", help="print only errors")
     p.set_defaults(func=run)
