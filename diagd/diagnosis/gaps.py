@@ -11,23 +11,22 @@ sample times, ``n_time = round(q) - 1`` the samples that time says are missing, 
 3. the same counter again with no time gap (``n_ctr = 15, n_time = 0``): a repeated sample,
    nothing missing (only a stream faster than 16x real time that lost exactly 15 looks the same).
 4. no usable time (duplicated, backward or non-finite stamps): the counter's word.
-5. the counter says consecutive (``n_ctr = 0``): nothing missing (a frame held in a queue looks
-   like a gap in time only), except a counter at 0 after a silence (``n_time >= 2``): the ECU
-   restarted (its counter began again at 0 from 15): restart.
-6. a step shorter than ``FAST_STEP`` sample times, which no real-time schedule makes (a stream
+5. a step shorter than ``FAST_STEP`` sample times, which no real-time schedule makes (a stream
    replayed or generated faster than real time, the demo; or a second sender's frame): time
-   cannot judge the jump, the counter's word; a jump to 0 is an ECU restart: restart.
-7. time confirms the jump (``n_time >= 1`` and within one sample of ``n_ctr``, the jitter):
-   ``n_ctr``, the exact count.
-8. a jump that time does not confirm, to counter 0: the ECU restarted (time continuous, its
-   counter began again at 0): restart.
-9. any other jump that time does not confirm is a counter glitch (the decoder counts it as a
-   ``counter_jump``): the smaller count, ``min(n_time, n_ctr)``: a jump on a frame that comes on
-   time is the next sample, not a gap.
+   cannot judge, the counter's word; but a jump to counter 0 is an ECU restart: restart.
+6. time and counter agree, within one sample (the jitter) and both saying whether anything is
+   missing: ``n_ctr``, the exact count (0 for the next sample, or a frame a little late).
+7. a jump on a frame that comes on time (``n_time = 0``) is a counter glitch (the decoder counts
+   it as a ``counter_jump``): nothing missing, the sample is the next one.
+8. anything else is a restart: a jump to counter 0 on time (the ECU restarted: its counter began
+   again at 0), or time showing a gap the counter does not (a silence after which the counter
+   goes on: the ECU paused or restarted, e.g. ``virtual-ecu run --loop`` between loops; or one
+   counting more than time allows). Nothing tells which of the two is right, and a restart
+   costs a warm-up, never a false alarm.
 
-Restart (rules 1, 5, 6, 8) means ``max_gap + 1``: the model starts again from this sample. The
-ECU-restart rules need time moving forward (rule 4 first), so a restart is never at a time before
-the latest one (the batch keeps that latest time across a restart, as ``step`` does).
+Restart means ``max_gap + 1``: the model starts again from this sample. Rules 5 and 8 need time
+moving forward (rule 4 first), so a restart is never at a time before the latest one (the batch
+measures time from that latest one across a restart, as ``step`` does).
 """
 
 from __future__ import annotations
@@ -54,8 +53,6 @@ COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
 # A step shorter than this many sample times comes from no real-time schedule (jitter is a few
 # ms of 20): the stream runs faster than real time (or a second sender sent the frame).
 FAST_STEP = 0.75
-# A counter at 0 after a time gap of at least this many missing samples is an ECU restart.
-RESTART_SILENCE_SAMPLES = 2
 
 
 def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) -> int:
@@ -70,15 +67,13 @@ def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) ->
         return 0  # a repeated sample
     if not q > 0.0:
         return n_ctr  # no usable time
-    if n_ctr == 0:
-        return restart if counter == 0 and n_time >= RESTART_SILENCE_SAMPLES else 0
     if q < FAST_STEP:
-        return restart if counter == 0 else n_ctr
-    if n_time >= 1 and abs(n_time - n_ctr) <= 1:
+        return restart if counter == 0 and n_ctr else n_ctr
+    if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
         return n_ctr
-    if counter == 0:
-        return restart
-    return min(n_time, n_ctr)
+    if n_time == 0 and counter != 0:
+        return 0  # a counter glitch
+    return restart
 
 
 def _counter_of(sample) -> int | None:
@@ -158,10 +153,9 @@ def batch_gaps(
     n_ctr[1:] = (c[1:] - c[:-1] - 1) % COUNTER_MODULUS
     m = COUNTER_MODULUS
     zero = c == 0
-    agree = (exact >= 1) & (np.abs(exact - n_ctr) <= 1)
-    out = np.where(agree, n_ctr, np.where(zero, cap, np.minimum(exact, n_ctr)))  # rules 7-9
-    out = np.where(q < FAST_STEP, np.where(zero, cap, n_ctr), out)  # 6
-    out = np.where(n_ctr == 0, np.where(zero & (exact >= RESTART_SILENCE_SAMPLES), cap, 0), out)
+    agree = (np.abs(exact - n_ctr) <= 1) & ((exact >= 1) | (n_ctr == 0))
+    out = np.where(agree, n_ctr, np.where((exact == 0) & ~zero, 0, cap))  # rules 6-8
+    out = np.where(q < FAST_STEP, np.where(zero & (n_ctr > 0), cap, n_ctr), out)  # 5
     out = np.where(ok, out, n_ctr)  # 4
     out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # 3: a repeat
     out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, out)  # 2

@@ -22,9 +22,9 @@ neither evidence of a fault nor of health: the filters hold), and the warm-up co
 samples. When an input stepped inside the gap, when it stepped is unknown, so the model's
 transient is off for a few samples: the filters also hold (last values, alarms and isolation
 from them) for ``min(3 + 2 m, max_gap_samples)`` real samples after it. A longer gap restarts the model (as ``reset()``), and so does an ECU restart (its alive counter
-back at 0 where time does not confirm the jump); how many are missing, from time and the alive
-counter together, is ``diagd.diagnosis.gaps``' (a counter jump that time does not confirm is a
-glitch: nothing missing). ``dt <= 0`` or a
+back at 0 on time, or a silence after which the counter goes on); how many are missing, from
+time and the alive counter together, is ``diagd.diagnosis.gaps``' (a counter jump on a frame
+that comes on time is a glitch: nothing missing). ``dt <= 0`` or a
 non-finite time is taken as consecutive; the reference time is the latest one seen since the
 (re)start. A sample with a non-finite signal is not diagnosed: its verdict is ``warming_up``,
 not detected, with the filters' held values, and the model state is untouched (the next good
@@ -232,10 +232,11 @@ class Diagnoser:
         """Samples missing before one at time t (s) with alive counter ``counter`` (0..15).
 
         Time and counter must agree (``diagd.diagnosis.gaps``): a jump of the counter on a
-        frame that comes on time is a glitch, not a gap; a counter back at 0 that time does not
-        confirm is an ECU restart (the model restarts); a stream faster than real time has
-        time stamps that say nothing, so there the counter decides; time decides for gaps of 16
-        or more samples (the counter wraps), and only where it agrees with the counter modulo 16.
+        frame that comes on time is a glitch, not a gap; a jump to 0 on time (an ECU restart),
+        or a silence the counter does not show (an ECU that paused or restarted), restarts the
+        model; a stream faster than real time has time stamps that say nothing, so there the
+        counter decides; time decides for gaps of 16 or more samples (the counter wraps), and
+        only where it agrees with the counter modulo 16.
         """
         return missing_before(
             t, counter, self._last_t, self._last_c, self.sample_time_s, self.max_gap_samples

@@ -37,7 +37,6 @@ N_OUT = 15  # (skipped, t, e0, e1, e2, re, detected, warming, fault, conf, co (5
 COUNTER_MODULUS = 16
 COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
 FAST_STEP = 0.75
-RESTART_SILENCE_SAMPLES = 2
 
 
 def _model_step(fb, ib, u0, u1):
@@ -136,15 +135,13 @@ def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
         return 0  # a repeated sample
     if not (dt > 0.0 and math.isfinite(dt)):
         return n_ctr  # no usable time
-    if n_ctr == 0:
-        return restart if counter == 0 and n_time >= RESTART_SILENCE_SAMPLES else 0
     if dt / sample_time_s < FAST_STEP:
-        return restart if counter == 0 else n_ctr
-    if n_time >= 1 and abs(n_time - n_ctr) <= 1:
+        return restart if counter == 0 and n_ctr != 0 else n_ctr
+    if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
         return n_ctr
-    if counter == 0:
-        return restart
-    return min(n_time, n_ctr)
+    if n_time == 0 and counter != 0:
+        return 0  # a counter glitch
+    return restart
 
 
 missing_c = _missing

@@ -183,16 +183,17 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
     its time stamps say nothing about missing samples; the alive counter does."""
     a = _arrays(healthy, np.ones(len(healthy), dtype=bool))
     t = 0.001 * np.arange(len(a["time_s"]))
-    t[2003:] += 0.5  # a pause that, in time, looks like 24 missing samples
-    t[4000:] += 0.03  # a short one, at counter 0
+    t[2000:] += 0.03  # a pause that, in time, looks like a missing sample
+    t[4000:] += 0.005
     a["time_s"] = t
     v = _agree(diag, a)
     assert not v.detected.any() and not v.warming_up[diag.warmup_samples :].any()
-    # the same long pause before a counter at 0 is what an ECU restarting from 15 looks like:
-    # the model restarts (a warm-up, no alarm)
-    t[2000:2003] += 0.5
+    # a long one (in time 24 missing samples, the counter going on) is what an ECU that paused
+    # or restarted looks like: the model restarts (a warm-up, no alarm)
+    t[3000:] += 0.5
     v = _agree(diag, a)
-    assert v.warming_up[2000] and not v.warming_up[2000 + diag.warmup_samples :].any()
+    w = diag.warmup_samples
+    assert v.warming_up[3000 : 3000 + w].all() and v.warming_up.sum() == 2 * w
     assert not v.detected.any()
     # and with real samples missing, the counter shows them however fast the stream runs
     keep = _keep_bursts(len(healthy), 40, 21)
@@ -209,11 +210,14 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
         (0.06, 8, 5, 2, "two lost: time and counter agree"),
         (0.07, 8, 5, 2, "two lost, 10 ms of jitter"),
         (0.02, 10, 5, 0, "+5 on a frame on time: a counter glitch, nothing lost"),
-        (0.06, 15, 5, 2, "the counter says 9 lost, time 2: time's count"),
+        (0.028, 10, 5, 0, "... 8 ms late: still on time"),
+        (0.06, 15, 5, 26, "the counter says 9 lost, time 2: they disagree, restart"),
+        (0.12, 6, 5, 26, "0.1 s of silence, the counter going on: the ECU paused, restart"),
         (0.01, 5, 5, 0, "the same counter 10 ms later: a repeat"),
         (0.02, 0, 9, 26, "a jump to 0 on time: the ECU restarted"),
         (0.12, 0, 15, 26, "0 after 15 after a 0.1 s silence: the ECU restarted"),
         (0.04, 0, 15, 0, "0 after 15, 20 ms late: a delay"),
+        (0.04, 7, 6, 0, "20 ms late: a delay"),
         (0.06, 0, 13, 2, "two lost, landing on 0: time agrees"),
         (0.005, 9, 5, 3, "5 ms: faster than any real-time schedule, the counter's word"),
         (0.005, 0, 5, 26, "... where a jump to 0 is an ECU restart"),

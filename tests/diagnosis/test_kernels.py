@@ -144,8 +144,7 @@ def test_the_gap_constants_are_those_of_gaps():
     """The compiled step repeats diagd.diagnosis.gaps' constants (its docstring: why)."""
     from diagd.diagnosis import gaps, stepkernel
 
-    for name in ("COUNTER_MODULUS", "COUNTER_TRUST_SAMPLES", "FAST_STEP",
-                 "RESTART_SILENCE_SAMPLES"):  # fmt: skip
+    for name in ("COUNTER_MODULUS", "COUNTER_TRUST_SAMPLES", "FAST_STEP"):
         assert getattr(stepkernel, name) == getattr(gaps, name), name
 
 
