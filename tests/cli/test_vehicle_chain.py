@@ -111,6 +111,8 @@ def test_a_vehicle_model_refuses_another_dbc_in_one_line(vehicle, capsys):
         ["replay", "--model", str(vehicle / "veh"), str(vehicle / "run.log")],  # engine.dbc
         ["evaluate", str(vehicle / "run.log"), "--truth", str(vehicle / "truth.csv"),
          "--model", str(vehicle / "veh")],
+        ["monitor", "-i", "virtual", "-c", "refuse", "--model", str(vehicle / "veh"), "--once"],
+        ["-i", "virtual", "-c", "refuse", "--model", str(vehicle / "veh"), "--duration", "1"],
     ):  # fmt: skip
         try:
             rc = main(argv)
