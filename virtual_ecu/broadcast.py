@@ -10,6 +10,14 @@ samples up to ~10 ms late while it ran; ``virtual-ecu run`` lowers the interval 
 (measured: within ~2.5 ms). Library callers wanting the same can call
 ``sys.setswitchinterval(0.0005)``.
 
+With ``loop`` each loop is a new simulation that starts at the steady state of its first
+throttle angle, so the engine jumps at a loop boundary: the ECU restarts there. It is silent
+for ``RESTART_SILENCE_S`` (0.1 s, well inside a receiver's 0.5 s communication timeout) and
+then goes on, its alive counter running on; diagd's gap rules take a silence that the counter
+does not show for what it is, a restart (``diagd.diagnosis.gaps``: the model restarts, no false
+DTC at the boundary). The deadlines after the silence are shifted by it (no burst of late
+samples).
+
 With a ``vehicle`` (:class:`virtual_ecu.vehicle.VehicleEncoder`) the frames are the vehicle's
 messages: step j of the session (the encoder's ``step_s``, e.g. 10 ms) is due at
 ``t0 + j * step_s / speed`` and sends the messages due at that step, back to back in the map's
@@ -36,6 +44,7 @@ from virtual_ecu.simulate import SimResult, simulate
 from virtual_ecu.vehicle import VehicleEncoder, iter_steps, to_message
 
 MAX_CONSECUTIVE_SEND_ERRORS = 50
+RESTART_SILENCE_S = 0.1  # the ECU's silence at a loop boundary (module docstring)
 
 
 @dataclass
@@ -68,7 +77,8 @@ def broadcast(
     """Broadcast ``scenario`` on ``bus``; ``speed`` x real time (None = as fast as possible).
 
     With ``loop`` the scenario repeats forever, loop i using seed ``scenario.seed + i`` (fresh
-    excitation, same faults) while the alive counter and the deadlines run on. ``engine``: the
+    excitation, same faults) while the alive counter and the deadlines run on, the ECU silent
+    for ``RESTART_SILENCE_S`` between loops (a restart; module docstring). ``engine``: the
     engine's parameters and sensors (default: Set A, the scenario's sensors). Returns when the
     scenario ends or ``stop`` is set. Send errors (e.g. a full SocketCAN queue) are counted and
     the frame is dropped; ``MAX_CONSECUTIVE_SEND_ERRORS`` in a row raise BroadcastError.
@@ -168,3 +178,9 @@ def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, pool, sim, fr
             return stats
         sc, fut = upcoming
         result = fut.result()
+        # The ECU restarts: silent for a moment, then the next loop on deadlines shifted by it.
+        if speed is not None:
+            t0 += RESTART_SILENCE_S
+        elif stop.wait(RESTART_SILENCE_S):
+            stats.stopped = True
+            return stats
