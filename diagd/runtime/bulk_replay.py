@@ -9,6 +9,10 @@ timers are ticked at exactly the frames where streaming would have acted (each 1
 each silence), with the decoder's counters as they were at that frame. Memory is bounded by
 the round, not the log (about 100 bytes a frame of a round).
 
+The session's per-sample watch (``DiagSession.sequence``: samples without engine test results,
+the model restarted after a stretch of irregular ones) depends on the samples' times and
+counters only: each round runs it over its samples before the model, with the same result.
+
 One difference: a frame dropped as ``unpaired`` is counted at its own position, where streaming
 counts it when its would-be partner arrives (at a round's start, when that is in the next
 round), so a U0401 window can differ by that one frame.
@@ -275,18 +279,6 @@ class _Segment:
         if m:
             self.prev_ts = float(ts[-1])
             self.lost = bool(lost_at) and lost_at[-1] > int(f[-1])
-        if progress is not None:
-            progress.update(0, label=f"running the engine model over {m:,} samples")
-        # a Diagnoser: ports.OnlineDiagnoser does not name run(resume=) and the online state
-        diag: Any = session.diagnoser
-        if self.state is None:
-            diag.reset()  # the segment's start: run() starts the model afresh
-        else:
-            diag.set_online_state(self.state)
-        verdicts = diag.run(samples, restarts=restarts, resume=True)
-        self.state = diag.online_state()
-        if session.stats.samples:  # sample numbers go on over the cycles, as the online diagnoser's
-            verdicts = dataclasses.replace(verdicts, sample=verdicts.sample + session.stats.samples)
 
         # 1 s periods: the first tick sets the deadline, each firing re-arms it from its own frame.
         periods: list[int] = []
@@ -298,14 +290,33 @@ class _Segment:
                 break
             periods.append(i)
             self.deadline = float(t[i]) + session.period_s
-
         assert self.counts is not None
         counts_before = _counter(self.counts, outcome, f, samples.counter_jump, fid, t)
+        # The session's per-sample watch (times and counters only): suspect samples, and the
+        # model restarted after a stretch of irregular ones, as streaming has them.
+        suspect, seq_restarts = session.sequence.run(ts, samples.counter, session.sample_time_s)
+        restarts += seq_restarts
+
+        if progress is not None:
+            progress.update(0, label=f"running the engine model over {m:,} samples")
+        # a Diagnoser: ports.OnlineDiagnoser does not name run(resume=) and the online state
+        diag: Any = session.diagnoser
+        if self.state is None:
+            diag.reset()  # the segment's start: run() starts the model afresh
+        else:
+            diag.set_online_state(self.state)
+        verdicts = diag.run(samples, restarts=sorted(set(restarts)), resume=True)
+        self.state = diag.online_state()
+        if session.stats.samples:  # sample numbers go on over the cycles, as the online diagnoser's
+            verdicts = dataclasses.replace(verdicts, sample=verdicts.sample + session.stats.samples)
+
         ticks: list[int] = sorted(set(periods) | set(lost_at))
         if not self.started:
             session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
             self.started = True
-        _samples_and_ticks(session, trace, progress, samples, verdicts, f, ticks, t, counts_before)
+        _samples_and_ticks(
+            session, trace, progress, samples, verdicts, f, ticks, t, counts_before, suspect
+        )
         self.counts = counts_before(n)
         self.end = (float(t[-1]), self.counts)
 
@@ -337,7 +348,9 @@ def _counter(base: FrameCounts, outcome, f, counter_jump, frame_id, t):
     return counts_before
 
 
-def _samples_and_ticks(session, trace, progress, samples, verdicts, f, ticks, t, counts_before):
+def _samples_and_ticks(
+    session, trace, progress, samples, verdicts, f, ticks, t, counts_before, suspect
+):
     """A round's samples through the session in frame order, ticks merged in (a tick at a
     frame before that frame's sample), then the ticks after its last sample; the trace."""
     m = len(samples)
@@ -378,7 +391,7 @@ def _samples_and_ticks(session, trace, progress, samples, verdicts, f, ticks, t,
                 last_quiet = -1
                 s = samples.sample(j)
                 v = verdicts.verdict(j)
-                session.on_sample(s, v)
+                session.on_sample(s, v, suspect=bool(suspect[j]))
                 if saved_on_verdict is not None:
                     saved_on_verdict(s, v)
             if progress is not None and not j & 1023:

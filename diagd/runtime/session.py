@@ -6,15 +6,35 @@ replayed log sets U0100 where the silence is. With a ``clock`` (live, the wall c
 main thread calls ``tick(clock())`` and silence is measured from when the last sample was
 *processed*, so a daemon that is momentarily behind its receive queue never mistakes the backlog
 for a silent bus. Events are stamped in frame time either way.
+
+A second sender (two ECUs sending the engine's frames, their alive counters interleaved; see
+:class:`SenderWatch`) is reported once a period (``second_sender``), and its counter jumps count
+toward U0401. The engine-fault DTCs must not mature from the mixed samples, and a period is
+long enough for 19 failing samples to confirm one; so the session judges every sample as well
+(:class:`SequenceWatch`): a sample that does not continue the alive counter (a jump or a
+repeat), or that comes sooner after the last than a real-time schedule allows, starts a stretch
+of ``SUSPECT_HOLD`` samples without engine test results (their debouncing frozen: FDCs and status
+bits stay), and a stretch of ``SUSPECT_RESTART`` or more such samples (two senders make one every
+sample or two, a glitch or a duplicate one) restarts the model after it: it ran on samples of
+two engines. While ``second_sender`` is reported the engine DTCs are frozen too. Freezing rather
+than skipping the samples that do not continue "the main" counter sequence: which one is the
+main one is a guess (when two counters run equal or one apart the sequences merge: each frame
+continues or repeats the other ECU's), a skipped sample is a gap the model must bridge, and
+freezing is bookkeeping after the verdict, from the samples' times and counters only, so the
+bulk replay (``diagd.runtime.bulk_replay``) computes the same stretches and restarts for a whole
+round before running the model.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import can
+import numpy as np
 
 from diagd.dtc.status import STATUS_REPORTED, Status
 from diagd.runtime.events import EventLog
@@ -26,12 +46,15 @@ from diagd.runtime.ports import (
     OnlineDiagnoser,
     SampleSource,
 )
-from diagd.schema import NO_FAULT, Sample, Verdict
+from diagd.schema import NO_FAULT, SAMPLE_TIME_S, Sample, Verdict
 
 _STORED = int(Status.TEST_FAILED | STATUS_REPORTED)
 SECOND_SENDER_SHARE = 0.3  # counter jumps per sample in a period that mean two senders
 SENDER_MIN_SAMPLES = 10  # fewer samples in a period say nothing
 COMM_TIMEOUT_S = 0.5  # U0100: no complete sample for longer than this
+OFF_SCHEDULE = 0.75  # a sample sooner than this many sample times after the last is off schedule
+SUSPECT_HOLD = 10  # samples without engine test results from an irregular sample on
+SUSPECT_RESTART = 3  # irregular samples in one stretch that restart the model after it
 PERIOD_S = 1.0  # DIAG_Status, DIAG_DTC repeats, bad-frame summaries
 
 
@@ -43,6 +66,115 @@ class FrameCounts:
     rejected: int
     by_reason: dict[str, int]
     last: str  # the last rejection, one line
+
+
+@dataclass
+class SenderWatch:
+    """The second-sender judgement, once a period: two ECUs sending the engine's frames
+    interleave two alive-counter sequences, so most samples jump (the decoder's
+    ``counter_jump``); one sender that drops frames jumps rarely. On at a share of
+    ``SECOND_SENDER_SHARE`` jumps a sample over a period of at least ``SENDER_MIN_SAMPLES``
+    samples, off at a quarter of it. A plain object, so that the bulk replay can look ahead with
+    a copy (``diagd.runtime.bulk_replay``)."""
+
+    mark: tuple[int, int] = (0, 0)  # (counter jumps, samples) at the last judgement
+    on: bool = False
+    foreign: int = 0  # counter jumps while a second sender was reported (toward U0401)
+
+    def judge(self, jumps: int, samples: int) -> tuple[str | None, int, int]:
+        """One period's judgement from the cumulative counts: ("second_sender",
+        "second_sender_gone" or None, jumps in the period, samples in the period)."""
+        j0, n0 = self.mark
+        dj, dn = jumps - j0, samples - n0
+        self.mark = (jumps, samples)
+        if dj < 0 or dn < SENDER_MIN_SAMPLES:
+            return None, dj, dn
+        share = dj / dn
+        if self.on:
+            self.foreign += dj
+        if share >= SECOND_SENDER_SHARE and not self.on:
+            self.on = True
+            self.foreign += dj
+            return "second_sender", dj, dn
+        if share <= SECOND_SENDER_SHARE / 4 and self.on:
+            self.on = False
+            return "second_sender_gone", dj, dn
+        return None, dj, dn
+
+
+@dataclass
+class SequenceWatch:
+    """Per sample: does it continue the stream? Irregular is a sample whose alive counter is
+    not the last one's + 1, or that comes less than ``OFF_SCHEDULE`` sample times after the last
+    where the last came on schedule (a stream faster than real time is off schedule throughout,
+    and so not irregular). From an irregular sample on, ``SUSPECT_HOLD`` samples are suspect (no
+    engine test results); the first sample after a stretch with ``SUSPECT_RESTART`` irregular
+    ones restarts the model (module docstring). :meth:`step` is one sample (streaming),
+    :meth:`run` a batch of them with the same result (bulk replay)."""
+
+    last_t: float = float("nan")  # time of the last sample (NaN: none, or not finite)
+    last_c: int = -1  # its alive counter (-1: none)
+    last_off: bool = False  # it came off schedule
+    quiet_for: int = SUSPECT_HOLD  # samples since the last irregular one (capped)
+    stretch: int = 0  # irregular samples in the current suspect stretch
+
+    def step(self, t: float, counter: int | None, sample_time_s: float) -> tuple[bool, bool]:
+        """(suspect, restart the model before it) for one sample."""
+        c = -1 if counter is None else int(counter)
+        dt = t - self.last_t
+        off = bool(math.isfinite(dt) and dt < OFF_SCHEDULE * sample_time_s)
+        irregular = (c >= 0 and self.last_c >= 0 and c != (self.last_c + 1) % 16) or (
+            off and not self.last_off
+        )
+        self.last_t, self.last_c, self.last_off = float(t), c, off
+        was = self.quiet_for < SUSPECT_HOLD
+        if irregular:
+            self.quiet_for = 0
+            self.stretch += 1
+        else:
+            self.quiet_for = min(self.quiet_for + 1, SUSPECT_HOLD)
+        suspect = self.quiet_for < SUSPECT_HOLD
+        restart = was and not suspect and self.stretch >= SUSPECT_RESTART
+        if not suspect:
+            self.stretch = 0
+        return suspect, restart
+
+    def run(self, t: np.ndarray, counter: np.ndarray | None, sample_time_s: float):
+        """:meth:`step` over a batch of samples (times t, alive counters or None): (suspect per
+        sample, the indices of the samples before which the model restarts)."""
+        n = len(t)
+        if n == 0:
+            return np.zeros(0, dtype=bool), []
+        t = np.asarray(t, dtype=float)
+        c = np.full(n, -1, np.int64) if counter is None else np.asarray(counter, np.int64)
+        pt = np.concatenate(([self.last_t], t[:-1]))
+        pc = np.concatenate(([self.last_c], c[:-1]))
+        with np.errstate(invalid="ignore"):
+            dt = t - pt
+            off = np.isfinite(dt) & (dt < OFF_SCHEDULE * sample_time_s)
+        poff = np.concatenate(([self.last_off], off[:-1]))
+        irr = ((c >= 0) & (pc >= 0) & (c != (pc + 1) % 16)) | (off & ~poff)
+        k = np.arange(n)
+        last_irr = np.maximum.accumulate(np.where(irr, k, -1))
+        # samples since the last irregular one: from this batch's, or the carried count
+        quiet = np.where(last_irr >= 0, k - last_irr, self.quiet_for + k + 1)
+        quiet = np.minimum(quiet, SUSPECT_HOLD)
+        suspect = quiet < SUSPECT_HOLD
+        was = np.concatenate(([self.quiet_for < SUSPECT_HOLD], suspect[:-1]))
+        ends = np.flatnonzero(was & ~suspect)  # the first sample after each stretch
+        cum = np.cumsum(irr)
+        restarts = []
+        start_count = self.stretch  # irregular ones carried into the first stretch
+        prev_end_cum = 0
+        for e in ends.tolist():
+            count = start_count + int(cum[e]) - prev_end_cum
+            if count >= SUSPECT_RESTART:
+                restarts.append(e)
+            start_count, prev_end_cum = 0, int(cum[e])
+        self.last_t, self.last_c, self.last_off = float(t[-1]), int(c[-1]), bool(off[-1])
+        self.quiet_for = int(quiet[-1])
+        self.stretch = 0 if not suspect[-1] else start_count + int(cum[-1]) - prev_end_cum
+        return suspect, restarts
 
 
 @dataclass
@@ -104,10 +236,9 @@ class DiagSession:
         self._isolated = NO_FAULT
         self._rejected_reported = 0
         self._persist_reported = 0
-        # Second sender watch, one period at a time: (counter jumps, samples) at the last period
-        self._jump_mark: tuple[int, int] = (0, 0)
-        self.second_sender = False
-        self._foreign_rejected = 0  # counter-jump samples while a second sender was on the bus
+        self.senders = SenderWatch()  # the second-sender watch, one period at a time
+        self.sequence = SequenceWatch()  # the per-sample watch (module docstring)
+        self.sample_time_s = float(getattr(diagnoser, "sample_time_s", SAMPLE_TIME_S))
         self.last_verdict: Verdict | None = None
         self.last_sample: Sample | None = None
 
@@ -120,6 +251,7 @@ class DiagSession:
         with self.lock:
             self.diagnoser.reset()
             self.decoder.reset()
+            self.sequence = SequenceWatch()
             self.last_sample_time = None
             self._last_sample_clock = None
             self.comm_lost = False
@@ -150,10 +282,20 @@ class DiagSession:
                 return None
             return self.on_sample(sample)
 
-    def on_sample(self, sample: Sample, verdict: Verdict | None = None) -> Verdict:
+    def on_sample(
+        self, sample: Sample, verdict: Verdict | None = None, suspect: bool | None = None
+    ) -> Verdict:
         """One complete sample; ``verdict`` given (batch replay) means the diagnoser already
-        produced it, restarts included, so only the bookkeeping after it runs here."""
+        produced it, restarts included, so only the bookkeeping after it runs here, and
+        ``suspect`` is the batch's :class:`SequenceWatch` answer for it."""
         t = sample.time_s
+        if suspect is None:
+            c = getattr(sample, "counter", None)
+            suspect, restart = self.sequence.step(
+                t, c if isinstance(c, int) and 0 <= c <= 15 else None, self.sample_time_s
+            )
+            if restart and verdict is None:
+                self.diagnoser.reset()  # it ran on a second sender's samples
         if self.comm_lost:
             self.comm_lost = False
             if verdict is None:
@@ -177,7 +319,10 @@ class DiagSession:
             "fuel_gps": sample.fuel_gps,
         }
         self._edges(verdict, t)
-        self._apply(self.dtc.update(verdict, signals), t)
+        if suspect or self.senders.on:  # engine DTCs frozen: no test result (module docstring)
+            self._apply(self.dtc.update(dataclasses.replace(verdict, warming_up=True), signals), t)
+        else:
+            self._apply(self.dtc.update(verdict, signals), t)
         if self.on_verdict is not None:
             self.on_verdict(sample, verdict)
         if self.send_residuals and self.tx is not None and self.send is not None:
@@ -258,22 +403,17 @@ class DiagSession:
             str(self.decoder.last_rejection or ""),
         )
 
+    @property
+    def second_sender(self) -> bool:
+        """A second sender is reported (engine DTCs frozen; module docstring)."""
+        return self.senders.on
+
     def _watch_senders(self, now: float, counts: FrameCounts) -> None:
-        """Two ECUs sending the engine's frames interleave two alive-counter sequences: most
-        samples then jump. One sender that drops frames jumps rarely. Judged once a period,
-        so a second sender is reported within a second, and its samples count toward U0401."""
+        """The period's second-sender judgement (:class:`SenderWatch`): reported within a
+        second, its samples counted toward U0401."""
         jumps = counts.by_reason.get("counter_jump", 0)
-        j0, n0 = self._jump_mark
-        dj, dn = jumps - j0, self.stats.samples - n0
-        self._jump_mark = (jumps, self.stats.samples)
-        if dj < 0 or dn < SENDER_MIN_SAMPLES:
-            return
-        share = dj / dn
-        if self.second_sender:
-            self._foreign_rejected += dj
-        if share >= SECOND_SENDER_SHARE and not self.second_sender:
-            self.second_sender = True
-            self._foreign_rejected += dj
+        event, dj, dn = self.senders.judge(jumps, self.stats.samples)
+        if event == "second_sender":
             self.events.emit(
                 "second_sender",
                 now,
@@ -282,13 +422,12 @@ class DiagSession:
                 counter_jumps=dj,
                 samples=dn,
             )
-        elif share <= SECOND_SENDER_SHARE / 4 and self.second_sender:
-            self.second_sender = False
+        elif event == "second_sender_gone":
             self.events.emit("second_sender_gone", now, counter_jumps=dj, samples=dn)
 
     def _periodic(self, now: float, counts: FrameCounts) -> None:
         self._watch_senders(now, counts)
-        accepted, rejected = counts.accepted, counts.rejected + self._foreign_rejected
+        accepted, rejected = counts.accepted, counts.rejected + self.senders.foreign
         self._apply(self.dtc.frame_stats(now, accepted, rejected), now)
         if rejected > self._rejected_reported:
             self.events.emit(
