@@ -7,6 +7,7 @@ import json
 import random
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -161,3 +162,61 @@ def test_unknown_format_and_missing_file_are_one_line(tmp_path):
         assert r.returncode == 2
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
         assert str(path.name) in r.stderr
+
+
+@pytest.fixture(scope="module")
+def counter_faults_log(tmp_path_factory):
+    """A healthy log with every alive-counter fault the gap rules and the session's watches
+    judge: glitches on time, reordered samples, ECU restarts (on time; after a silence), lost
+    samples, and a second ECU from 60 s to 75 s, its counter one ahead (the sequences merge)."""
+    from tests.faults import logtools as lt
+
+    d = tmp_path_factory.mktemp("counter_faults")
+    smp = [list(p) for p in lt.samples(lt.read(lt.recorded(d / "a.log", seed=5)))]
+    other = lt.read(lt.recorded(d / "b.log", seed=6))
+    for k in (700, 1500):
+        smp[k] = [lt.with_counter(f, lt.counter(f) + 5) for f in smp[k]]
+    smp[1100], smp[1101] = smp[1101], smp[1100]
+    for k in range(2003, len(smp)):
+        smp[k] = [lt.with_counter(f, k - 2003) for f in smp[k]]
+    for k in range(4515, len(smp)):
+        smp[k] = [lt.with_counter(f, k - 4515) for f in smp[k]]
+    kept = [p for k, p in enumerate(smp) if not (4505 <= k < 4515 or k % 97 == 0)]
+    joined = [
+        lt.shifted(lt.with_counter(f, lt.counter(f) + 1), 0.007)
+        for f in other
+        if 60.0 <= f[0] - 1.7e9 < 75.0
+    ]
+    return lt.write(d / "faults.log", lt.interleaved([f for p in kept for f in p], joined))
+
+
+def test_counter_faults_stream_bulk_rounds_and_compiled_agree(
+    counter_faults_log, tmp_path, monkeypatch
+):
+    """Streaming, bulk in one round, bulk in rounds of 333 frames, and bulk with the compiled
+    kernels: the same DTCs, events and trace (the per-sample watch and the gap rules carried
+    across rounds, the model restarted at the same samples)."""
+    log = counter_faults_log
+    s1, r1, e1, t1 = _run(replay, log, tmp_path, "stream")
+    runs = [_run(replay_batch, log, tmp_path, "bulk")]
+    runs.append(_run(partial(replay_batch, chunk_frames=333), log, tmp_path, "rounds"))
+    load = Diagnoser.from_file
+
+    def compiled():
+        d = load()
+        assert d.use_compiled(True)
+        return d
+
+    monkeypatch.setattr(Diagnoser, "from_file", compiled)
+    runs.append(_run(replay_batch, log, tmp_path, "compiled"))
+    key = lambda e: (e["event"], e["time_s"], e.get("code"), tuple(e.get("what", ())))  # noqa: E731
+    for s2, r2, e2, t2 in runs:
+        assert s1.samples == s2.samples
+        assert r1 == r2
+        assert t1 == t2
+        assert [key(e) for e in e1 if e["event"] != "bad_frames"] == [
+            key(e) for e in e2 if e["event"] != "bad_frames"
+        ]
+    kinds = [e["event"] for e in e1]
+    assert "second_sender" in kinds and "second_sender_gone" in kinds
+    assert {code for code, status, *_ in r1 if status & 0x0C} == {"U0401"}
