@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 # Reasons a frame is dropped; ``rejected`` is their sum. ``counter_jump`` is an event (the frame
-# may still be used), counted in the same dict for the daemon's bad-frame summaries.
+# may still be used), counted in the same dict for the daemon's bad-frame summaries; how many
+# samples a jump means (none, when time shows no gap) is the diagnoser's to judge.
 DROP_REASONS: tuple[str, ...] = ("kind", "length", "crc", "range", "decode", "unpaired")
 COUNTER_JUMP = "counter_jump"
 REASONS: tuple[str, ...] = (*DROP_REASONS, COUNTER_JUMP)
@@ -75,9 +76,12 @@ def unpaired_actuation_detail(counter: int, max_pair_gap_s: float) -> str:
 
 
 def counter_jump_detail(last: int, counter: int) -> str:
+    """The text of a ``counter_jump``. The decoder does not judge the jump: the diagnoser's
+    gap rules do, with the time (``diagd.diagnosis.gaps``: lost samples only when time shows
+    them; a jump on time is a glitch; a jump to 0 on time an ECU restart)."""
     lost = (counter - last - 1) & 0x0F
     if lost:
-        return f"alive counter {last} -> {counter} ({lost} sample(s) lost or repeated)"
+        return f"alive counter {last} -> {counter} ({lost} sample(s) lost if time shows a gap)"
     return f"alive counter {last} -> {counter} (repeated)"
 
 

@@ -16,7 +16,8 @@ counter, at most ``max_pair_gap_s`` apart, make one :class:`diagd.schema.Sample`
 without its partner is dropped as ``unpaired``. Alive counter continuity is checked on the
 ``ECM_AirPath`` frames (+1 mod 16 per sample); a jump is counted (``counter_jump``) and
 reported in :attr:`FrameDecoder.last_counter_jump`, and the sample is still used when its two
-frames pair.
+frames pair: whether the jump means lost samples, a glitch or an ECU restart is decided with
+the time, by the diagnoser (``diagd.diagnosis.gaps``).
 
 Decoding uses a ``struct`` layout compiled from the DBC signals (:mod:`diagd.can.layout`,
 checked against ``db.decode_message`` in the tests) and a table CRC-8 (:mod:`diagd.can.e2e`,
