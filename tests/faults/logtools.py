@@ -76,7 +76,8 @@ def interleaved(*logs: list[Frame]) -> list[Frame]:
 def replay_both(log: Path, tmp_path: Path) -> dict[str, dict]:
     """``log`` replayed in bulk and frame by frame, each through a fresh session with the
     shipped model: per mode the DTC records ``{code: (status, occurrence, fdc)}``, the events
-    (bad-frame summaries left out), the decoder's counters and the diagnosed samples."""
+    (bad-frame summaries left out), the decoder's counters, the diagnosed samples and the bad
+    lines."""
     out = {}
     for mode, fn in (("bulk", replay_batch), ("stream", replay)):
         ev = tmp_path / f"{log.stem}-{mode}.jsonl"
@@ -94,6 +95,7 @@ def replay_both(log: Path, tmp_path: Path) -> dict[str, dict]:
             "events": [e for e in evs if e["event"] != "bad_frames"],
             "decoder": summary.decoder,
             "samples": summary.samples,
+            "bad_lines": summary.bad_lines,
         }
     return out
 
