@@ -10,9 +10,11 @@ A datagram that cannot be unpacked is one rejected frame, not a bus failure: pyt
 ``udp_multicast`` bus raises ``CanOperationError("could not unpack received message")`` (from
 msgpack's or ``can.Message``'s error, e.g. an error frame with an ID above 29 bits) for any
 datagram on its port that is not a packed frame. That datagram is already consumed and the
-socket is fine, so ``ResilientBus`` counts it in ``rejected`` (and calls ``on_rejected``) and
-keeps the bus open; only an error of the bus itself (the socket's ``OSError``, a closed bus,
-anything else) closes and reopens it.
+socket is fine, so ``ResilientBus`` counts it in ``rejected`` (the last one's error in
+``last_rejected``; ``on_rejected`` is called) and keeps the bus open; only an error of the bus
+itself (the socket's ``OSError``, a closed bus, anything else) closes and reopens it. The
+daemon counts ``rejected`` with the decoder's rejected frames toward U0401
+(`diagd.runtime.daemon`).
 """
 
 from __future__ import annotations
@@ -47,6 +49,13 @@ def is_rejected_datagram(exc: BaseException) -> bool:
     return str(exc).startswith(_DATAGRAM_ERRORS)
 
 
+def _one_line(exc: BaseException) -> str:
+    """``could not unpack received message (ExtraData: unpack(b) received extra data.)``"""
+    cause = exc.__cause__
+    text = f"{exc} ({type(cause).__name__}: {cause})" if cause is not None else str(exc)
+    return text.splitlines()[0][:200] if text else type(exc).__name__
+
+
 class ResilientBus(can.BusABC):
     def __init__(
         self,
@@ -72,6 +81,7 @@ class ResilientBus(can.BusABC):
         self.errors = 0
         self.reconnects = 0
         self.rejected = 0  # received datagrams that were no frame (bus kept open)
+        self.last_rejected = ""  # why the last one was refused, one line
         self.channel_info = getattr(self._inner, "channel_info", "resilient")
         # BusABC keeps no channel: name the wrapped bus's (its type wants one, not None)
         super().__init__(channel=self.channel_info, **kwargs)
@@ -126,6 +136,7 @@ class ResilientBus(can.BusABC):
         except Exception as exc:
             if is_rejected_datagram(exc):  # one bad datagram: a rejected frame, bus fine
                 self.rejected += 1
+                self.last_rejected = _one_line(exc)
                 if self._on_rejected is not None:
                     self._on_rejected(exc)
                 return None, False

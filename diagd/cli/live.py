@@ -292,6 +292,7 @@ def run(args: argparse.Namespace) -> int:
         bus, session, own_ids=own_ids, own=own, service=SystemdNotify(),
         on_reload=service.reload,
         on_latency=metrics.observe_latency if metrics is not None else None,
+        compiled=True,  # the compiled step (numba); numpy when it cannot be loaded
     )  # fmt: skip
     for problem in service.apply_settings():
         events.emit("setting_ignored", time.time(), problem=problem)
@@ -306,7 +307,9 @@ def run(args: argparse.Namespace) -> int:
                 metrics.close()
             return _err(f"cannot start the UDS server: {exc}")
     daemon.install_signal_handlers()
-    started: dict[str, Any] = {"bus": describe(cfg), "uds": uds is not None}
+    started: dict[str, Any] = {
+        "bus": describe(cfg), "uds": uds is not None, "compiled": daemon.compiled,
+    }  # fmt: skip
     if metrics is not None and metrics.address is not None:
         started["metrics"] = _hostport(*metrics.address)
     if args.config is not None:

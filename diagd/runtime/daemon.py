@@ -1,9 +1,21 @@
-"""The live daemon: a bus, a ``can.Notifier``, one ``DiagSession``, a clean stop.
+"""The live daemon: a bus, one receive thread, one ``DiagSession``, a clean stop.
 
-Threads: the notifier's reader thread decodes and diagnoses each frame as it arrives (50 Hz,
-well under a millisecond per sample); the main thread ticks the session's timers every 50 ms and
-waits for SIGINT/SIGTERM. The UDS server, when enabled, shares the notifier. On stop the
-notifier is stopped first, so no frame is half-processed, then the DTC store is closed.
+Threads: one reader thread (`Receiver`, a ``can.Notifier``) receives, decodes and diagnoses each
+frame as it arrives and, while `Daemon.run` runs, also ticks the session's timers (U0100 on
+silence, the 1 s DIAG_Status and DTC repeat) every ``TICK_S`` between frames, so a bus at 50 Hz
+wakes the daemon only for its frames; the main thread waits for SIGINT/SIGTERM/SIGHUP, the
+duration, and systemd's watchdog. The UDS server, when enabled, shares the reader (its ISO-TP
+stack listens on the same notifier). On stop the reader is stopped first, so no frame is
+half-processed, then the DTC store is closed.
+
+The diagnosis of a sample runs compiled when the daemon is made with ``compiled=True`` (the live
+daemon; `Diagnoser.use_compiled`, numba): numpy when numba is missing or ``DIAGD_NO_JIT=1``. Each
+sample's latency in the process, its last frame received to its verdict (decode, model,
+filters, classifier, DTC bookkeeping, the DIAG frame encoded; the transport not included), is
+kept in ``Daemon.latency`` (and to the DIAG frame sent in ``latency_sent``).
+
+Frames the bus itself refused (`diagd.can.reconnect.ResilientBus.rejected`: udp_multicast
+datagrams that are no frame) count as rejected frames toward U0401, beside the decoder's.
 
 Under systemd (``service``, a `diagd.runtime.notify.SystemdNotify`) the main loop also sends
 ``WATCHDOG=1`` every half watchdog period and ``STATUS=`` once a second: a main loop that hangs
@@ -17,6 +29,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
+from array import array
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -26,10 +39,12 @@ import can
 from diagd.dtc.status import Status
 from diagd.dtc.table import decode_dtc
 from diagd.runtime.notify import SystemdNotify, status_line
-from diagd.runtime.session import DiagSession
+from diagd.runtime.session import DiagSession, FrameCounts
 
 TICK_S = 0.05
 STATUS_PERIOD_S = 1.0  # STATUS= to systemd
+MAX_WAIT_S = 1.0  # the main loop's longest sleep (signals wake it sooner)
+BAD_DATAGRAM = "bad_datagram"  # the reason of a frame the bus refused, in by_reason
 
 
 class OwnFrames:
@@ -79,8 +94,40 @@ class OwnFrames:
         return False
 
 
+class LatencyLog:
+    """The last ``size`` latencies (s) of one kind, oldest overwritten; percentiles on demand."""
+
+    def __init__(self, size: int = 1 << 16) -> None:
+        self._buf = array("d", bytes(8 * size))
+        self._size = size
+        self.count = 0
+
+    def add(self, seconds: float) -> None:
+        self._buf[self.count % self._size] = seconds
+        self.count += 1
+
+    def values(self) -> list[float]:
+        """The kept latencies, oldest first."""
+        n, size = self.count, self._size
+        if n <= size:
+            return list(self._buf[:n])
+        i = n % size
+        return list(self._buf[i:]) + list(self._buf[:i])
+
+    def percentile(self, q: float) -> float | None:
+        """The q-th percentile (0..100, nearest rank) of the kept latencies; None without any."""
+        v = sorted(self.values())
+        if not v:
+            return None
+        return v[min(len(v) - 1, max(0, round(q / 100 * len(v) + 0.5) - 1))]
+
+
 class FrameListener(can.Listener):
-    """Hands frames to the session; errors in processing are counted, never kill the thread."""
+    """Hands frames to the session; errors in processing are counted, never kill the thread.
+
+    ``latency``: a sample's last frame received to its verdict (everything the daemon does for
+    it but sending: the time its DIAG frame is handed to the bus); ``latency_sent``: to when the
+    sending returned. ``on_latency`` sees the first of the two."""
 
     def __init__(
         self,
@@ -92,10 +139,23 @@ class FrameListener(can.Listener):
         self.session = session
         self.own_ids = own_ids
         self.own = own
-        self.on_latency = on_latency  # seconds from a sample's last frame to its verdict
+        self.on_latency = on_latency
+        self.latency = LatencyLog()
+        self.latency_sent = LatencyLog()
+        self._t_out = 0.0  # when the current sample's first DIAG frame was handed to the bus
         self.errors = 0
         self.last_error: str = ""
         self.other_daemon_frames = 0
+
+    def stamped(self, send: Callable[[can.Message], None]) -> Callable[[can.Message], None]:
+        """``send`` that notes when the current sample's first frame went to the bus."""
+
+        def stamped_send(msg: can.Message) -> None:
+            if not self._t_out:
+                self._t_out = time.perf_counter()
+            send(msg)
+
+        return stamped_send
 
     def on_message_received(self, msg: can.Message) -> None:
         # udp_multicast loops our own frames back to us; they are never inputs.
@@ -113,12 +173,16 @@ class FrameListener(can.Listener):
                     )
             return
         try:
-            if self.on_latency is None:
-                self.session.on_frame(msg)
-                return
+            self._t_out = 0.0
             t0 = time.perf_counter()
-            if self.session.on_frame(msg) is not None:
-                self.on_latency(time.perf_counter() - t0)
+            if self.session.on_frame(msg) is None:
+                return
+            t1 = time.perf_counter()
+            to_verdict = (self._t_out or t1) - t0
+            self.latency.add(to_verdict)
+            self.latency_sent.add(t1 - t0)
+            if self.on_latency is not None:
+                self.on_latency(to_verdict)
         except Exception as exc:  # a bug or a bizarre frame must not stop the daemon
             self.errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -126,6 +190,34 @@ class FrameListener(can.Listener):
     def on_error(self, exc: Exception) -> None:
         self.errors += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
+
+
+class Receiver(can.Notifier):
+    """A ``can.Notifier`` whose reader thread also runs ``on_tick`` every ``tick_s`` (when set):
+    between frames when they flow, after a receive timeout of ``tick_s`` when the bus is silent.
+    The timers then need no thread of their own and wake nobody while frames arrive."""
+
+    def __init__(self, bus: can.BusABC, listeners: list[Any], *, timeout: float = 0.1) -> None:
+        self.on_tick: Callable[[], None] | None = None
+        self.tick_s = TICK_S
+        self._last_tick = 0.0
+        super().__init__(bus, listeners, timeout=timeout)
+
+    def _rx_thread(self, bus: can.BusABC) -> None:  # can.Notifier's, plus the tick
+        while not self._stopped:
+            tick = self.on_tick
+            try:
+                msg = bus.recv(self.timeout if tick is None else min(self.timeout, self.tick_s))
+                if msg is not None:
+                    with self._lock:
+                        self._on_message_received(msg)
+                if tick is not None and time.monotonic() - self._last_tick >= self.tick_s:
+                    self._last_tick = time.monotonic()
+                    tick()
+            except Exception as exc:  # as can.Notifier: the listeners' on_error decide
+                self.exception = exc
+                if not self._on_error(exc):
+                    raise
 
 
 class Daemon:
@@ -141,14 +233,25 @@ class Daemon:
         service: SystemdNotify | None = None,
         on_reload: Callable[[], None] | None = None,
         on_latency: Callable[[float], None] | None = None,
+        compiled: bool = False,
     ) -> None:
         self.bus = bus
         self.session = session
         self.clock = clock
         self.listener = FrameListener(session, own_ids, own, on_latency)
-        self.notifier = can.Notifier(bus, [self.listener, *extra_listeners], timeout=0.1)
+        self.latency = self.listener.latency
+        self.latency_sent = self.listener.latency_sent
+        with session.lock:
+            if session.send is not None:
+                session.send = self.listener.stamped(session.send)
+            self._want_compiled = compiled
+            self.compiled = self._use_compiled()
+        self._bad_seen = (0, 0)  # (bus-rejected, decoder-rejected) at the last tick
+        self._bad_last = False  # the latest rejection was the bus's
+        self.notifier = Receiver(bus, [self.listener, *extra_listeners], timeout=0.1)
         self.stop_event = threading.Event()
         self.reload_event = threading.Event()
+        self._wake = threading.Event()  # the main loop: stop, reload
         self.service = service
         self.on_reload = on_reload
         self.reloads = 0
@@ -162,11 +265,47 @@ class Daemon:
 
         def _handler(signum: int, _frame: Any) -> None:
             self.stop_event.set()
+            self._wake.set()
 
         signal.signal(signal.SIGTERM, _handler)
         signal.signal(signal.SIGINT, _handler)
         if self.on_reload is not None:
-            signal.signal(signal.SIGHUP, lambda _s, _f: self.reload_event.set())
+            signal.signal(signal.SIGHUP, lambda _s, _f: self.request_reload())
+
+    def _use_compiled(self) -> bool:
+        """The session's diagnoser on its compiled step if this daemon wants it (under the
+        session lock); False: the numpy step (not wanted, or numba unavailable)."""
+        use = getattr(self.session.diagnoser, "use_compiled", None)
+        if not self._want_compiled or use is None:
+            return False
+        return bool(use())
+
+    # -- the timers ------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """The session's timers, with the frames the bus refused counted as rejected frames."""
+        with self.session.lock:
+            self.session.tick(self.clock(), self._frame_counts())
+
+    def _frame_counts(self) -> FrameCounts | None:
+        """The decoder's counters plus the bus's rejected datagrams (``rejected`` of a
+        `ResilientBus`) under ``bad_datagram``; None while the bus refused none (the session
+        then reads the decoder's own)."""
+        bad = getattr(self.bus, "rejected", 0)
+        if not isinstance(bad, int) or bad <= 0:
+            return None
+        dec = self.session.decoder
+        st = dec.stats
+        if bad != self._bad_seen[0]:
+            self._bad_last = True
+        elif st.rejected != self._bad_seen[1]:
+            self._bad_last = False
+        self._bad_seen = (bad, st.rejected)
+        by_reason = dict(st.rejected_by_reason)
+        by_reason[BAD_DATAGRAM] = bad
+        last = str(dec.last_rejection or "")
+        if self._bad_last:
+            last = f"datagram: {getattr(self.bus, 'last_rejected', '') or 'not a frame'}"
+        return FrameCounts(st.accepted, st.rejected + bad, by_reason, last)
 
     # -- systemd --------------------------------------------------------------------------------
     def status_text(self) -> str:
@@ -190,34 +329,47 @@ class Daemon:
     def run(
         self, *, duration_s: float | None = None, until: Callable[[], bool] | None = None
     ) -> None:
-        """Tick until stopped (signal, ``stop()``, ``duration_s`` elapsed or ``until()`` true)."""
+        """Run until stopped (signal, ``stop()``, ``duration_s`` elapsed or ``until()`` true).
+
+        The session's timers tick on the receive thread meanwhile; this thread sleeps until
+        the next thing it has to do: a reload, the watchdog, STATUS=, the end, or polling
+        ``until`` (every ``TICK_S``)."""
         t_end = None if duration_s is None else time.monotonic() + duration_s
         sd = self.service if self.service is not None and self.service.enabled else None
         wd = sd.watchdog_interval_s if sd is not None else None
         next_wd = next_status = time.monotonic()
-        while not self.stop_event.is_set():
-            self.session.tick(self.clock())
-            if self.reload_event.is_set():
-                self.reload_event.clear()
-                self._reload()
-            now = time.monotonic()
-            if sd is not None:
-                if wd is not None and now >= next_wd:
-                    sd.watchdog()
-                    next_wd = now + wd
-                if now >= next_status:
-                    sd.status(self.status_text())
-                    next_status = now + STATUS_PERIOD_S
-            if t_end is not None and now >= t_end:
-                break
-            if until is not None and until():
-                break
-            wait = TICK_S if wd is None else max(0.0, min(TICK_S, next_wd - time.monotonic()))
-            self.stop_event.wait(wait)
+        self.tick()
+        self.notifier.on_tick = self.tick
+        try:
+            while not self.stop_event.is_set():
+                if self.reload_event.is_set():
+                    self.reload_event.clear()
+                    self._reload()
+                now = time.monotonic()
+                wake = [now + (TICK_S if until is not None else MAX_WAIT_S)]
+                if sd is not None:
+                    if wd is not None and now >= next_wd:
+                        sd.watchdog()
+                        next_wd = now + wd
+                    if now >= next_status:
+                        sd.status(self.status_text())
+                        next_status = now + STATUS_PERIOD_S
+                    wake += [next_status] + ([next_wd] if wd is not None else [])
+                if t_end is not None:
+                    if now >= t_end:
+                        break
+                    wake.append(t_end)
+                if until is not None and until():
+                    break
+                self._wake.wait(max(0.0, min(wake) - time.monotonic()))
+                self._wake.clear()
+        finally:
+            self.notifier.on_tick = None
 
     def request_reload(self) -> None:
-        """What SIGHUP does: ``on_reload`` runs in the main loop at its next tick."""
+        """What SIGHUP does: ``on_reload`` runs in the main loop, woken for it."""
         self.reload_event.set()
+        self._wake.set()
 
     def _reload(self) -> None:
         if self.on_reload is None:
@@ -231,6 +383,8 @@ class Daemon:
             self.session.events.emit(
                 "reload_refused", self.clock(), error=f"{type(exc).__name__}: {exc}"
             )
+        with self.session.lock:  # a new model comes on numpy: put it on the compiled step
+            self.compiled = self._use_compiled()
         self.reloads += 1
         if sd is not None:
             sd.ready(self.status_text())
@@ -274,6 +428,7 @@ class Daemon:
         if self.service is not None:
             self.service.stopping()
         self.stop_event.set()
+        self._wake.set()
         self.notifier.stop(timeout=2.0)
         with self.session.lock:
             self.session.state = "stopping"

@@ -6,7 +6,8 @@ for it; the histogram is observed once per diagnosed sample. The registry is the
 not prometheus_client's global one, plus the process collector (``process_*``). Names and
 labels (docs/monitoring.md has the list, a scrape config and a Grafana panel):
 
-``diagd_frames_accepted_total``, ``diagd_frames_rejected_total{reason}``,
+``diagd_frames_accepted_total``, ``diagd_frames_rejected_total{reason}`` (the decoder's reasons,
+and ``bad_datagram``: what the bus itself refused),
 ``diagd_counter_jumps_total``, ``diagd_samples_diagnosed_total``,
 ``diagd_diagnosis_latency_seconds`` (histogram), ``diagd_bus_errors_total``,
 ``diagd_bus_reconnects_total``, ``diagd_tx_errors_total``, ``diagd_events_total{event}``,
@@ -141,6 +142,9 @@ class _SessionCollector(Collector):
         )
         for reason in DROP_REASONS:
             rej.add_metric([reason], st.rejected_by_reason.get(reason, 0))
+        # datagrams the bus refused (udp_multicast: no frame), counted toward U0401 too
+        bad = getattr(m.bus, "rejected", 0)
+        rej.add_metric(["bad_datagram"], bad if isinstance(bad, int) else 0)
         yield rej
         yield _counter(
             "diagd_counter_jumps_total", "Alive-counter jumps (events, not dropped frames)",

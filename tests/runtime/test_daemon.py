@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import threading
 import time
 
@@ -286,3 +287,121 @@ def test_bus_errors_and_reconnect_keep_the_daemon_running(diagnoser, tmp_path, h
         bus.shutdown()
         ecu.shutdown()
         store.close()
+
+
+def _garbling_bus(channel, every=1):
+    """A ResilientBus over a virtual bus that, after each frame, refuses ``every`` datagrams as
+    python-can's udp_multicast does with one it cannot unpack."""
+    from can.interfaces.virtual import VirtualBus
+
+    from diagd.can.reconnect import ResilientBus
+
+    class Garbled(VirtualBus):
+        pending = 0
+
+        def _recv_internal(self, timeout):
+            if self.pending:
+                self.pending -= 1
+                try:
+                    raise ValueError("unpack(b) received extra data.")
+                except ValueError as exc:
+                    raise can.CanOperationError("could not unpack received message") from exc
+            msg, filtered = super()._recv_internal(timeout)
+            if msg is not None:
+                self.pending = every
+            return msg, filtered
+
+    return ResilientBus(lambda: Garbled(channel=channel))
+
+
+def test_datagrams_the_bus_refuses_count_toward_u0401(diagnoser, tmp_path, healthy_frames):
+    channel = f"test-daemon-{next(_channels)}"
+    bus = _garbling_bus(channel)
+    ecu = can.Bus(interface="virtual", channel=channel)
+    session, store, events = make_session(diagnoser, tmp_path, clock=time.time)
+    daemon = Daemon(bus, session, own_ids=OWN)
+    try:
+        base = time.time() - healthy_frames[0].timestamp
+        for m in healthy_frames[:600]:
+            ecu.send(_copy(m, timestamp=m.timestamp + base))
+        daemon.run(until=lambda: "U0401" in set_codes(session), duration_s=10)
+    finally:
+        daemon.stop()
+        bus.shutdown()
+        ecu.shutdown()
+    assert bus.rejected >= 500 and bus.errors == 0  # one refused datagram per frame
+    assert session.stats.samples == 300 and session.decoder.stats.rejected == 0
+    codes = set_codes(session)
+    assert "U0401" in codes and not (codes & FAULT_CODES)
+    events.close()
+    bad = [
+        e for e in map(json.loads, (tmp_path / "events.jsonl").open()) if e["event"] == "bad_frames"
+    ]
+    assert bad and bad[0]["by_reason"]["bad_datagram"] == bad[0]["total"] > 0
+    assert bad[0]["last"].startswith("datagram: could not unpack received message (ValueError")
+    store.close()
+
+
+def test_timers_tick_on_the_receive_thread_latency_is_kept(diagnoser, tmp_path, healthy_frames):
+    channel = f"test-daemon-{next(_channels)}"
+    daemon_bus = can.Bus(interface="virtual", channel=channel)
+    ecu = can.Bus(interface="virtual", channel=channel)
+    session, store, events = make_session(diagnoser, tmp_path, clock=time.time)
+    threads = []
+    tick = session.tick
+
+    def noting_tick(now, counts=None):
+        threads.append(threading.current_thread().name)
+        tick(now, counts)
+
+    session.tick = noting_tick
+    daemon = Daemon(daemon_bus, session, own_ids=OWN)
+    try:
+        base = time.time() - healthy_frames[0].timestamp
+        for m in healthy_frames[:200]:
+            ecu.send(_copy(m, timestamp=m.timestamp + base))
+        # then silence: U0100 is the receive thread's tick alone (the main thread only polls)
+        daemon.run(until=lambda: session.comm_lost, duration_s=10)
+    finally:
+        daemon.stop()
+        daemon_bus.shutdown()
+        ecu.shutdown()
+    assert session.stats.samples == 100 and session.comm_lost
+    assert len(threads) > 5 and set(threads[1:]) == {daemon.notifier._readers[0].name}
+    assert daemon.latency.count == daemon.latency_sent.count == 100
+    p50, p99 = daemon.latency.percentile(50), daemon.latency.percentile(99)
+    assert 0 < p50 <= p99 <= max(daemon.latency.values())
+    store.close()
+
+
+def test_the_daemon_runs_the_compiled_step_or_numpy_without_numba(tmp_path, monkeypatch):
+    from diagd.diagnosis import kernels
+
+    for no_jit in ("", "1"):
+        monkeypatch.setenv(kernels.ENV_OFF, no_jit)
+        diagnoser = Diagnoser.from_file()
+        session, store, _ = make_session(diagnoser, tmp_path / f"jit{no_jit}")
+        bus = can.Bus(interface="virtual", channel=f"test-daemon-{next(_channels)}")
+        daemon = Daemon(bus, session, compiled=True)
+        try:
+            want = not no_jit and kernels.step_kernel() is not None
+            assert daemon.compiled is want  # no numba (or DIAGD_NO_JIT): numpy, no error
+            assert (diagnoser._cstep is not None) is want
+            daemon.request_reload()  # a reload keeps the compiled step (no on_reload: no-op)
+            daemon._reload()
+            assert daemon.compiled is want
+        finally:
+            daemon.stop()
+            bus.shutdown()
+            store.close()
+
+
+def test_latency_log_keeps_the_last_values_and_gives_percentiles():
+    from diagd.runtime.daemon import LatencyLog
+
+    log = LatencyLog(size=4)
+    assert log.percentile(50) is None
+    for v in (1.0, 2.0, 3.0, 4.0, 5.0, 6.0):
+        log.add(v)
+    assert log.count == 6 and log.values() == [3.0, 4.0, 5.0, 6.0]
+    assert log.percentile(0) == 3.0 and log.percentile(50) == 4.0 and log.percentile(100) == 6.0
