@@ -1,4 +1,6 @@
-"""A UDP datagram that is no frame is one rejected frame, not a bus failure (ResilientBus).
+"""A UDP datagram that is no frame is one rejected frame, not a bus failure (ResilientBus), and
+counts toward U0401 in the daemon; the kernel filter of a udp_multicast bus drops what
+python-can's filters would, and passes garbage on to be counted.
 
 Real python-can ``udp_multicast`` buses on diagd's loopback-only defaults (interface-local
 ``ff11::`` group, hop limit 0, a free port of this host) and a raw socket sending garbage to the
@@ -7,6 +9,8 @@ same group and port; every loop is bounded.
 
 from __future__ import annotations
 
+import json
+import random
 import socket
 import threading
 import time
@@ -79,10 +83,16 @@ def _collect(bus: ResilientBus, got: list, stop: threading.Event) -> None:
             got.append(m.data[0])
 
 
-def test_garbage_datagrams_are_rejected_frames_and_the_bus_stays_open(udp):
+@pytest.mark.parametrize("filtered", [False, True], ids=["no-filters", "kernel-filter"])
+def test_garbage_datagrams_are_rejected_frames_and_the_bus_stays_open(udp, filtered):
     cfg, tx, raw = udp
     seen = []
-    bus = ResilientBus(lambda: open_bus(cfg), on_rejected=seen.append, backoff_start_s=0.05)
+    kw = {"can_filters": [{"can_id": FRAME_ID, "can_mask": 0x7FF, "extended": False}]}
+    bus = ResilientBus(
+        lambda: open_bus(cfg, **(kw if filtered else {})),
+        on_rejected=seen.append,
+        backoff_start_s=0.05,
+    )
     got: list[int] = []
     stop = threading.Event()
     th = threading.Thread(target=_collect, args=(bus, got, stop), daemon=True)
@@ -107,6 +117,117 @@ def test_garbage_datagrams_are_rejected_frames_and_the_bus_stays_open(udp):
     assert bus.rejected == 25 and len(seen) == 25
     assert all(isinstance(e, can.CanOperationError) for e in seen)
     assert bus.errors == 0 and bus.reconnects == 0
+    assert bus.last_rejected.startswith("could not unpack received message (")
+
+
+FILTERS = [
+    {"can_id": 0x100, "can_mask": 0x7FE, "extended": False},  # 0x100 and 0x101
+    {"can_id": 0x7E1, "can_mask": 0x7FF},  # either ID kind
+    {"can_id": 0x18DA00F1, "can_mask": 0x1FFF00FF, "extended": True},
+    {"can_id": 0x5, "can_mask": 0x7FF, "extended": False},  # a one-byte msgpack ID
+]
+
+
+def test_the_kernel_filter_drops_exactly_what_python_can_would(udp):
+    from can.bus import BusABC
+
+    from diagd.can.busconfig import kernel_filter
+
+    cfg, tx, raw = udp
+    assert kernel_filter(FILTERS) is not None
+    rx = open_bus(cfg, can_filters=FILTERS)
+    rx.set_filters(None)  # python-can's own filters off: what arrives passed the kernel's
+
+    class Reference(BusABC):
+        def __init__(self):
+            super().__init__(channel=None, can_filters=FILTERS)
+
+        def send(self, msg, timeout=None):
+            pass
+
+    ref = Reference()
+    rng = random.Random(3)
+    ids = [0x5, 0x100, 0x101, 0x102, 0x7E1, 0x6F1, 0x7DF, 0x18DA00F1, 0x18DA55F1, 0x18DB33F1]
+    sent = []
+    try:
+        for i in range(300):
+            aid = rng.choice(ids + [rng.randrange(0x800), rng.randrange(1 << 29)])
+            ext = aid > 0x7FF or rng.random() < 0.3
+            m = can.Message(arbitration_id=aid, is_extended_id=ext, data=bytes([i % 256]))
+            sent.append(m)
+            tx.send(m)
+            if i % 50 == 49:
+                time.sleep(0.01)
+        want = [
+            (m.arbitration_id, m.is_extended_id, m.data[0]) for m in sent if ref._matches_filters(m)
+        ]
+        got = []
+        while (m := rx.recv(0.3)) is not None:
+            got.append((m.arbitration_id, m.is_extended_id, m.data[0]))
+    finally:
+        rx.shutdown()
+        ref.shutdown()
+    assert 50 < len(want) < len(sent)
+    assert got == want
+
+
+def test_garbage_datagrams_set_u0401_in_the_daemon_and_no_engine_dtc(udp, tmp_path):
+    """The bus's own rejected count reaches the DTC manager (issue 18): a healthy engine's
+    frames, each followed by a garbage datagram, on a real udp_multicast bus."""
+    import dataclasses
+
+    from diagd.can.dbc import load_database
+    from diagd.can.decoder import FrameDecoder
+    from diagd.diagnosis.pipeline import Diagnoser
+    from diagd.dtc.manager import DtcManager
+    from diagd.runtime.daemon import Daemon
+    from diagd.runtime.events import EventLog
+    from diagd.runtime.session import DiagSession
+    from virtual_ecu.frames import messages
+    from virtual_ecu.scenario import load_scenario
+    from virtual_ecu.simulate import simulate
+
+    cfg, tx, raw = udp
+    decoder = FrameDecoder(load_database())
+    bus = ResilientBus(lambda: open_bus(cfg, can_filters=decoder.frame_filters()))
+    events = EventLog(tmp_path / "events.jsonl")
+    session = DiagSession(
+        decoder=decoder, diagnoser=Diagnoser.from_file(), dtc=DtcManager(), events=events,
+        clock=time.time,
+    )  # fmt: skip
+    session.dtc.start_operation_cycle(time.time())
+    daemon = Daemon(bus, session)
+    sc = load_scenario("healthy")
+    frames = list(messages(simulate(dataclasses.replace(sc, samples=400)), start_time=time.time()))
+
+    def send() -> None:  # in real time (a sample each 20 ms), a garbage datagram per frame
+        t0 = time.monotonic()
+        for k, m in enumerate(frames):
+            tx.send(m)
+            raw.sendto(GARBAGE[k % len(GARBAGE)], (cfg["channel"], cfg["port"]))
+            if k % 2:
+                time.sleep(max(0.0, t0 + (k + 1) * 0.01 - time.monotonic()))
+            if done.is_set():
+                return
+
+    done = threading.Event()
+    sender = threading.Thread(target=send, daemon=True)
+    try:
+        sender.start()
+        daemon.run(until=lambda: session.dtc.record("U0401").status & 0x04, duration_s=15)
+    finally:
+        done.set()
+        sender.join(10)
+        daemon.stop()
+        bus.shutdown()
+    codes = {r.code for r in session.dtc.records() if r.status & 0x0C}
+    assert codes == {"U0401"}, codes
+    assert bus.rejected > 50 and bus.errors == 0 and bus.reconnects == 0
+    assert session.decoder.stats.rejected == 0  # every rejection was the bus's
+    events.close()
+    bad = [json.loads(line) for line in (tmp_path / "events.jsonl").open()]
+    bad = [e for e in bad if e["event"] == "bad_frames"]
+    assert bad and bad[0]["by_reason"]["bad_datagram"] > 0
 
 
 def test_a_failing_socket_still_closes_and_reopens_the_bus(udp):
