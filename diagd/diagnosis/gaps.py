@@ -10,7 +10,8 @@ sample times, ``n_time = round(q) - 1`` the samples that time says are missing, 
 2. ``n_time >= 16`` and ``n_time = n_ctr`` modulo 16: ``n_time`` (a restart beyond max_gap).
 3. the same counter again with no time gap (``n_ctr = 15, n_time = 0``): a repeated sample,
    nothing missing (only a stream faster than 16x real time that lost exactly 15 looks the same).
-4. no usable time (duplicated, backward or non-finite stamps): the counter's word.
+4. no usable time (duplicated, backward or non-finite stamps): taken as consecutive, nothing
+   missing (a frame that arrives after a later one has a counter that went back: not 14 lost).
 5. a step shorter than ``FAST_STEP`` sample times, which no real-time schedule makes (a stream
    replayed or generated faster than real time, the demo; or a second sender's frame): time
    cannot judge, the counter's word; but a jump to counter 0 is an ECU restart: restart.
@@ -66,7 +67,7 @@ def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) ->
     if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
         return 0  # a repeated sample
     if not q > 0.0:
-        return n_ctr  # no usable time
+        return 0  # no usable time: taken as consecutive
     if q < FAST_STEP:
         return restart if counter == 0 and n_ctr else n_ctr
     if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
@@ -156,7 +157,7 @@ def batch_gaps(
     agree = (np.abs(exact - n_ctr) <= 1) & ((exact >= 1) | (n_ctr == 0))
     out = np.where(agree, n_ctr, np.where((exact == 0) & ~zero, 0, cap))  # rules 6-8
     out = np.where(q < FAST_STEP, np.where(zero & (n_ctr > 0), cap, n_ctr), out)  # 5
-    out = np.where(ok, out, n_ctr)  # 4
+    out = np.where(ok, out, 0)  # 4
     out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # 3: a repeat
     out = np.where((exact >= m) & ((exact - n_ctr) % m == 0), exact, out)  # 2
     out = np.where(exact > COUNTER_TRUST_SAMPLES, cap, out)  # 1

@@ -134,7 +134,7 @@ def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
     if n_time == 0 and n_ctr == COUNTER_MODULUS - 1:
         return 0  # a repeated sample
     if not (dt > 0.0 and math.isfinite(dt)):
-        return n_ctr  # no usable time
+        return 0  # no usable time: taken as consecutive
     if dt / sample_time_s < FAST_STEP:
         return restart if counter == 0 and n_ctr != 0 else n_ctr
     if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):

@@ -105,9 +105,10 @@ class SenderWatch:
 @dataclass
 class SequenceWatch:
     """Per sample: does it continue the stream? Irregular is a sample whose alive counter is
-    not the last one's + 1, or that comes less than ``OFF_SCHEDULE`` sample times after the last
-    where the last came on schedule (a stream faster than real time is off schedule throughout,
-    and so not irregular). From an irregular sample on, ``SUSPECT_HOLD`` samples are suspect (no
+    not the last one's + 1 where the time since the last does not show the samples the counter
+    says are missing (within one: lost samples are regular), or that comes less than
+    ``OFF_SCHEDULE`` sample times after the last where the last came on schedule (a stream
+    faster than real time is off schedule throughout, and so not irregular). From an irregular sample on, ``SUSPECT_HOLD`` samples are suspect (no
     engine test results); the first sample after a stretch with ``SUSPECT_RESTART`` irregular
     ones restarts the model (module docstring). :meth:`step` is one sample (streaming),
     :meth:`run` a batch of them with the same result (bulk replay)."""
@@ -123,9 +124,12 @@ class SequenceWatch:
         c = -1 if counter is None else int(counter)
         dt = t - self.last_t
         off = bool(math.isfinite(dt) and dt < OFF_SCHEDULE * sample_time_s)
-        irregular = (c >= 0 and self.last_c >= 0 and c != (self.last_c + 1) % 16) or (
-            off and not self.last_off
-        )
+        jump = False
+        if c >= 0 and self.last_c >= 0:
+            n_ctr = (c - self.last_c - 1) % 16
+            n_time = round(dt / sample_time_s) - 1 if math.isfinite(dt) and dt > 0.0 else 0
+            jump = n_ctr != 0 and not (n_time >= 1 and abs(n_time - n_ctr) <= 1)
+        irregular = jump or (off and not self.last_off)
         self.last_t, self.last_c, self.last_off = float(t), c, off
         was = self.quiet_for < SUSPECT_HOLD
         if irregular:
@@ -153,7 +157,12 @@ class SequenceWatch:
             dt = t - pt
             off = np.isfinite(dt) & (dt < OFF_SCHEDULE * sample_time_s)
         poff = np.concatenate(([self.last_off], off[:-1]))
-        irr = ((c >= 0) & (pc >= 0) & (c != (pc + 1) % 16)) | (off & ~poff)
+        n_ctr = (c - pc - 1) % 16
+        with np.errstate(invalid="ignore"):
+            fine = np.isfinite(dt) & (dt > 0.0)
+            n_time = np.where(fine, np.rint(np.where(fine, dt, 0.0) / sample_time_s) - 1.0, 0.0)
+        lost = (n_time >= 1) & (np.abs(n_time - n_ctr) <= 1)  # time shows them: regular
+        irr = ((c >= 0) & (pc >= 0) & (n_ctr != 0) & ~lost) | (off & ~poff)
         k = np.arange(n)
         last_irr = np.maximum.accumulate(np.where(irr, k, -1))
         # samples since the last irregular one: from this batch's, or the carried count

@@ -223,7 +223,8 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
         (0.005, 0, 5, 26, "... where a jump to 0 is an ECU restart"),
         (0.34, 5, 4, 16, "16 lost: time decides, agreeing modulo 16"),
         (0.70, 5, 4, 26, "more than 32 by time: restart"),
-        (-0.01, 9, 5, 3, "a stamp going back: no time, the counter's word"),
+        (-0.01, 9, 5, 0, "a stamp going back: taken as consecutive"),
+        (-0.02, 4, 5, 0, "a frame after a later one: its counter went back, not 14 lost"),
     ],
 )
 def test_time_and_counter_reconciled(dt, counter, last_c, want, why):
