@@ -80,9 +80,9 @@ def counter_jump_detail(last: int, counter: int) -> str:
     gap rules do, with the time (``diagd.diagnosis.gaps``: lost samples only when time shows
     them; a jump on time is a glitch; a jump to 0 on time an ECU restart)."""
     lost = (counter - last - 1) & 0x0F
-    if lost:
-        return f"alive counter {last} -> {counter} ({lost} sample(s) lost if time shows a gap)"
-    return f"alive counter {last} -> {counter} (repeated)"
+    if lost == 15:
+        return f"alive counter {last} -> {counter} (repeated, or 15 samples lost)"
+    return f"alive counter {last} -> {counter} ({lost} sample(s) lost if time shows a gap)"
 
 
 @dataclass(frozen=True, slots=True)
