@@ -27,7 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
-HEAVY = ("numba", "scipy", "matplotlib", "dask", "pyarrow", "pandas", "cantools", "can", "numpy")
+# scipy's package core (9 ms) comes with numba's import; its linalg or stats would be heavy
+HEAVY = ("numba", "scipy.linalg", "scipy.stats", "matplotlib", "dask", "pyarrow", "pandas",
+         "cantools", "can", "numpy")  # fmt: skip
 
 
 def commands(tmp: Path) -> dict[str, list[str]]:
@@ -62,7 +64,7 @@ def run_once(cmd: list[str]) -> float:
 
 
 def heavy_imports(cmd: list[str]) -> list[str]:
-    """The HEAVY top-level packages the command imports (from ``-X importtime``)."""
+    """The HEAVY modules the command imports (from ``-X importtime``)."""
     r = subprocess.run(
         [cmd[0], "-X", "importtime", *cmd[1:]],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,

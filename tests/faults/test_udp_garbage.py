@@ -128,12 +128,16 @@ FILTERS = [
 ]
 
 
-def test_the_kernel_filter_drops_exactly_what_python_can_would(udp):
+@pytest.mark.parametrize("group", [None, "239.74.163.2"], ids=["ipv6", "ipv4"])
+def test_the_kernel_filter_drops_exactly_what_python_can_would(udp, group):
     from can.bus import BusABC
 
     from diagd.can.busconfig import kernel_filter
 
     cfg, tx, raw = udp
+    if group is not None:  # an IPv4 group on the same free port
+        cfg = resolve_bus_config("udp_multicast", channel=group, port=cfg["port"])
+        tx = open_bus(cfg)
     assert kernel_filter(FILTERS) is not None
     rx = open_bus(cfg, can_filters=FILTERS)
     rx.set_filters(None)  # python-can's own filters off: what arrives passed the kernel's
@@ -167,6 +171,8 @@ def test_the_kernel_filter_drops_exactly_what_python_can_would(udp):
     finally:
         rx.shutdown()
         ref.shutdown()
+        if group is not None:
+            tx.shutdown()
     assert 50 < len(want) < len(sent)
     assert got == want
 
