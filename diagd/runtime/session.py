@@ -11,8 +11,9 @@ A second sender (two ECUs sending the engine's frames, their alive counters inte
 :class:`SenderWatch`) is reported once a period (``second_sender``), and its counter jumps count
 toward U0401. The engine-fault DTCs must not mature from the mixed samples, and a period is
 long enough for 19 failing samples to confirm one; so the session judges every sample as well
-(:class:`SequenceWatch`): a sample that does not continue the alive counter (a jump or a
-repeat), or that comes sooner after the last than a real-time schedule allows, starts a stretch
+(:class:`SequenceWatch`): a sample that does not continue the alive counter (a repeat, or a jump
+that time does not show as lost samples), or that comes sooner after the last than a real-time
+schedule allows, starts a stretch
 of ``SUSPECT_HOLD`` samples without engine test results (their debouncing frozen: FDCs and status
 bits stay), and a stretch of ``SUSPECT_RESTART`` or more such samples (two senders make one every
 sample or two, a glitch or a duplicate one) restarts the model after it: it ran on samples of
@@ -74,8 +75,7 @@ class SenderWatch:
     interleave two alive-counter sequences, so most samples jump (the decoder's
     ``counter_jump``); one sender that drops frames jumps rarely. On at a share of
     ``SECOND_SENDER_SHARE`` jumps a sample over a period of at least ``SENDER_MIN_SAMPLES``
-    samples, off at a quarter of it. A plain object, so that the bulk replay can look ahead with
-    a copy (``diagd.runtime.bulk_replay``)."""
+    samples, off at a quarter of it."""
 
     mark: tuple[int, int] = (0, 0)  # (counter jumps, samples) at the last judgement
     on: bool = False
@@ -108,10 +108,11 @@ class SequenceWatch:
     not the last one's + 1 where the time since the last does not show the samples the counter
     says are missing (within one: lost samples are regular), or that comes less than
     ``OFF_SCHEDULE`` sample times after the last where the last came on schedule (a stream
-    faster than real time is off schedule throughout, and so not irregular). From an irregular sample on, ``SUSPECT_HOLD`` samples are suspect (no
-    engine test results); the first sample after a stretch with ``SUSPECT_RESTART`` irregular
-    ones restarts the model (module docstring). :meth:`step` is one sample (streaming),
-    :meth:`run` a batch of them with the same result (bulk replay)."""
+    faster than real time is off schedule throughout, and so not irregular). From an irregular
+    sample on, ``SUSPECT_HOLD`` samples are suspect (no engine test results); the first sample
+    after a stretch with ``SUSPECT_RESTART`` irregular ones restarts the model (module
+    docstring). :meth:`step` is one sample (streaming), :meth:`run` a batch of them with the
+    same result (bulk replay)."""
 
     last_t: float = float("nan")  # time of the last sample (NaN: none, or not finite)
     last_c: int = -1  # its alive counter (-1: none)
@@ -184,6 +185,15 @@ class SequenceWatch:
         self.quiet_for = int(quiet[-1])
         self.stretch = 0 if not suspect[-1] else start_count + int(cum[-1]) - prev_end_cum
         return suspect, restarts
+
+
+def _counter(sample: Sample) -> int | None:
+    """The sample's alive counter 0..15 (as the diagnoser reads it), None without one."""
+    try:
+        c = int(sample.counter)
+    except (TypeError, ValueError, AttributeError):
+        return None
+    return c if 0 <= c <= 15 else None
 
 
 @dataclass
@@ -299,10 +309,7 @@ class DiagSession:
         ``suspect`` is the batch's :class:`SequenceWatch` answer for it."""
         t = sample.time_s
         if suspect is None:
-            c = getattr(sample, "counter", None)
-            suspect, restart = self.sequence.step(
-                t, c if isinstance(c, int) and 0 <= c <= 15 else None, self.sample_time_s
-            )
+            suspect, restart = self.sequence.step(t, _counter(sample), self.sample_time_s)
             if restart and verdict is None:
                 self.diagnoser.reset()  # it ran on a second sender's samples
         if self.comm_lost:
