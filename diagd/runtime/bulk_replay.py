@@ -367,6 +367,7 @@ def _samples_and_ticks(
     saved_on_verdict, session.on_verdict = session.on_verdict, None
     detected = verdicts.detected.tolist()
     ts_l = ts.tolist()
+    sus_l = suspect.tolist()
     f_l = f.tolist()
     n_ticks = len(ticks)
     next_tick = ticks[0] if n_ticks else n
@@ -386,6 +387,8 @@ def _samples_and_ticks(
                 next_tick = ticks[ti] if ti < n_ticks else n
             if not detected[j] and session.quiet:
                 session.count_quiet_sample(ts_l[j])
+                if sus_l[j] or session.senders.on:  # held, as on_sample counts it
+                    session.stats.held += 1
                 last_quiet = j
             else:
                 last_quiet = -1

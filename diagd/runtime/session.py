@@ -13,17 +13,17 @@ toward U0401. The engine-fault DTCs must not mature from the mixed samples, and 
 long enough for 19 failing samples to confirm one; so the session judges every sample as well
 (:class:`SequenceWatch`): a sample that does not continue the alive counter (a repeat, or a jump
 that time does not show as lost samples), or that comes sooner after the last than a real-time
-schedule allows, starts a stretch
-of ``SUSPECT_HOLD`` samples without engine test results (their debouncing frozen: FDCs and status
-bits stay), and a stretch of ``SUSPECT_RESTART`` or more such samples (two senders make one every
-sample or two, a glitch or a duplicate one) restarts the model after it: it ran on samples of
-two engines. While ``second_sender`` is reported the engine DTCs are frozen too. Freezing rather
-than skipping the samples that do not continue "the main" counter sequence: which one is the
-main one is a guess (when two counters run equal or one apart the sequences merge: each frame
-continues or repeats the other ECU's), a skipped sample is a gap the model must bridge, and
-freezing is bookkeeping after the verdict, from the samples' times and counters only, so the
-bulk replay (``diagd.runtime.bulk_replay``) computes the same stretches and restarts for a whole
-round before running the model.
+schedule allows, starts a stretch of ``SUSPECT_HOLD`` samples without engine test results (their
+debouncing frozen: FDCs and status bits stay; counted, and said once a period:
+``engine_tests_held``), and a stretch of ``SUSPECT_RESTART`` or more such samples (two senders
+make one every sample or two, a glitch or a duplicate one) restarts the model after it: it ran
+on samples of two engines. While ``second_sender`` is reported the engine DTCs are frozen too.
+Freezing rather than skipping the samples that do not continue "the main" counter sequence:
+which one is the main one is a guess (when two counters run equal or one apart the sequences
+merge: each frame continues or repeats the other ECU's), a skipped sample is a gap the model
+must bridge, and freezing is bookkeeping after the verdict, from the samples' times and counters
+only, so the bulk replay (``diagd.runtime.bulk_replay``) computes the same stretches and
+restarts for a whole round before running the model.
 """
 
 from __future__ import annotations
@@ -202,6 +202,7 @@ class SessionStats:
     tx_errors: int = 0  # DIAG frames the bus refused (dropped, counted)
     frames_seen: int = 0  # frames handed to on_frame
     cycles: int = 1  # operation cycles (a new log file or time going back starts one)
+    held: int = 0  # samples whose engine test results were held (irregular stream, 2nd sender)
 
 
 class DiagSession:
@@ -255,6 +256,7 @@ class DiagSession:
         self._isolated = NO_FAULT
         self._rejected_reported = 0
         self._persist_reported = 0
+        self._held_reported = 0
         self.senders = SenderWatch()  # the second-sender watch, one period at a time
         self.sequence = SequenceWatch()  # the per-sample watch (module docstring)
         self.sample_time_s = float(getattr(diagnoser, "sample_time_s", SAMPLE_TIME_S))
@@ -336,6 +338,7 @@ class DiagSession:
         }
         self._edges(verdict, t)
         if suspect or self.senders.on:  # engine DTCs frozen: no test result (module docstring)
+            self.stats.held += 1
             self._apply(self.dtc.update(dataclasses.replace(verdict, warming_up=True), signals), t)
         else:
             self._apply(self.dtc.update(verdict, signals), t)
@@ -455,6 +458,16 @@ class DiagSession:
                 last=counts.last,
             )
             self._rejected_reported = rejected
+        if self.stats.held > self._held_reported:  # said, never silent
+            self.events.emit(
+                "engine_tests_held",
+                now,
+                new=self.stats.held - self._held_reported,
+                total=self.stats.held,
+                why="samples that do not continue the stream (alive counter, schedule)"
+                + (" from more than one sender" if self.senders.on else ""),
+            )
+            self._held_reported = self.stats.held
         if self.tx is not None and self.send is not None:
             records = self.dtc.records()
             active = sum(1 for r in records if r.status & Status.TEST_FAILED)

@@ -32,6 +32,8 @@ def test_two_ecus_on_one_bus_set_u0401_and_no_engine_dtc(ecus):
     assert first["elapsed_s"] <= 1.0 + 1e-6
     assert lt.confirmed(r, "U0401")
     assert not lt.engine_dtcs(r), r["dtcs"]
+    held = [e for e in r["events"] if e["event"] == "engine_tests_held"]  # said, not silent
+    assert held and held[-1]["total"] > 10000 and "more than one sender" in held[-1]["why"]
 
 
 @pytest.mark.parametrize("ahead, offset_s", [(0, 0.005), (1, 0.012), (5, 0.002)])

@@ -101,6 +101,8 @@ def test_bulk_replay_equals_streaming(which, paper_log, damaged_log, tmp_path):
     assert [key(e) for e in e1 if e["event"] != "bad_frames"] == [
         key(e) for e in e2 if e["event"] != "bad_frames"
     ]
+    if which == "paper":  # a regular stream: every engine test result taken
+        assert "engine_tests_held" not in {e["event"] for e in e1}
     if which == "damaged":
         kinds = {e["event"] for e in e1}
         assert {"communication_lost", "communication_restored", "bad_frames", "bad_lines"} <= kinds
@@ -218,5 +220,5 @@ def test_counter_faults_stream_bulk_rounds_and_compiled_agree(
             key(e) for e in e2 if e["event"] != "bad_frames"
         ]
     kinds = [e["event"] for e in e1]
-    assert "second_sender" in kinds and "second_sender_gone" in kinds
+    assert {"second_sender", "second_sender_gone", "engine_tests_held"} <= set(kinds)
     assert {code for code, status, *_ in r1 if status & 0x0C} == {"U0401"}
