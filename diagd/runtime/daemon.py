@@ -201,10 +201,15 @@ class Receiver(can.Notifier):
         self.on_tick: Callable[[], None] | None = None
         self.tick_s = TICK_S
         self._last_tick = 0.0
+        self._halt = False  # our own flag: python-can's is _running (<= 4.5) or _stopped
         super().__init__(bus, listeners, timeout=timeout)
 
-    def _rx_thread(self, bus: can.BusABC) -> None:  # can.Notifier's, plus the tick
-        while not self._stopped:
+    def stop(self, timeout: float = 5.0) -> None:
+        self._halt = True
+        super().stop(timeout)
+
+    def _rx_thread(self, bus: can.BusABC) -> None:  # can.Notifier's (4.3-4.6), plus the tick
+        while not self._halt:
             tick = self.on_tick
             try:
                 msg = bus.recv(self.timeout if tick is None else min(self.timeout, self.tick_s))
