@@ -157,7 +157,7 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
     """DBC, signal map, decoder, diagnoser, DTC manager (+ store) from the common options; raise
     SystemExit with a clear message on any of the newcomer errors (no model, wrong DBC, bad
     store). The model's signal map says what to read; diagd's own IDs come from the command
-    line, else the map, else the defaults (``ids``; ``args.uds_*`` are filled in)."""
+    line, else the map, else the defaults (``ids``)."""
     from diagd.can.dbc import DbcError, load_database
     from diagd.can.signalmap import SignalMapError
     from diagd.can.sources import bus_ids, decoder_for, signal_map_of
@@ -186,10 +186,8 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
         decoder = decoder_for(db, smap)
     except (SignalMapError, DbcError) as exc:
         raise SystemExit(_err(str(exc))) from None
+    # args stay as given: a SIGHUP compares them with the config file's
     ids = bus_ids(smap, {k: getattr(args, a, None) for k, a in _ID_OPTIONS.items()})
-    for k, a in _ID_OPTIONS.items():
-        if hasattr(args, a):
-            setattr(args, a, ids[k])
     store = None
     moved = None
     store_path = getattr(args, "store", None)
@@ -266,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
     ids = parts["ids"]
     wanted = []
     if not args.no_uds:
-        wanted += [args.uds_rx, args.uds_functional]
+        wanted += [ids["physical_rx"], ids["functional_rx"]]
     watch = frozenset({ids["status_id"]})  # another daemon sends DIAG_Status too (OwnFrames)
     wanted += sorted(watch)
     filters = parts["decoder"].frame_filters()
@@ -283,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
     session = make_session(parts, events, send=own.send, clock=time.time)
     _subscribe_lines(events, quiet=args.quiet)
     parts["dtc"].start_operation_cycle(time.time())
-    own_ids = frozenset({ids["dtc_id"], ids["residuals_id"], ids["status_id"], args.uds_tx})
+    own_ids = frozenset({ids["dtc_id"], ids["residuals_id"], ids["status_id"], ids["physical_tx"]})
     metrics = None
     if args.metrics_port is not None:
         metrics = _metrics(args, session, bus, parts["diagnoser"])
@@ -319,7 +317,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"diagd: listening on {describe(cfg)}"
             + (
-                f", UDS on 0x{args.uds_rx:03X}/0x{args.uds_functional:03X} -> 0x{args.uds_tx:03X}"
+                f", UDS on 0x{ids['physical_rx']:03X}/0x{ids['functional_rx']:03X} -> "
+                f"0x{ids['physical_tx']:03X}"
                 if uds
                 else ""
             )
@@ -505,9 +504,9 @@ def _start_uds(args, daemon, parts, applier, events) -> Any:
     elif os.environ.get("DIAGD_UDS_SECRET"):
         secret = os.environ["DIAGD_UDS_SECRET"].encode()
     config = UdsConfig(
-        physical_rxid=args.uds_rx,
-        physical_txid=args.uds_tx,
-        functional_rxid=args.uds_functional,
+        physical_rxid=parts["ids"]["physical_rx"],
+        physical_txid=parts["ids"]["physical_tx"],
+        functional_rxid=parts["ids"]["functional_rx"],
         security=SecurityConfig(secret=secret),
         # before any write the DIDs read what runs: the model's values, the config file's over
         setting_defaults={**diagnoser_setting_defaults(parts["diagnoser"]), **applier.current},

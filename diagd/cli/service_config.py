@@ -52,6 +52,8 @@ EXAMPLES: dict[str, Any] = {
     "duration": 3600.0,
     "metrics_port": 9108,
 }
+# UDS IDs default to the model's signal map, else these (diagd.can.signalmap.DEFAULT_UDS)
+_UDS_EXAMPLES = {"uds_rx": 0x7E1, "uds_tx": 0x7E9, "uds_functional": 0x7DF}
 
 
 class ConfigError(DiagdError):
@@ -279,6 +281,8 @@ def _example_value(a: argparse.Action) -> Any:
     key = primary_key(a)
     if key in EXAMPLES:
         return EXAMPLES[key]
+    if key in _UDS_EXAMPLES:
+        return _HexInt(_UDS_EXAMPLES[key])
     if isinstance(a.default, int) and key.startswith("uds_"):
         return _HexInt(a.default)
     return a.default
