@@ -23,6 +23,7 @@ def test_wheel_contains_the_dbc_and_the_default_model(tmp_path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for need in (
         "diagd/dbc_files/engine.dbc",
+        "diagd/dbc_files/engine.signals.toml",  # the default signal map, beside its DBC
         "diagd/models/default.npz",
         "diagd/models/default.json",
         "virtual_ecu/mvem.py",
