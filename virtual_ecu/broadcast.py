@@ -13,10 +13,10 @@ samples up to ~10 ms late while it ran; ``virtual-ecu run`` lowers the interval 
 With ``loop`` each loop is a new simulation that starts at the steady state of its first
 throttle angle, so the engine jumps at a loop boundary: the ECU restarts there. It is silent
 for ``RESTART_SILENCE_S`` (0.1 s, well inside a receiver's 0.5 s communication timeout) and
-then goes on, its alive counter running on; diagd's gap rules take a silence that the counter
-does not show for what it is, a restart (``diagd.diagnosis.gaps``: the model restarts, no false
-DTC at the boundary). The deadlines after the silence are shifted by it (no burst of late
-samples).
+then starts again, its alive counter back at 0, as an ECU's does at start; diagd's gap rules
+take a counter back at 0 after a silence for what it is, a restart (``diagd.diagnosis.gaps``:
+the model restarts, no false DTC at the boundary). The deadlines after the silence are shifted
+by it (no burst of late samples).
 
 With a ``vehicle`` (:class:`virtual_ecu.vehicle.VehicleEncoder`) the frames are the vehicle's
 messages: step j of the session (the encoder's ``step_s``, e.g. 10 ms) is due at
@@ -77,8 +77,9 @@ def broadcast(
     """Broadcast ``scenario`` on ``bus``; ``speed`` x real time (None = as fast as possible).
 
     With ``loop`` the scenario repeats forever, loop i using seed ``scenario.seed + i`` (fresh
-    excitation, same faults) while the alive counter and the deadlines run on, the ECU silent
-    for ``RESTART_SILENCE_S`` between loops (a restart; module docstring). ``engine``: the
+    excitation, same faults) while the deadlines run on, the ECU silent for
+    ``RESTART_SILENCE_S`` between loops and its alive counter back at 0 (a restart; module
+    docstring). ``engine``: the
     engine's parameters and sensors (default: Set A, the scenario's sensors). Returns when the
     scenario ends or ``stop`` is set. Send errors (e.g. a full SocketCAN queue) are counted and
     the frame is dropped; ``MAX_CONSECUTIVE_SEND_ERRORS`` in a row raise BroadcastError.
@@ -144,7 +145,8 @@ def _run(bus, scenario, speed, period, loop, stop, on_loop, stats, pool, sim, fr
         if pool is not None:
             nxt = scenario.with_seed(scenario.seed + i + 1)
             upcoming = (nxt, pool.submit(sim, nxt))
-        for step_frames in frames(result, stats.samples):
+        # each loop is an ECU start: its alive counter begins at 0 (a multiple of 16 ahead)
+        for step_frames in frames(result, stats.samples + (-stats.samples) % 16):
             if speed is not None:
                 due = t0 + stats.samples * period
                 delay = due - time.monotonic()

@@ -15,17 +15,20 @@ sample times, ``n_time = round(q) - 1`` the samples that time says are missing, 
 5. a step shorter than ``FAST_STEP`` sample times, which no real-time schedule makes (a stream
    replayed or generated faster than real time, the demo; or a second sender's frame): time
    cannot judge, the counter's word; but a jump to counter 0 is an ECU restart: restart.
-6. time and counter agree, within one sample (the jitter) and both saying whether anything is
+6. a counter back at 0 after a silence (``n_time >= RESTART_SILENCE``, 4 samples: 0.1 s, longer
+   than the losses of a busy bus): the ECU restarted (its counter began again at 0, e.g.
+   ``virtual-ecu run --loop`` between loops): restart.
+7. time and counter agree, within one sample (the jitter) and both saying whether anything is
    missing: ``n_ctr``, the exact count (0 for the next sample, or a frame a little late).
-7. a jump on a frame that comes on time (``n_time = 0``) is a counter glitch (the decoder counts
-   it as a ``counter_jump``): nothing missing, the sample is the next one.
-8. anything else is a restart: a jump to counter 0 on time (the ECU restarted: its counter began
-   again at 0), or time showing a gap the counter does not (a silence after which the counter
-   goes on: the ECU paused or restarted, e.g. ``virtual-ecu run --loop`` between loops; or one
-   counting more than time allows). Nothing tells which of the two is right, and a restart
-   costs a warm-up, never a false alarm.
+8. a jump on a frame that comes on time (``n_time = 0``) is a counter glitch (the decoder counts
+   it as a ``counter_jump``): nothing missing, the sample is the next one; a gap that time shows
+   and the counter does not (``n_ctr = 0``) is frames late, a sender that stalled and then sent
+   what it held (measured in an emulated VM): the counter's word, nothing missing.
+9. anything else is a restart: a jump to counter 0 on time, or a counter counting other than
+   time allows. Nothing tells which is right, and a restart costs a warm-up, never a false
+   alarm.
 
-Restart means ``max_gap + 1``: the model starts again from this sample. Rules 5 and 8 need time
+Restart means ``max_gap + 1``: the model starts again from this sample. Rules 5 to 9 need time
 moving forward (rule 4 first), so a restart is never at a time before the latest one (the batch
 measures time from that latest one across a restart, as ``step`` does).
 """
@@ -54,6 +57,8 @@ COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
 # A step shorter than this many sample times comes from no real-time schedule (jitter is a few
 # ms of 20): the stream runs faster than real time (or a second sender sent the frame).
 FAST_STEP = 0.75
+# A silence of this many samples or more, after which the counter is back at 0: an ECU restart.
+RESTART_SILENCE = 4
 
 
 def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) -> int:
@@ -70,10 +75,14 @@ def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) ->
         return 0  # no usable time: taken as consecutive
     if q < FAST_STEP:
         return restart if counter == 0 and n_ctr else n_ctr
+    if counter == 0 and n_time >= RESTART_SILENCE:
+        return restart  # a counter back at 0 after a silence: the ECU restarted
     if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
         return n_ctr
     if n_time == 0 and counter != 0:
         return 0  # a counter glitch
+    if n_ctr == 0:
+        return 0  # frames late (a stalled sender's, queued): the counter's word, nothing lost
     return restart
 
 
@@ -155,7 +164,9 @@ def batch_gaps(
     m = COUNTER_MODULUS
     zero = c == 0
     agree = (np.abs(exact - n_ctr) <= 1) & ((exact >= 1) | (n_ctr == 0))
-    out = np.where(agree, n_ctr, np.where((exact == 0) & ~zero, 0, cap))  # rules 6-8
+    late = (n_ctr == 0) & ~zero  # 8: a gap the counter does not show, frames late
+    out = np.where(agree, n_ctr, np.where(((exact == 0) & ~zero) | late, 0, cap))  # 6-8
+    out = np.where(zero & (exact >= RESTART_SILENCE), cap, out)  # 6: back at 0 after a silence
     out = np.where(q < FAST_STEP, np.where(zero & (n_ctr > 0), cap, n_ctr), out)  # 5
     out = np.where(ok, out, 0)  # 4
     out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # 3: a repeat

@@ -37,6 +37,7 @@ N_OUT = 15  # (skipped, t, e0, e1, e2, re, detected, warming, fault, conf, co (5
 COUNTER_MODULUS = 16
 COUNTER_TRUST_SAMPLES = 2 * COUNTER_MODULUS
 FAST_STEP = 0.75
+RESTART_SILENCE = 4  # = diagd.diagnosis.gaps.RESTART_SILENCE
 
 
 def _model_step(fb, ib, u0, u1):
@@ -137,10 +138,14 @@ def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
         return 0  # no usable time: taken as consecutive
     if dt / sample_time_s < FAST_STEP:
         return restart if counter == 0 and n_ctr != 0 else n_ctr
+    if counter == 0 and n_time >= RESTART_SILENCE:
+        return restart  # the ECU restarted (gaps.py rule 6)
     if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
         return n_ctr
     if n_time == 0 and counter != 0:
         return 0  # a counter glitch
+    if n_ctr == 0:
+        return 0  # frames late: the counter's word
     return restart
 
 

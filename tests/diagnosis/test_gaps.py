@@ -188,13 +188,12 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
     a["time_s"] = t
     v = _agree(diag, a)
     assert not v.detected.any() and not v.warming_up[diag.warmup_samples :].any()
-    # a long one (in time 24 missing samples, the counter going on) is what an ECU that paused
-    # or restarted looks like: the model restarts (a warm-up, no alarm)
+    # a long one (in time 24 missing samples, the counter going on) is frames held back and
+    # sent late (a sender that stalled): the counter's word, no restart, no alarm
     t[3000:] += 0.5
     v = _agree(diag, a)
     w = diag.warmup_samples
-    assert v.warming_up[3000 : 3000 + w].all() and v.warming_up.sum() == 2 * w
-    assert not v.detected.any()
+    assert v.warming_up.sum() == w and not v.detected.any()
     # and with real samples missing, the counter shows them however fast the stream runs
     keep = _keep_bursts(len(healthy), 40, 21)
     b = _arrays(healthy, keep)
@@ -212,7 +211,8 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
         (0.02, 10, 5, 0, "+5 on a frame on time: a counter glitch, nothing lost"),
         (0.028, 10, 5, 0, "... 8 ms late: still on time"),
         (0.06, 15, 5, 26, "the counter says 9 lost, time 2: they disagree, restart"),
-        (0.12, 6, 5, 26, "0.1 s of silence, the counter going on: the ECU paused, restart"),
+        (0.12, 6, 5, 0, "0.1 s of silence, the counter going on: frames late, the counter's word"),
+        (0.12, 0, 15, 26, "0.1 s of silence, the counter back at 0: the ECU restarted"),
         (0.01, 5, 5, 0, "the same counter 10 ms later: a repeat"),
         (0.02, 0, 9, 26, "a jump to 0 on time: the ECU restarted"),
         (0.12, 0, 15, 26, "0 after 15 after a 0.1 s silence: the ECU restarted"),

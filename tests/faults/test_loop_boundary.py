@@ -40,21 +40,24 @@ def looped(tmp_path_factory):
 
 
 def _restamped(frames, keep_silences: bool):
-    """The frames 20 ms a sample from 1.7e9 s, the silences longer than 90 ms kept (or not)."""
+    """The frames 20 ms a sample from 1.7e9 s, the silences longer than 90 ms kept (or not:
+    then the alive counter runs on too, as if the ECU had never restarted)."""
     pairs = lt.samples(frames)
     out, t = [], 1.7e9
     for k, (ap, ac) in enumerate(pairs):
         if k:
             gap = ap[0] - pairs[k - 1][0][0]
             t += gap if keep_silences and gap > 0.09 else 0.02
+        if not keep_silences:
+            ap, ac = lt.with_counter(ap, k % 16), lt.with_counter(ac, k % 16)
         out += [(t, *ap[1:]), (t + 0.0003, *ac[1:])]
     return out
 
 
-def test_the_boundaries_are_silences_with_the_counter_running_on(looped):
+def test_the_boundaries_are_silences_with_the_counter_back_at_0(looped):
     _, frames = looped
     pairs = lt.samples(frames)
-    assert [lt.counter(p[0]) for p in pairs] == [k % 16 for k in range(len(pairs))]
+    assert [lt.counter(p[0]) for p in pairs] == [(k % LOOP) % 16 for k in range(len(pairs))]
     for k in (LOOP, 2 * LOOP):
         assert pairs[k][0][0] - pairs[k - 1][0][0] >= RESTART_SILENCE_S
 
