@@ -117,6 +117,7 @@ class SequenceWatch:
     last_t: float = float("nan")  # time of the last sample (NaN: none, or not finite)
     last_c: int = -1  # its alive counter (-1: none)
     last_off: bool = False  # it came off schedule
+    behind_s: float = 0.0  # how late the stream runs: sum of (dt - sample time), floored at 0
     quiet_for: int = SUSPECT_HOLD  # samples since the last irregular one (capped)
     stretch: int = 0  # irregular samples in the current suspect stretch
 
@@ -130,7 +131,12 @@ class SequenceWatch:
             n_ctr = (c - self.last_c - 1) % 16
             n_time = round(dt / sample_time_s) - 1 if math.isfinite(dt) and dt > 0.0 else 0
             jump = n_ctr != 0 and not (n_time >= 1 and abs(n_time - n_ctr) <= 1)
-        irregular = jump or (off and not self.last_off)
+        # early after a gap is catching up (a sender that stalled sends what it held), not
+        # a second sender: only an early sample with nothing to catch up on is irregular
+        catching_up = self.behind_s > 0.5 * sample_time_s
+        irregular = jump or (off and not self.last_off and not catching_up)
+        if math.isfinite(dt):
+            self.behind_s = max(0.0, self.behind_s + dt - sample_time_s)
         self.last_t, self.last_c, self.last_off = float(t), c, off
         was = self.quiet_for < SUSPECT_HOLD
         if irregular:
@@ -163,7 +169,13 @@ class SequenceWatch:
             fine = np.isfinite(dt) & (dt > 0.0)
             n_time = np.where(fine, np.rint(np.where(fine, dt, 0.0) / sample_time_s) - 1.0, 0.0)
         lost = (n_time >= 1) & (np.abs(n_time - n_ctr) <= 1)  # time shows them: regular
-        irr = ((c >= 0) & (pc >= 0) & (n_ctr != 0) & ~lost) | (off & ~poff)
+        # how late the stream runs before each sample (Lindley: W = max(0, W + dt - T))
+        x = np.where(np.isfinite(dt), dt - sample_time_s, 0.0)
+        csum = np.cumsum(x)
+        w_after = csum - np.minimum(np.minimum.accumulate(np.minimum(csum, 0.0)), -self.behind_s)
+        w_before = np.concatenate(([self.behind_s], w_after[:-1]))
+        catching_up = w_before > 0.5 * sample_time_s
+        irr = ((c >= 0) & (pc >= 0) & (n_ctr != 0) & ~lost) | (off & ~poff & ~catching_up)
         k = np.arange(n)
         last_irr = np.maximum.accumulate(np.where(irr, k, -1))
         # samples since the last irregular one: from this batch's, or the carried count
@@ -182,6 +194,7 @@ class SequenceWatch:
                 restarts.append(e)
             start_count, prev_end_cum = 0, int(cum[e])
         self.last_t, self.last_c, self.last_off = float(t[-1]), int(c[-1]), bool(off[-1])
+        self.behind_s = float(w_after[-1])
         self.quiet_for = int(quiet[-1])
         self.stretch = 0 if not suspect[-1] else start_count + int(cum[-1]) - prev_end_cum
         return suspect, restarts
