@@ -31,13 +31,16 @@ def receive(bus, n, timeout=10.0):
     return out
 
 
-def check_stream(msgs, samples):
+def check_stream(msgs, samples, loop: int | None = None):
+    """Paired frames with valid CRCs, the alive counter +1 a sample (back at 0 at each start
+    of a loop of ``loop`` samples: the ECU restarts)."""
     assert len(msgs) == 2 * samples
     assert [m.arbitration_id for m in msgs] == [AIRPATH_ID, ACTUATION_ID] * samples
     for k in range(samples):
         ap, ac = msgs[2 * k], msgs[2 * k + 1]
         assert PROF[AIRPATH_ID].check(ap.data) and PROF[ACTUATION_ID].check(ac.data)
-        assert ap.data[1] & 0x0F == ac.data[1] & 0x0F == k % 16
+        want = (k % loop if loop else k) % 16
+        assert ap.data[1] & 0x0F == ac.data[1] & 0x0F == want
 
 
 def test_max_speed_frames_in_order_with_valid_crcs_and_bytes():
@@ -79,7 +82,7 @@ def test_realtime_pacing_20ms_period_without_drift():
     assert stats.late_samples <= 5, stats
 
 
-def test_stop_event_stops_promptly_and_loop_continues_counter():
+def test_stop_event_stops_promptly_and_loop_restarts_counter():
     ch = channel()
     sc = Scenario(name="loop", samples=20, seed=3)
     stop = threading.Event()
@@ -98,7 +101,7 @@ def test_stop_event_stops_promptly_and_loop_continues_counter():
         assert not th.is_alive()
     stats = result["stats"]
     assert stats.stopped and stats.loops >= 2
-    check_stream(msgs, 45)  # the alive counter runs on across loops
+    check_stream(msgs, 45, loop=20)  # each loop an ECU start: the counter back at 0
 
 
 def test_cli_run_on_virtual_bus(tmp_path, capsys):
