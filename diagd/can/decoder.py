@@ -164,6 +164,11 @@ class FrameDecoder:
         """True for the (standard) IDs this decoder checks; others are ignored."""
         return not is_extended and frame_id in self.layouts
 
+    def why_no_samples(self) -> str | None:
+        """None: without samples the caller names the IDs seen against ECM_AirPath/ECM_Actuation
+        (the grid decoder of a vehicle map names its missing message or signal instead)."""
+        return None
+
     def frame_filters(self) -> list[dict]:
         """python-can ``can_filters`` passing exactly the frames this decoder checks."""
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.layouts]

@@ -150,7 +150,7 @@ def load_log(paths, dbc=None, signals=None):
     smap = signals if isinstance(signals, SignalMap) else signal_map_of(signals)
     decoder = decoder_for(load_database(dbc), smap)
     arrays, stats = read_samples([str(p) for p in paths], decoder=decoder)
-    why = getattr(decoder, "why_no_samples", lambda: None)()
+    why = decoder.why_no_samples()
     if why is not None:
         raise LogError(f"{', '.join(map(str, paths))}: no sample: {why}")
     return arrays, stats

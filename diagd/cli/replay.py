@@ -184,7 +184,7 @@ def _input_problem(summary, parts, *, keep_going: bool) -> str | None:
             print(f"diagd: warning: {msg}; going on (--keep-going)", file=sys.stderr)
     if summary.samples:
         return None
-    why = getattr(parts["decoder"], "why_no_samples", lambda: None)()
+    why = parts["decoder"].why_no_samples()
     if why is not None:  # a vehicle's map: which message or signal is missing, by name
         return f"no complete engine sample in {', '.join(summary.files)}: {why}"
     db = parts["db"]

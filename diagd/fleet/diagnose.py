@@ -188,7 +188,7 @@ def _check(summary: Any, shown: str, decoder: Any = None) -> None:
         held = f"{summary.frames} frames with IDs " + ", ".join(f"0x{i:X}" for i, _ in top)
         if len(summary.frame_ids) > len(top):
             held += f" and {len(summary.frame_ids) - len(top)} more"
-    why = getattr(decoder, "why_no_samples", lambda: None)()
+    why = decoder.why_no_samples() if decoder is not None else None
     if why is not None:  # a vehicle's map names the message or signal that is missing
         raise NotDiagnosable(f"{shown}: no complete engine sample: {why}")
     from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
