@@ -479,11 +479,24 @@ def live_run(tmp_path_factory):
     return run
 
 
+def events_summary(events: list[dict]) -> str:
+    """What a failed run's events say, in a line or two: each kind's count, the 'stopped'
+    counters, the detections' times (CI keeps no files of the VM, only this message)."""
+    kinds: dict[str, int] = {}
+    for ev in events:
+        kinds[ev.get("event", "?")] = kinds.get(ev.get("event", "?"), 0) + 1
+    stopped = [ev for ev in events if ev.get("event") == "stopped"]
+    det = [round(ev.get("elapsed_s", 0.0), 1) for ev in events if ev.get("event") == "detection"]
+    return f"events {kinds}; stopped {stopped[-1] if stopped else None}; detections at {det}"
+
+
 def test_live_daemon_on_vcan0_confirms_the_scenario_dtcs(live_run):
     assert live_run["diagd_rc"] == 0, live_run["diagd_log"].read_text()[-2000:]
     events = live_run["live_events"]
     confirmed = confirmed_codes(events)
-    assert confirmed & EXPECTED_DTCS == EXPECTED_DTCS, f"confirmed: {sorted(confirmed)}"
+    assert confirmed & EXPECTED_DTCS == EXPECTED_DTCS, (
+        f"confirmed: {sorted(confirmed)}; {events_summary(events)}"
+    )
     assert confirmed - EXPECTED_DTCS <= {"U0100"}, f"unexpected DTCs: {sorted(confirmed)}"
     # Every ECM frame the kernel carried reached diagd (none lost in its socket: it kept up),
     # and every accepted pair was diagnosed.
@@ -554,4 +567,4 @@ def test_udsoncan_reads_the_dtcs_over_vcan0(live_run):
         pytest.fail(f"UDS ReadDTCInformation over vcan0 failed: {type(result).__name__}: {result}")
     by_uds = {code for code, st in result.items() if st & CONFIRMED}
     assert by_uds == confirmed_codes(live_run["live_events"], until_s=live_run["uds_time_s"])
-    assert by_uds >= EXPECTED_DTCS
+    assert by_uds >= EXPECTED_DTCS, events_summary(live_run["live_events"])

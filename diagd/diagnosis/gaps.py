@@ -16,8 +16,12 @@ sample times, ``n_time = round(q) - 1`` the samples that time says are missing, 
    replayed or generated faster than real time, the demo; or a second sender's frame): time
    cannot judge, the counter's word; but a jump to counter 0 is an ECU restart: restart.
 6. a counter back at 0 after a silence (``n_time >= RESTART_SILENCE``, 4 samples: 0.1 s, longer
-   than the losses of a busy bus): the ECU restarted (its counter began again at 0, e.g.
-   ``virtual-ecu run --loop`` between loops): restart.
+   than the losses of a busy bus) where it does not simply continue (``n_ctr != 0``): the ECU
+   restarted (its counter began again at 0, e.g. ``virtual-ecu run --loop`` between loops):
+   restart. A 0 that continues a 15 after a silence is a stalled sender's next frame as often
+   as a restart (1 stall in 16 lands there: measured in an emulated VM, where the restarts it
+   caused hid a sensor fault); it is taken as frames late (rule 8), and the session tells the
+   two apart by the next sample (:class:`diagd.runtime.session.SequenceWatch`).
 7. time and counter agree, within one sample (the jitter) and both saying whether anything is
    missing: ``n_ctr``, the exact count (0 for the next sample, or a frame a little late).
 8. a jump on a frame that comes on time (``n_time = 0``) is a counter glitch (the decoder counts
@@ -75,7 +79,7 @@ def _reconcile(q: float, n_time: int, n_ctr: int, counter: int, max_gap: int) ->
         return 0  # no usable time: taken as consecutive
     if q < FAST_STEP:
         return restart if counter == 0 and n_ctr else n_ctr
-    if counter == 0 and n_time >= RESTART_SILENCE:
+    if counter == 0 and n_ctr and n_time >= RESTART_SILENCE:
         return restart  # a counter back at 0 after a silence: the ECU restarted
     if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
         return n_ctr
@@ -164,9 +168,10 @@ def batch_gaps(
     m = COUNTER_MODULUS
     zero = c == 0
     agree = (np.abs(exact - n_ctr) <= 1) & ((exact >= 1) | (n_ctr == 0))
-    late = (n_ctr == 0) & ~zero  # 8: a gap the counter does not show, frames late
-    out = np.where(agree, n_ctr, np.where(((exact == 0) & ~zero) | late, 0, cap))  # 6-8
-    out = np.where(zero & (exact >= RESTART_SILENCE), cap, out)  # 6: back at 0 after a silence
+    late = n_ctr == 0  # 8: a gap the counter does not show, frames late
+    out = np.where(agree, n_ctr, np.where(((exact == 0) & ~zero) | late, 0, cap))  # 7-9
+    restarted = zero & (n_ctr > 0) & (exact >= RESTART_SILENCE)
+    out = np.where(restarted, cap, out)  # 6: back at 0 after a silence
     out = np.where(q < FAST_STEP, np.where(zero & (n_ctr > 0), cap, n_ctr), out)  # 5
     out = np.where(ok, out, 0)  # 4
     out = np.where((exact == 0) & (n_ctr == m - 1), 0, out)  # 3: a repeat

@@ -138,7 +138,7 @@ def _missing(fb, ctl, t, counter, sample_time_s, max_gap):
         return 0  # no usable time: taken as consecutive
     if dt / sample_time_s < FAST_STEP:
         return restart if counter == 0 and n_ctr != 0 else n_ctr
-    if counter == 0 and n_time >= RESTART_SILENCE:
+    if counter == 0 and n_ctr != 0 and n_time >= RESTART_SILENCE:
         return restart  # the ECU restarted (gaps.py rule 6)
     if abs(n_time - n_ctr) <= 1 and (n_time >= 1 or n_ctr == 0):
         return n_ctr

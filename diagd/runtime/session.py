@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from diagd.diagnosis.gaps import RESTART_SILENCE
 from diagd.dtc.status import STATUS_REPORTED, Status
 from diagd.runtime.events import EventLog
 from diagd.runtime.ports import (
@@ -111,7 +112,11 @@ class SequenceWatch:
     faster than real time is off schedule throughout, and so not irregular). From an irregular
     sample on, ``SUSPECT_HOLD`` samples are suspect (no engine test results); the first sample
     after a stretch with ``SUSPECT_RESTART`` irregular ones restarts the model (module
-    docstring). :meth:`step` is one sample (streaming), :meth:`run` a batch of them with the
+    docstring). A sample at counter 0 after a 15 and a silence (``RESTART_SILENCE`` samples) is
+    irregular too: a restarted ECU or a stalled one (diagd.diagnosis.gaps, rule 6); the next
+    sample tells: on schedule, the ECU restarted and the model restarts before it; early, the
+    stalled sender is sending what it held (unless the stream ran faster than real time before
+    the silence: then early says nothing, and the silence is taken as a restart). :meth:`step` is one sample (streaming), :meth:`run` a batch of them with the
     same result (bulk replay)."""
 
     last_t: float = float("nan")  # time of the last sample (NaN: none, or not finite)
@@ -120,21 +125,29 @@ class SequenceWatch:
     behind_s: float = 0.0  # how late the stream runs: sum of (dt - sample time), floored at 0
     quiet_for: int = SUSPECT_HOLD  # samples since the last irregular one (capped)
     stretch: int = 0  # irregular samples in the current suspect stretch
+    resumed: bool = False  # the last one resumed a silence at counter 0 after 15 (ambiguous)
+    resumed_fast: bool = False  # ... and the one before the silence came off schedule
 
     def step(self, t: float, counter: int | None, sample_time_s: float) -> tuple[bool, bool]:
         """(suspect, restart the model before it) for one sample."""
         c = -1 if counter is None else int(counter)
         dt = t - self.last_t
         off = bool(math.isfinite(dt) and dt < OFF_SCHEDULE * sample_time_s)
-        jump = False
+        jump = resumed = False
         if c >= 0 and self.last_c >= 0:
             n_ctr = (c - self.last_c - 1) % 16
             n_time = round(dt / sample_time_s) - 1 if math.isfinite(dt) and dt > 0.0 else 0
             jump = n_ctr != 0 and not (n_time >= 1 and abs(n_time - n_ctr) <= 1)
+            resumed = c == 0 and n_ctr == 0 and n_time >= RESTART_SILENCE
+        # after an ambiguous resume, a next sample on schedule says the ECU restarted (a stalled
+        # sender would send what it held at once): restart the model before it; in a stream
+        # faster than real time (off schedule before the silence) a silence is a restart
+        restarted = self.resumed and (not off or self.resumed_fast)
+        self.resumed, self.resumed_fast = resumed, resumed and self.last_off
         # early after a gap is catching up (a sender that stalled sends what it held), not
         # a second sender: only an early sample with nothing to catch up on is irregular
         catching_up = self.behind_s > 0.5 * sample_time_s
-        irregular = jump or (off and not self.last_off and not catching_up)
+        irregular = jump or resumed or (off and not self.last_off and not catching_up)
         if math.isfinite(dt):
             self.behind_s = max(0.0, self.behind_s + dt - sample_time_s)
         self.last_t, self.last_c, self.last_off = float(t), c, off
@@ -145,7 +158,7 @@ class SequenceWatch:
         else:
             self.quiet_for = min(self.quiet_for + 1, SUSPECT_HOLD)
         suspect = self.quiet_for < SUSPECT_HOLD
-        restart = was and not suspect and self.stretch >= SUSPECT_RESTART
+        restart = restarted or (was and not suspect and self.stretch >= SUSPECT_RESTART)
         if not suspect:
             self.stretch = 0
         return suspect, restart
@@ -169,13 +182,19 @@ class SequenceWatch:
             fine = np.isfinite(dt) & (dt > 0.0)
             n_time = np.where(fine, np.rint(np.where(fine, dt, 0.0) / sample_time_s) - 1.0, 0.0)
         lost = (n_time >= 1) & (np.abs(n_time - n_ctr) <= 1)  # time shows them: regular
+        has_c = (c >= 0) & (pc >= 0)
+        resumed = has_c & (c == 0) & (n_ctr == 0) & (n_time >= RESTART_SILENCE)
+        fast = resumed & poff
+        restarted = np.concatenate(([self.resumed], resumed[:-1])) & (
+            ~off | np.concatenate(([self.resumed_fast], fast[:-1]))
+        )
         # how late the stream runs before each sample (Lindley: W = max(0, W + dt - T))
         x = np.where(np.isfinite(dt), dt - sample_time_s, 0.0)
         csum = np.cumsum(x)
         w_after = csum - np.minimum(np.minimum.accumulate(np.minimum(csum, 0.0)), -self.behind_s)
         w_before = np.concatenate(([self.behind_s], w_after[:-1]))
         catching_up = w_before > 0.5 * sample_time_s
-        irr = ((c >= 0) & (pc >= 0) & (n_ctr != 0) & ~lost) | (off & ~poff & ~catching_up)
+        irr = (has_c & (n_ctr != 0) & ~lost) | resumed | (off & ~poff & ~catching_up)
         k = np.arange(n)
         last_irr = np.maximum.accumulate(np.where(irr, k, -1))
         # samples since the last irregular one: from this batch's, or the carried count
@@ -193,7 +212,9 @@ class SequenceWatch:
             if count >= SUSPECT_RESTART:
                 restarts.append(e)
             start_count, prev_end_cum = 0, int(cum[e])
+        restarts = sorted(set(restarts) | set(np.flatnonzero(restarted).tolist()))
         self.last_t, self.last_c, self.last_off = float(t[-1]), int(c[-1]), bool(off[-1])
+        self.resumed, self.resumed_fast = bool(resumed[-1]), bool(fast[-1])
         self.behind_s = float(w_after[-1])
         self.quiet_for = int(quiet[-1])
         self.stretch = 0 if not suspect[-1] else start_count + int(cum[-1]) - prev_end_cum

@@ -212,10 +212,10 @@ def test_faster_than_real_time_stream_with_pauses_is_not_a_gap(diag, healthy):
         (0.028, 10, 5, 0, "... 8 ms late: still on time"),
         (0.06, 15, 5, 26, "the counter says 9 lost, time 2: they disagree, restart"),
         (0.12, 6, 5, 0, "0.1 s of silence, the counter going on: frames late, the counter's word"),
-        (0.12, 0, 15, 26, "0.1 s of silence, the counter back at 0: the ECU restarted"),
+        (0.12, 0, 12, 26, "0.1 s of silence, the counter back at 0: the ECU restarted"),
         (0.01, 5, 5, 0, "the same counter 10 ms later: a repeat"),
         (0.02, 0, 9, 26, "a jump to 0 on time: the ECU restarted"),
-        (0.12, 0, 15, 26, "0 after 15 after a 0.1 s silence: the ECU restarted"),
+        (0.12, 0, 15, 0, "0 after 15 after a silence: a stall or a restart, the session's call"),
         (0.04, 0, 15, 0, "0 after 15, 20 ms late: a delay"),
         (0.04, 7, 6, 0, "20 ms late: a delay"),
         (0.06, 0, 13, 2, "two lost, landing on 0: time agrees"),
@@ -238,15 +238,15 @@ def test_time_and_counter_reconciled(dt, counter, last_c, want, why):
 def _glitched(r):
     """A healthy run's samples with alive-counter faults on frames that come on time: a +5
     jump (the counter goes on from there), a single corrupted counter, a jump to 0 (an ECU
-    restart), and a counter back at 0 after 0.1 s of silence (an ECU restarting from 15)."""
+    restart), and a counter back at 0 after 0.1 s of silence (an ECU restarting from 11)."""
     a = _arrays(r, np.ones(len(r), dtype=bool))
     c = a["counter"]
     c[1000:] = (c[1000:] + 5) % 16
     c[1500] = (c[1500] + 7) % 16
     c[2500:] = (c[2500:] - c[2500]) % 16
-    c[3500:] = (c[3500:] - c[3600] + 16) % 16  # so that 3600 is a 0 after a 15 ...
+    c[3600:] = (c[3600:] - c[3600]) % 16  # 3600 is a 0 that does not continue the count ...
     a["time_s"][3600:] += 0.1  # ... after a silence
-    assert c[3599] == 15 and c[3600] == 0 and c[1500] != 0 and c[1499] != 15
+    assert c[3599] not in (0, 15) and c[3600] == 0 and c[1500] != 0 and c[1499] != 15
     return a
 
 
@@ -257,7 +257,8 @@ def test_a_counter_glitch_on_time_bridges_nothing_and_an_ecu_restart_restarts(di
     assert not v.detected.any()
     w = diag.warmup_samples
     # the glitches moved the model not at all: the same predictions as without them
-    np.testing.assert_array_equal(v.predicted[:2500], clean.predicted[:2500])
+    # (to the last bits: numpy's SIMD sums may round differently with the arrays' alignment)
+    np.testing.assert_allclose(v.predicted[:2500], clean.predicted[:2500], rtol=0, atol=1e-12)
     # the ECU restarts restarted the model: a warm-up each, nothing else
     assert v.warming_up[2500 : 2500 + w].all() and v.warming_up[3600 : 3600 + w].all()
     assert v.warming_up.sum() == 3 * w

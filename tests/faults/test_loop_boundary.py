@@ -17,14 +17,17 @@ from tests.faults import logtools as lt
 from virtual_ecu.broadcast import RESTART_SILENCE_S, broadcast
 from virtual_ecu.scenario import load_scenario
 
-LOOP = 1500  # samples a loop (30 s of engine time)
+# samples a loop (30 s of engine time); with 1504 a loop ends on counter 15, so the next one's
+# 0 continues the count: only the time after the silence shows the restart (gaps.py, rule 6)
+LOOPS = (1500, 1504)
 
 
-@pytest.fixture(scope="module")
-def looped(tmp_path_factory):
+@pytest.fixture(scope="module", params=LOOPS, ids=lambda n: f"loop{n}")
+def looped(tmp_path_factory, request):
     """The frames of three loops of the healthy scenario, as received."""
+    loop = request.param
     ch = f"loop-{uuid.uuid4().hex[:8]}"
-    sc = dataclasses.replace(load_scenario("healthy"), samples=LOOP, seed=7)
+    sc = dataclasses.replace(load_scenario("healthy"), samples=loop, seed=7)
     stop = threading.Event()
     got = []
     with (
@@ -35,8 +38,8 @@ def looped(tmp_path_factory):
                           on_loop=lambda i, _: i == 3 and stop.set())  # fmt: skip
         while (m := rx.recv(0.5)) is not None:
             got.append((m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)))
-    assert stats.loops == 3 and len(got) == 2 * 3 * LOOP
-    return tmp_path_factory.mktemp("loop"), got
+    assert stats.loops == 3 and len(got) == 2 * 3 * loop
+    return tmp_path_factory.mktemp("loop"), got, loop
 
 
 def _restamped(frames, keep_silences: bool):
@@ -55,27 +58,27 @@ def _restamped(frames, keep_silences: bool):
 
 
 def test_the_boundaries_are_silences_with_the_counter_back_at_0(looped):
-    _, frames = looped
+    _, frames, loop = looped
     pairs = lt.samples(frames)
-    assert [lt.counter(p[0]) for p in pairs] == [(k % LOOP) % 16 for k in range(len(pairs))]
-    for k in (LOOP, 2 * LOOP):
+    assert [lt.counter(p[0]) for p in pairs] == [(k % loop) % 16 for k in range(len(pairs))]
+    for k in (loop, 2 * loop):
         assert pairs[k][0][0] - pairs[k - 1][0][0] >= RESTART_SILENCE_S
 
 
 @pytest.mark.parametrize("stamps", ["as received", "real time"])
 def test_a_looped_broadcast_sets_no_dtc(looped, stamps):
-    d, frames = looped
+    d, frames, loop = looped
     if stamps == "real time":
         frames = _restamped(frames, keep_silences=True)
     res = lt.replay_both(lt.write(d / f"{stamps.replace(' ', '_')}.log", frames), d)
     lt.same_both_ways(res)
     r = res["bulk"]
-    assert r["samples"] == 3 * LOOP
+    assert r["samples"] == 3 * loop
     assert not any(st & 0x0C for st, _, _ in r["dtcs"].values()), r["dtcs"]
 
 
 def test_without_the_silence_the_boundary_sets_an_engine_dtc(looped):
     """Not vacuous: the engine does jump at the boundaries."""
-    d, frames = looped
+    d, frames, _ = looped
     res = lt.replay_both(lt.write(d / "seamless.log", _restamped(frames, keep_silences=False)), d)
     assert lt.engine_dtcs(res["bulk"]) and lt.engine_dtcs(res["stream"])
