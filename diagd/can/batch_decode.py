@@ -27,6 +27,7 @@ import numpy as np
 from diagd.can.arrays import SampleArrays
 from diagd.can.checks import (
     COUNTER_JUMP,
+    DUPLICATE_WINDOW_S,
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_FD,
@@ -34,12 +35,14 @@ from diagd.can.checks import (
     OUTCOMES,
     DecoderStats,
     PendingAirPath,
+    duplicate_detail,
     unpaired_actuation_detail,
 )
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 from diagd.can.e2e import profile2_crc_array
 
 _AIRPATH_FIELDS = ("map_kpa", "mat_degc", "speed_rpm")
+_ACTUATION_FIELDS = ("throttle_deg", "fuel_gps")
 _OUTCOME_CODE = {name: k for k, name in enumerate(OUTCOMES)}
 
 
@@ -54,6 +57,7 @@ class _Checked:
     bad_crc: np.ndarray
     bad_range: np.ndarray
     values: dict[str, np.ndarray]  # field -> physical value per frame (0 where not decoded)
+    dup_ap: np.ndarray  # a valid ECM_AirPath that repeats the last one (not in ``ok``)
 
     def bad_rows(self) -> np.ndarray:
         return np.flatnonzero(self.bad_kind | self.bad_len | self.bad_crc | self.bad_range)
@@ -74,6 +78,7 @@ class _Valid:
     unpaired_ap: np.ndarray
     unpaired_act: np.ndarray
     trailing_pending: bool  # the last element is an ECM_AirPath still waiting
+    dup_act: np.ndarray  # an ECM_Actuation that repeats the one before it
 
     @property
     def m(self) -> int:
@@ -98,6 +103,7 @@ def decode_arrays(
     base = stats.frames if first_index is None else int(first_index)
     stats.frames += n
     checked = _check_frames(dec, ids, data, lengths, flags)
+    _duplicate_airpaths(dec, checked, data, t)
     valid = _pair_valid(dec, checked, data, t)
     jump_at = _counter_continuity(dec, valid, t)
     samples, act_rows, ap_rows, from_pending = _make_samples(valid, checked, t, jump_at, base)
@@ -173,7 +179,31 @@ def _check_frames(dec, ids, data, lengths, flags) -> _Checked:
     reasons = dec.state.reasons
     for r, c in counts.items():
         reasons[r] += c
-    return _Checked(is_ap, ok, bad_kind, bad_len, bad_crc, bad_range, values)
+    return _Checked(is_ap, ok, bad_kind, bad_len, bad_crc, bad_range, values, np.zeros(n, bool))
+
+
+def _duplicate_airpaths(dec, checked: _Checked, data, t) -> None:
+    """Valid ECM_AirPaths with the last valid one's counter, less than DUPLICATE_WINDOW_S after
+    it (duplicates included, as feed() compares): out of ``ok``, into ``dup_ap``; counted."""
+    st = dec.state
+    rows = np.flatnonzero(checked.ok & checked.is_ap)
+    if rows.shape[0] == 0:
+        return
+    ctr = (data[rows, 1] & 0x0F).astype(np.int64)
+    tt = t[rows]
+    vals = np.column_stack([checked.values[f][rows] for f in _AIRPATH_FIELDS])
+    la = st.last_airpath
+    prev_c = np.concatenate(([-1 if la is None else la[1]], ctr[:-1]))
+    prev_t = np.concatenate(([np.nan if la is None else la[0]], tt[:-1]))
+    prev_v = np.vstack(([np.nan] * vals.shape[1] if la is None else la[2], vals[:-1]))
+    with np.errstate(invalid="ignore"):
+        dup = (ctr == prev_c) & (np.abs(tt - prev_t) < DUPLICATE_WINDOW_S)
+    dup &= (vals == prev_v).all(axis=1)
+    st.last_airpath = (float(tt[-1]), int(ctr[-1]), tuple(float(v) for v in vals[-1]))
+    if dup.any():
+        checked.dup_ap[rows[dup]] = True
+        checked.ok[rows[dup]] = False
+        st.reasons["duplicate"] += int(np.count_nonzero(dup))
 
 
 def _pair_valid(dec, checked: _Checked, data, t) -> _Valid:
@@ -205,12 +235,28 @@ def _pair_valid(dec, checked: _Checked, data, t) -> _Valid:
     if trailing_pending:
         unpaired_ap[-1] = False
     unpaired_act = ~v_ap & ~paired_act
-    dec.state.reasons["unpaired"] += int(
-        np.count_nonzero(unpaired_ap) + np.count_nonzero(unpaired_act)
-    )
+    # an Actuation right after the same Actuation (no AirPath between): a repeat, dropped
+    st = dec.state
+    last_act = st.last_actuation if pend is None else None
+    act_v = np.column_stack([checked.values[f][v_idx] for f in _ACTUATION_FIELDS])
+    if off:
+        act_v = np.vstack((np.full(act_v.shape[1], np.nan), act_v))
+    prev_act = np.concatenate(([last_act is not None], ~v_ap[:-1])) if m else np.zeros(0, bool)
+    prev_c = np.concatenate(([-1 if last_act is None else last_act[0]], v_ctr[:-1]))[:m]
+    first_v = np.full(act_v.shape[1], np.nan) if last_act is None else last_act[1]
+    prev_v = np.vstack((first_v, act_v[:-1]))[:m]
+    dup_act = unpaired_act & prev_act & (v_ctr == prev_c) & (act_v == prev_v).all(axis=1)
+    unpaired_act &= ~dup_act
+    if m:
+        st.last_actuation = (
+            None if v_ap[-1] else (int(v_ctr[-1]), tuple(float(v) for v in act_v[-1]))
+        )
+    st.reasons["unpaired"] += int(np.count_nonzero(unpaired_ap) + np.count_nonzero(unpaired_act))
+    st.reasons["duplicate"] += int(np.count_nonzero(dup_act))
     return _Valid(
-        v_idx, v_ap, v_ctr, v_t, off, pend, pair, unpaired_ap, unpaired_act, trailing_pending
-    )
+        v_idx, v_ap, v_ctr, v_t, off, pend, pair, unpaired_ap, unpaired_act, trailing_pending,
+        dup_act,
+    )  # fmt: skip
 
 
 def _counter_continuity(dec, valid: _Valid, t) -> np.ndarray:
@@ -291,6 +337,8 @@ def _fill_outcome(n: int, checked: _Checked, valid: _Valid, act_rows, ap_rows, f
     own = np.arange(m) >= off  # valid-sequence positions that are rows of this batch
     unpaired = (valid.unpaired_ap | valid.unpaired_act) & own
     oc[v_idx[np.flatnonzero(unpaired) - off]] = code["unpaired"]
+    oc[checked.dup_ap] = code["duplicate"]
+    oc[v_idx[np.flatnonzero(valid.dup_act & own) - off]] = code["duplicate"]
     if valid.trailing_pending and not (off and m == 1):
         oc[v_idx[m - 1 - off]] = code["pending"]
     return oc
@@ -318,9 +366,29 @@ def _record_last_rejection(dec, checked: _Checked, valid: _Valid, ids, data, t, 
         key = (int(v_idx[k - off]), 1)
         if key > best_key:
             best_key, best = key, ("act", k)
+    dup_ap = np.flatnonzero(checked.dup_ap)
+    if dup_ap.shape[0]:
+        key = (int(dup_ap[-1]), 1)
+        if key > best_key:
+            best_key, best = key, ("dup_ap", int(dup_ap[-1]))
+    dup_act = np.flatnonzero(valid.dup_act)
+    if dup_act.shape[0]:
+        k = int(dup_act[-1])
+        key = (int(v_idx[k - off]), 1)
+        if key > best_key:
+            best_key, best = key, ("dup_act", k)
     if best is not None:
         kind, k = best
-        if kind == "check":
+        if kind == "dup_ap":
+            name = dec.airpath.name
+            c = int(data[k, 1] & 0x0F)
+            dec.record_rejection("duplicate", AIRPATH_ID, float(t[k]), duplicate_detail(name, c))
+        elif kind == "dup_act":
+            name, c = dec.actuation.name, int(valid.ctr[k])
+            dec.record_rejection(
+                "duplicate", ACTUATION_ID, float(valid.t[k]), duplicate_detail(name, c)
+            )
+        elif kind == "check":
             dec.explain_rejection(ids[k], data[k], t[k], int(lengths[k]), int(flags[k]))
         elif kind == "ap":
             dec.record_unpaired_airpath(float(valid.t[k]), int(valid.ctr[k]))

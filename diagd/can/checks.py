@@ -15,7 +15,14 @@ from typing import Any
 # Reasons a frame is dropped; ``rejected`` is their sum. ``counter_jump`` is an event (the frame
 # may still be used), counted in the same dict for the daemon's bad-frame summaries; how many
 # samples a jump means (none, when time shows no gap) is the diagnoser's to judge.
-DROP_REASONS: tuple[str, ...] = ("kind", "length", "crc", "range", "decode", "unpaired")
+DROP_REASONS: tuple[str, ...] = (
+    "kind", "length", "crc", "range", "decode", "unpaired", "duplicate",
+)  # fmt: skip
+# A valid ECM_AirPath with the last one's alive counter and values, less than this after it,
+# is that sample again (a repeated frame: the bus, a gateway or a logger sent it twice): dropped as
+# ``duplicate``, and so is the ECM_Actuation that repeats the last one. 1.5 sample times:
+# the same counter later than that is the counter's own business (15 samples lost).
+DUPLICATE_WINDOW_S = 0.03
 COUNTER_JUMP = "counter_jump"
 REASONS: tuple[str, ...] = (*DROP_REASONS, COUNTER_JUMP)
 # What became of a frame (decode_arrays ``outcome``): part of a sample, ignored, a pending
@@ -73,6 +80,10 @@ def unpaired_actuation_detail(counter: int, max_pair_gap_s: float) -> str:
         f"ECM_Actuation (counter {counter}) without a preceding ECM_AirPath with the same "
         f"counter within {fmt_value(max_pair_gap_s)} s"
     )
+
+
+def duplicate_detail(name: str, counter: int) -> str:
+    return f"{name} (counter {counter}) repeats the last one: a duplicate, dropped"
 
 
 def counter_jump_detail(last: int, counter: int) -> str:
@@ -165,6 +176,11 @@ class DecoderState:
     stats: DecoderStats = field(default_factory=DecoderStats)
     pending: PendingAirPath | None = None
     last_counter: int | None = None
+    # the last valid ECM_AirPath's (time s, counter, values), duplicates included: a frame
+    # equal to it (counter and values) within DUPLICATE_WINDOW_S is a duplicate
+    last_airpath: tuple[float, int, tuple[float, ...]] | None = None
+    # (counter, values) of the last valid frame when it was an ECM_Actuation (None: an AirPath)
+    last_actuation: tuple[int, tuple[float, ...]] | None = None
 
     @property
     def reasons(self) -> dict[str, int]:
@@ -177,6 +193,7 @@ __all__ = [
     "DEFAULT_LIMITS",
     "DEFAULT_MAX_PAIR_GAP_S",
     "DROP_REASONS",
+    "DUPLICATE_WINDOW_S",
     "FLAG_ERROR",
     "FLAG_EXTENDED",
     "FLAG_FD",

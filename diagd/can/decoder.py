@@ -13,7 +13,10 @@ Each frame is checked before anything downstream sees it. Checks, in order:
 
 A frame that passes is paired: ``ECM_AirPath`` then ``ECM_Actuation`` with the same alive
 counter, at most ``max_pair_gap_s`` apart, make one :class:`diagd.schema.Sample`. A frame
-without its partner is dropped as ``unpaired``. Alive counter continuity is checked on the
+without its partner is dropped as ``unpaired``. A frame equal to the last valid one of its
+message (same counter and values; an ``ECM_AirPath`` less than ``DUPLICATE_WINDOW_S`` after it,
+an ``ECM_Actuation`` with no ``ECM_AirPath`` between) is the same sample sent again: dropped as
+``duplicate``, so the model steps once per sample. Alive counter continuity is checked on the
 ``ECM_AirPath`` frames (+1 mod 16 per sample); a jump is counted (``counter_jump``) and
 reported in :attr:`FrameDecoder.last_counter_jump`, and the sample is still used when its two
 frames pair: whether the jump means lost samples, a glitch or an ECU restart is decided with
@@ -43,6 +46,7 @@ from diagd.can.arrays import SAMPLE_DTYPES, SampleArrays
 from diagd.can.checks import (
     COUNTER_JUMP,
     DEFAULT_MAX_PAIR_GAP_S,
+    DUPLICATE_WINDOW_S,
     FLAG_ERROR,
     FLAG_EXTENDED,
     FLAG_FD,
@@ -52,6 +56,7 @@ from diagd.can.checks import (
     FrameIssue,
     PendingAirPath,
     counter_jump_detail,
+    duplicate_detail,
     fmt_value,
     merge_limits,
     unpaired_actuation_detail,
@@ -153,6 +158,7 @@ class FrameDecoder:
             self._unpaired_airpath(st.pending)
         st.pending = None
         st.last_counter = None
+        st.last_airpath = st.last_actuation = None
         st.stats.pending = 0
 
     @property
@@ -307,6 +313,18 @@ class FrameDecoder:
         st = self.state
         stats = st.stats
         if layout is self.airpath:
+            la, st.last_airpath = st.last_airpath, (t, counter, values)
+            if (
+                la is not None
+                and la[1] == counter
+                and abs(t - la[0]) < DUPLICATE_WINDOW_S
+                and la[2] == values
+            ):
+                self._reject(
+                    "duplicate", layout.frame_id, t, duplicate_detail(layout.name, counter)
+                )
+                return None
+            st.last_actuation = None
             if st.pending is not None:
                 self._unpaired_airpath(st.pending)
             last = st.last_counter
@@ -320,6 +338,7 @@ class FrameDecoder:
             return None
         # ECM_Actuation
         pend = st.pending
+        last_act, st.last_actuation = st.last_actuation, (counter, values)
         if pend is not None:
             st.pending = None
             stats.pending = 0
@@ -329,6 +348,9 @@ class FrameDecoder:
                 m, a, sp = pend[2]
                 return _make_sample(t, counter, m, a, sp, values[0], values[1])
             self._unpaired_airpath(pend)
+        elif last_act == (counter, values):  # the last valid frame was this one: a repeat
+            self._reject("duplicate", layout.frame_id, t, duplicate_detail(layout.name, counter))
+            return None
         self._reject(
             "unpaired",
             layout.frame_id,

@@ -21,7 +21,14 @@ from diagd.can.checks import (
 )
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID
 from diagd.can.decoder import FrameDecoder
-from tests.can.test_decoder import PROF, airpath, check_invariant, feed_all, good_stream
+from tests.can.test_decoder import (
+    PROF,
+    actuation,
+    airpath,
+    check_invariant,
+    feed_all,
+    good_stream,
+)
 
 
 def _arrays(msgs):
@@ -190,6 +197,8 @@ _frame_st = st.one_of(
         st.binary(max_size=10),
         st.sampled_from(["raw", "remote", "fd", "ext", "error"]),
     ),
+    # the frame before sent again (a duplicate when soon enough and nothing valid between)
+    st.tuples(st.just(0), st.just(0), st.just(b""), st.just("again")),
 )
 
 
@@ -203,7 +212,15 @@ def test_batch_equals_feed_on_random_frame_sequences(frames, cut):
     for (fid, counter, payload, how), dt in frames:
         t += dt
         kw = {"arbitration_id": fid, "timestamp": t, "is_extended_id": False, "check": False}
-        if how == "protect":
+        if how == "again":
+            if msgs:
+                m = msgs[-1]
+                msgs.append(can.Message(**{**kw, "arbitration_id": m.arbitration_id,
+                                           "is_extended_id": m.is_extended_id,
+                                           "is_remote_frame": m.is_remote_frame,
+                                           "is_error_frame": m.is_error_frame,
+                                           "is_fd": m.is_fd, "data": bytes(m.data)}))  # fmt: skip
+        elif how == "protect":
             msgs.append(can.Message(data=PROF[fid].protect(payload, counter), **kw))
         elif how == "raw":
             msgs.append(can.Message(data=payload, **kw))
@@ -227,4 +244,33 @@ def test_batch_equals_feed_on_random_frame_sequences(frames, cut):
     assert st_ == one.stats
     assert two.last_rejection == one.last_rejection
     assert two.last_counter_jump == one.last_counter_jump
+    assert (two.state.last_airpath, two.state.last_actuation) == (
+        one.state.last_airpath,
+        one.state.last_actuation,
+    )
     check_invariant(st_)
+
+
+@pytest.mark.parametrize("cut", range(9))
+def test_a_repeated_sample_is_dropped_as_duplicate_in_both_paths(cut):
+    """A sample sent twice (both frames, 10 ms later) is dropped and counted, at any batch cut;
+    the same counter with other values (a second ECU) or 40 ms later is no duplicate."""
+    msgs = [airpath(3, 0.0), actuation(3, 0.0003), airpath(3, 0.01), actuation(3, 0.0103),
+            airpath(4, 0.02), actuation(4, 0.0203),
+            airpath(4, 0.025, speed_rpm=3100.0), actuation(4, 0.0253),  # other values
+            airpath(4, 0.065, speed_rpm=3100.0)]  # fmt: skip
+    one = FrameDecoder()
+    want = feed_all(one, msgs)
+    assert [s.counter for s in want] == [3, 4, 4]  # the 2nd ECU's sample is one
+    by = one.stats.rejected_by_reason
+    assert by["duplicate"] == 2 and by["unpaired"] == 0 and one.stats.pending == 1, by
+    ids, data, ts, lengths, flags = _arrays(msgs)
+    two = FrameDecoder()
+    oc = np.empty(len(msgs), dtype=np.int8)
+    a, _ = two.decode_arrays(ids[:cut], data[:cut], ts[:cut], lengths=lengths[:cut],
+                             flags=flags[:cut], outcome=oc[:cut])  # fmt: skip
+    b, st_ = two.decode_arrays(ids[cut:], data[cut:], ts[cut:], lengths=lengths[cut:],
+                               flags=flags[cut:], outcome=oc[cut:])  # fmt: skip
+    assert a.to_samples() + b.to_samples() == want
+    assert st_ == one.stats and two.last_rejection == one.last_rejection
+    assert [OUTCOMES[k] for k in oc[2:4]] == ["duplicate", "duplicate"]

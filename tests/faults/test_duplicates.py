@@ -1,5 +1,7 @@
-"""A repeated sample (same alive counter, no time gap) is not 15 lost samples: bulk and frame-by-
-frame replay of a healthy log with duplicates set no engine DTC."""
+"""A repeated sample (same alive counter and values, within 1.5 sample times) is a duplicate:
+dropped and counted (``duplicate``), not 15 lost samples nor a second step of the model; bulk
+and frame-by-frame replay of a healthy log with duplicates set no engine DTC. A second ECU
+with the same counter but its own values is no duplicate (tests/faults/test_second_sender.py)."""
 
 from __future__ import annotations
 
@@ -58,5 +60,11 @@ def test_duplicates_set_no_engine_dtc(duplicated, mode):
         capture_output=True, text=True, timeout=180,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
-    codes = {d["code"] for d in json.loads(r.stdout)["dtcs"] if d["status"] & 0x0C}
+    out = json.loads(r.stdout)
+    codes = {d["code"] for d in out["dtcs"] if d["status"] & 0x0C}
     assert not {c for c in codes if c.startswith("P")}, codes
+    # dropped and counted: 3 repeated samples and a burst of 10, two frames each; the model
+    # saw each sample once, and the counter did not jump
+    by = out["decoder"]["rejected_by_reason"]
+    assert by["duplicate"] == 2 * (3 + 10) and by["counter_jump"] == 0 and by["unpaired"] == 0
+    assert out["samples"] == 6000
