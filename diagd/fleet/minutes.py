@@ -153,8 +153,9 @@ class MinuteStats:
             out[f"{c}_share_lo"] = float(share_lo[k])
             out[f"{c}_share_hi"] = float(share_hi[k])
         cp99 = float(np.quantile(comb, 0.99))
+        combined_share = cp99 / self.combined
         out["combined_mean"] = float(comb.mean())
         out["combined_p99"] = cp99
-        out["combined_share"] = cp99 / self.combined
-        out["max_share"] = float(max(share_hi.max(), share_lo.max(), out["combined_share"]))
+        out["combined_share"] = combined_share
+        out["max_share"] = float(max(share_hi.max(), share_lo.max(), combined_share))
         return out

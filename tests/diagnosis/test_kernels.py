@@ -361,9 +361,10 @@ def _chunked(d, a, cuts, restarts=()):
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_run_in_chunks_is_run_at_once_bit_for_bit(kern, presets, paper_run, compiled):
-    """The model and residual filters bit for bit, the classifier's outputs to 1e-12 (the
-    matrix products' order of summation depends on the batch's length). Cut mid-warm-up, just after and inside bridged gaps, inside a filter hold, at a
+def test_run_in_chunks_is_run_at_once(kern, presets, paper_run, compiled):
+    """The decisions (detected, fault, warm-up) exactly; the model, the residual filters and
+    the classifier's outputs to 1e-12 (numpy's SIMD sums and the matrix products round in an
+    order that depends on the batch's length and alignment: 1e-17 apart on an AMD EPYC). Cut mid-warm-up, just after and inside bridged gaps, inside a filter hold, at a
     skipped sample, at a restart, between two single samples, mid-fault."""
     d = presets["default"]
     a = _gapped(paper_run)
@@ -383,9 +384,13 @@ def test_run_in_chunks_is_run_at_once_bit_for_bit(kern, presets, paper_run, comp
         ref = d.run(short, restarts=[1000])
     finally:
         d.use_compiled(None)
-    for k in ("residuals", "combined", "predicted", "detected", "fault", "warming_up"):
+    for k in ("detected", "fault", "warming_up"):
         np.testing.assert_array_equal(parts[k], getattr(whole, k), err_msg=k)
         np.testing.assert_array_equal(ones[k], getattr(ref, k), err_msg=f"ones {k}")
+    for k in ("residuals", "combined", "predicted"):
+        tol = {"rtol": 0, "atol": 1e-12}
+        np.testing.assert_allclose(parts[k], getattr(whole, k), err_msg=k, **tol)
+        np.testing.assert_allclose(ones[k], getattr(ref, k), err_msg=f"ones {k}", **tol)
     for k in ("class_outputs", "confidence"):  # BLAS sums these in a length-dependent order
         np.testing.assert_allclose(parts[k], getattr(whole, k), rtol=0, atol=TOL, err_msg=k)
         np.testing.assert_allclose(ones[k], getattr(ref, k), rtol=0, atol=TOL, err_msg=k)

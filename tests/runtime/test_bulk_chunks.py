@@ -127,11 +127,17 @@ def two_drives(paper_log, tmp_path_factory):
     return p
 
 
+def _round(v):
+    if isinstance(v, float):
+        return float(f"{v:.12g}")
+    return [_round(x) for x in v] if isinstance(v, list) else v
+
+
 def _rounded(events):
-    """Events with their floats to 12 digits: a confidence is a classifier output, which BLAS
-    sums in an order that depends on the batch's length (1e-16 apart)."""
-    return [{k: float(f"{v:.12g}") if isinstance(v, float) else v for k, v in e.items()}
-            for e in events]  # fmt: skip
+    """Events with their floats (in lists too) to 12 digits: a confidence is a classifier
+    output and a residual a model output, which BLAS sums in an order that depends on the
+    batch's length (1e-16 apart)."""
+    return [{k: _round(v) for k, v in e.items()} for e in events]
 
 
 def _rounds_seen(monkeypatch):
