@@ -76,6 +76,14 @@ class IdFilteredStack(isotp.NotifierBasedCanStack):
         super().stop()
 
 
+def _short_first_frame(data) -> bool:
+    """A first frame (PCI 1) whose length (FF_DL 1..7) would fit a single frame: ISO 15765-2
+    has the receiver ignore it (on classic CAN FF_DL is at least 8; 0 escapes to 32 bits)."""
+    if len(data) < 2 or data[0] >> 4 != 1:
+        return False
+    return 1 <= ((data[0] & 0x0F) << 8 | data[1]) <= 7
+
+
 class FunctionalRequest(bytearray):
     """A request payload that arrived on the functional request ID."""
 
@@ -105,8 +113,18 @@ class ServerStack(IdFilteredStack):
         # The processing thread's reader: functional frames are unpacked here, in order with
         # the physical ones around them, and never reach the physical reassembly.
         msg = super()._read_relay_queue(timeout)
-        while msg is not None and msg.arbitration_id == self._functional_rxid:
-            self._functional_frame(bytes(msg.data))
+        while msg is not None and (
+            msg.arbitration_id == self._functional_rxid or _short_first_frame(msg.data)
+        ):
+            if msg.arbitration_id == self._functional_rxid:
+                self._functional_frame(bytes(msg.data))
+            elif self._on_error is not None:
+                self._on_error(
+                    isotp.errors.InvalidCanDataError(
+                        "first frame announces fewer than 8 bytes (a single frame's length; "
+                        f"ISO 15765-2: ignored): {bytes(msg.data).hex(' ')}"
+                    )
+                )
             msg = super()._read_relay_queue(0)
         return msg
 

@@ -434,6 +434,23 @@ def test_a_functional_frame_that_is_no_single_frame_is_an_isotp_error(tmp_path):
         assert r.tester.obd(b"\x3e\x00") == b"\x7e\x00"
 
 
+def test_a_first_frame_of_a_single_frames_length_is_an_isotp_error(tmp_path):
+    """FF_DL 5: ISO 15765-2 has the receiver ignore it; no flow control, no answer, counted;
+    the next request is answered as usual."""
+    with Rig(tmp_path) as r, can.Bus(interface="virtual", channel=r.channel) as spy:
+        r.bus_t.send(
+            can.Message(arbitration_id=0x7E1, data=b"\x10\x05\x22\xf1\x86\xf1\x97\xf1",
+                        is_extended_id=False)
+        )  # fmt: skip
+        assert wait_until(lambda: r.server.stats.isotp_errors == 1)
+        time.sleep(0.2)  # no flow control came back for it, and no request was served
+        assert r.server.stats.requests == 0
+        seen = iter(lambda: spy.recv(0.05), None)
+        assert [m.arbitration_id for m in seen] == [0x7E1]  # the first frame only
+        assert r.client.tester_present().positive
+        assert r.server.stats.requests == 1
+
+
 # -- the table -------------------------------------------------------------------------------------
 def test_the_session_table_is_what_the_handler_does(tmp_path):
     """Each service is answered with NRC 0x7F exactly in the sessions the table leaves out."""
