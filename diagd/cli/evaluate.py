@@ -84,7 +84,9 @@ def read_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return s, np.array(labels, dtype=object), np.array(mags)
 
 
-def sample_numbers(time_s: np.ndarray, counter: np.ndarray | None = None) -> np.ndarray:
+def sample_numbers(
+    time_s: np.ndarray, counter: np.ndarray | None = None, sample_time_s: float = SAMPLE_TIME_S
+) -> np.ndarray:
     """Sample number of each decoded sample, counting from 0 at the first.
 
     With alive counters (what a log decodes to) the counter steps decide, so a log recorded
@@ -97,7 +99,7 @@ def sample_numbers(time_s: np.ndarray, counter: np.ndarray | None = None) -> np.
     if n == 0:
         return np.zeros(0, dtype=int)
     dt = np.diff(t)
-    by_time = np.maximum(np.rint(np.where(np.isfinite(dt), dt, 0.0) / SAMPLE_TIME_S), 1).astype(int)
+    by_time = np.maximum(np.rint(np.where(np.isfinite(dt), dt, 0.0) / sample_time_s), 1).astype(int)
     if counter is None:
         steps = by_time
     else:
@@ -110,7 +112,7 @@ def sample_numbers(time_s: np.ndarray, counter: np.ndarray | None = None) -> np.
 
 
 def align_truth(
-    time_s: np.ndarray, truth_path, truth, counter=None
+    time_s: np.ndarray, truth_path, truth, counter=None, sample_time_s: float = SAMPLE_TIME_S
 ) -> tuple[np.ndarray, np.ndarray]:
     """Truth label and magnitude for each decoded sample.
 
@@ -118,7 +120,7 @@ def align_truth(
     :func:`sample_numbers` (so samples lost in the log leave their truth rows unused).
     """
     t_samples, labels, mags = truth
-    idx = sample_numbers(time_s, counter) + int(t_samples[0])
+    idx = sample_numbers(time_s, counter, sample_time_s) + int(t_samples[0])
     pos = np.searchsorted(t_samples, idx)
     ok = (pos < len(t_samples)) & (t_samples[np.minimum(pos, len(t_samples) - 1)] == idx)
     if not ok.all():
@@ -128,6 +130,17 @@ def align_truth(
             "is it the truth file of this log?"
         )
     return labels[pos], mags[pos]
+
+
+SETTLE_S = 3.0  # far_settled leaves out this long after each fault (150 samples of 20 ms)
+
+
+def model_sample_time(diag) -> float:
+    """The model's diagnosis period, s: its signal map's ``sample_time`` (engine.dbc: 0.02)."""
+    st = diag.meta.get("sample_time_s") if isinstance(diag.meta, dict) else None
+    if st is None and diag.signals:
+        st = diag.signals.get("sample_time")
+    return float(st) if st else SAMPLE_TIME_S
 
 
 def gap_restarts(time_s: np.ndarray, gap_s: float = RESTART_GAP_S) -> list[int]:
@@ -197,17 +210,18 @@ def run(args: argparse.Namespace) -> int:
         arrays, stats = load_log(logs, args.dbc, diag.signals)
         if len(arrays) == 0:
             raise TruthError(f"no valid samples decoded from {', '.join(map(str, logs))}")
+        st = model_sample_time(diag)
         labels, mags = align_truth(
-            arrays.time_s, args.truth, read_truth(args.truth), counter=arrays.counter
+            arrays.time_s, args.truth, read_truth(args.truth), arrays.counter, st
         )
     except (ModelFileError, LogError, DbcError, SignalMapError, TruthError) as exc:
         print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
     verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))
     # Delays in engine time (sample numbers), right also for a log recorded faster than real time.
-    engine_t = sample_numbers(arrays.time_s, arrays.counter) * SAMPLE_TIME_S
+    engine_t = sample_numbers(arrays.time_s, arrays.counter, st) * st
     verdicts = dataclasses.replace(verdicts, time_s=engine_t)
-    s = score(verdicts, labels, mags)
+    s = score(verdicts, labels, mags, settle_samples=round(SETTLE_S / st))
     s["model"] = {
         "preset": diag.preset,
         "path": str(args.model) if args.model else "(shipped default)",
@@ -220,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         for c, h, lo, k in zip(CHANNELS, diag.detector.hi, diag.detector.lo, span, strict=True)
     }
     for ev in s["events"]:
-        ev["start_s"] = ev["start"] * SAMPLE_TIME_S  # engine time since the first sample
+        ev["start_s"] = ev["start"] * st  # engine time since the first sample
     if diag.meta.get("detectability"):
         s["detectability"] = diag.meta["detectability"]
     warning = truth_mismatch(s, len(arrays), len(read_truth(args.truth)[0]))

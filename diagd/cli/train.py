@@ -106,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from diagd.diagnosis.calibrate import CalibrationError
     from diagd.diagnosis.train import coverage_gaps, describe_config, train_diagnoser
+    from diagd.schema import NO_FAULT
 
     faults = args.faults or []
     truths = args.truth or []
@@ -133,9 +134,13 @@ def run(args: argparse.Namespace) -> int:
         for path, tpath in zip(faults, truths, strict=True):
             bar.update(label=f"reading {path}")
             arrays, _ = load_log([path], args.dbc, smap)
-            labels, _ = align_truth(arrays.time_s, tpath, read_truth(tpath), counter=arrays.counter)
+            labels, _ = align_truth(
+                arrays.time_s, tpath, read_truth(tpath), arrays.counter, smap.sample_time_s
+            )
             labelled.append((arrays, labels))
-        gaps = coverage_gaps(healthy, [a for a, _ in labelled])
+        gaps = coverage_gaps(
+            healthy, [a for a, _ in labelled], masks=[lab == NO_FAULT for _, lab in labelled]
+        )
         coverage_warning = None
         if gaps:
             coverage_warning = (
@@ -153,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
             budget=args.budget if args.preset != "paper" else 0,
             false_alarms_per_hour=args.false_alarms_per_hour if args.preset != "paper" else None,
             force=args.force,
+            sample_time_s=smap.sample_time_s,
         )
         if args.signals:  # without: engine.dbc's map (null), so the shipped model rebuilds as is
             diag.signals = smap.to_dict()
@@ -161,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
             diag.meta.setdefault("warnings", []).append(
                 coverage_warning + " (trained with --force)"
             )
-        report = _detectability(diag, healthy)
+        report = _detectability(diag, healthy, smap.sample_time_s)
         if report is not None:
             diag.meta["detectability"] = report
         out = diag.save(args.out, dbc_path=args.dbc)
@@ -226,7 +232,7 @@ def ambient_note(smap) -> str:
     )
 
 
-def _detectability(diag, healthy) -> dict | None:
+def _detectability(diag, healthy, sample_time_s: float) -> dict | None:
     """The detectability estimate on the last healthy run's held-out third, as JSON."""
     from diagd.diagnosis.detectability import DetectabilityError, estimate_detectability
 
@@ -237,8 +243,9 @@ def _detectability(diag, healthy) -> dict | None:
                                            "map_kpa", "mat_degc", "counter")}  # fmt: skip
     try:
         rep = estimate_detectability(
-            diag.model, diag.detector, part, warmup_samples=diag.warmup_samples
-        )
+            diag.model, diag.detector, part, warmup_samples=diag.warmup_samples,
+            sample_time_s=sample_time_s,
+        )  # fmt: skip
     except DetectabilityError:
         return None
     return {

@@ -117,6 +117,7 @@ def train_diagnoser(
     budget: int = 0,
     false_alarms_per_hour: float | None = None,
     force: bool = False,
+    sample_time_s: float = SAMPLE_TIME_S,
 ) -> tuple[Diagnoser, TrainReport]:
     """Train a Diagnoser.
 
@@ -127,6 +128,10 @@ def train_diagnoser(
     budget: candidates for the structure search (``diagd.diagnosis.selection``; 0: the preset's
     structure as it is). false_alarms_per_hour: thresholds calibrated for this episode rate
     (``diagd.diagnosis.calibrate``; None: the preset's quantile x margin rule).
+
+    sample_time_s: the runs' sample period, s. The default preset's settings are in 20 ms
+    samples (``DefaultSettings``); at another period the filters keep their time constants
+    (x ** (sample_time_s / 0.02)) and the warm-up its 3 s. The paper preset stays per sample.
 
     :raises CalibrationError: too little healthy data for the calibration, unless ``force``.
     """
@@ -143,6 +148,14 @@ def train_diagnoser(
         h, v = _split_runs(h, 4000 / 6000)
         notes.append("validation: last third of each healthy run")
     cfg = model_config or (PAPER_MODEL if preset == "paper" else DEFAULT_MODEL)
+    if preset != "paper" and sample_time_s != SAMPLE_TIME_S:
+        k = sample_time_s / SAMPLE_TIME_S  # the settings' time constants, kept in seconds
+        s = replace(
+            s,
+            filter_x=s.filter_x**k,
+            class_filter_x=s.class_filter_x**k,
+            warmup_samples=max(1, round(s.warmup_samples / k)),
+        )
     warm = s.warmup_samples
     selection = None
     if budget > 0 and preset != "paper":
@@ -178,7 +191,7 @@ def train_diagnoser(
             filt = cross_fitted_residuals(full, cfg_final, s.filter_x, warm)
             try:
                 calibration = calibrate_thresholds(
-                    filt, s.filter_x, SAMPLE_TIME_S, false_alarms_per_hour
+                    filt, s.filter_x, sample_time_s, false_alarms_per_hour
                 )
                 det = calibration.detector
             except CalibrationError as exc:
@@ -282,20 +295,25 @@ def describe_config(cfg: ModelConfig) -> str:
     return f"{lags}; {cfg.n_centres} nodes; ridge {1.0 / cfg.delta:g}"
 
 
-def coverage_gaps(healthy, others, bins: int = 8, min_share: float = 0.005) -> list[str]:
+def coverage_gaps(
+    healthy, others, bins: int = 8, min_share: float = 0.005, masks=None
+) -> list[str]:
     """Operating ranges (throttle, deg; speed, rpm) that ``others`` (e.g. the fault runs) visit
-    and the healthy runs do not (under ``min_share`` of their samples in that bin)."""
+    and the healthy runs do not (under ``min_share`` of their samples in that bin). ``masks``
+    (one boolean array per run of ``others``) keeps only those samples: a fault run's
+    fault-free ones, since a speed sensor reading 10 % high visits no speed of the engine."""
 
-    def values(runs, col: tuple[str, int]) -> np.ndarray:
+    def values(runs, col: tuple[str, int], keep=None) -> np.ndarray:
         out = []
-        for a in runs:
+        for i, a in enumerate(runs):
             _, u, y = io_arrays(a)
-            out.append((u if col[0] == "u" else y)[:, col[1]])
+            v = (u if col[0] == "u" else y)[:, col[1]]
+            out.append(v if keep is None else v[np.asarray(keep[i], dtype=bool)])
         return np.concatenate(out) if out else np.zeros(0)
 
     gaps = []
     for name, unit, col in (("throttle", "deg", ("u", 0)), ("speed", "rpm", ("y", 0))):
-        hv, ov = values(healthy, col), values(others, col)
+        hv, ov = values(healthy, col), values(others, col, masks)
         if len(hv) == 0 or len(ov) == 0:
             continue
         lo, hi = float(min(hv.min(), ov.min())), float(max(hv.max(), ov.max()))

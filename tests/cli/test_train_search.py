@@ -48,6 +48,17 @@ def test_coverage_gaps_name_the_missing_range():
     assert coverage_gaps([wide], [wide]) == []
 
 
+def test_a_sensor_fault_reading_high_is_not_a_range_the_engine_visits():
+    sc = load_scenario("healthy")
+    h = simulate(dataclasses.replace(sc, samples=3000))
+    f = simulate(dataclasses.replace(sc, samples=3000))  # the same drive ...
+    f.speed_rpm[1000:1600] *= 1.3  # ... with the speed sensor reading 30 % high
+    assert any(g.startswith("speed") for g in coverage_gaps([h], [f]))
+    clean = np.ones(len(f.speed_rpm), dtype=bool)
+    clean[1000:1600] = False  # the fault-free samples, as train takes them from the truth
+    assert not any(g.startswith("speed") for g in coverage_gaps([h], [f], masks=[clean]))
+
+
 @pytest.fixture(scope="module")
 def short_logs(tmp_path_factory):
     d = tmp_path_factory.mktemp("short")
