@@ -338,12 +338,15 @@ def run(args: argparse.Namespace) -> int:
             parts["dtc"].end_operation_cycle(time.time())
             parts["dtc"].flush()
         st = parts["decoder"].stats
+        bad = getattr(bus, "rejected", 0)  # datagrams the bus itself refused (udp_multicast)
         events.emit(
             "stopped",
             time.time(),
             samples=session.stats.samples,
             frames_accepted=st.accepted,
             frames_rejected=st.rejected,
+            bus_rejected=bad if isinstance(bad, int) else 0,
+            samples_held=session.stats.held,
         )
         if metrics is not None:
             metrics.close()

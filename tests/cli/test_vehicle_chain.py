@@ -247,6 +247,7 @@ def test_live_daemon_on_the_virtual_bus_speaks_the_moved_ids(vehicle, tmp_path):
     recs = [json.loads(line) for line in events.read_text().splitlines()]
     stopped = next(r for r in recs if r["event"] == "stopped")
     assert stopped["samples"] >= 880 and stopped["frames_rejected"] == 0
+    assert stopped["bus_rejected"] == 0 and 0 <= stopped["samples_held"] < stopped["samples"]
     # while the engine ran: the speed sensor's DTC and nothing else; U0100 once it stopped
     lost = next(r["time_s"] for r in recs if r["event"] == "communication_lost")
     changes = [r for r in recs if r["event"] == "dtc_status" and r["time_s"] < lost]
