@@ -354,29 +354,21 @@ def _record_last_rejection(dec, checked: _Checked, valid: _Valid, ids, data, t, 
     if check_bad.shape[0]:
         j = int(check_bad[-1])
         best_key, best = (j, 0), ("check", j)
-    un_ap = np.flatnonzero(valid.unpaired_ap)
-    if un_ap.shape[0]:
-        k = int(un_ap[-1])  # revealed by the next valid frame
-        key = (int(v_idx[k + 1 - off]), 0)
-        if key > best_key:
-            best_key, best = key, ("ap", k)
-    un_act = np.flatnonzero(valid.unpaired_act)
-    if un_act.shape[0]:
-        k = int(un_act[-1])
-        key = (int(v_idx[k - off]), 1)
-        if key > best_key:
-            best_key, best = key, ("act", k)
-    dup_ap = np.flatnonzero(checked.dup_ap)
-    if dup_ap.shape[0]:
-        key = (int(dup_ap[-1]), 1)
-        if key > best_key:
-            best_key, best = key, ("dup_ap", int(dup_ap[-1]))
-    dup_act = np.flatnonzero(valid.dup_act)
-    if dup_act.shape[0]:
-        k = int(dup_act[-1])
-        key = (int(v_idx[k - off]), 1)
-        if key > best_key:
-            best_key, best = key, ("dup_act", k)
+    # (mask over the valid sequence, kind, the batch row at which feed() records it, sub-order)
+    for mask, kind, shift, sub in (
+        (valid.unpaired_ap, "ap", 1, 0),  # revealed by the next valid frame
+        (valid.unpaired_act, "act", 0, 1),
+        (valid.dup_act, "dup_act", 0, 1),
+    ):
+        found = np.flatnonzero(mask)
+        if found.shape[0]:
+            k = int(found[-1])
+            key = (int(v_idx[k + shift - off]), sub)
+            if key > best_key:
+                best_key, best = key, (kind, k)
+    dup_ap = np.flatnonzero(checked.dup_ap)  # rows of the batch (not in the valid sequence)
+    if dup_ap.shape[0] and (int(dup_ap[-1]), 1) > best_key:
+        best_key, best = (int(dup_ap[-1]), 1), ("dup_ap", int(dup_ap[-1]))
     if best is not None:
         kind, k = best
         if kind == "dup_ap":
