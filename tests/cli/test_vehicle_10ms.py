@@ -4,7 +4,9 @@ throttle fraction, kg/h fuel, an extended ID, alive counters and no CRC. The def
 settings are in 20 ms samples; at 10 ms the filters keep their time constants and the warm-up
 and the false-alarm calibration count seconds, not samples. Measured before that: per-sample
 detection 0.84 with the MAP fault found after 5 s, false alarms 0.011 after settling, the
-healthy data taken for twice its length; after: 0.96, 0.21 s, 0."""
+healthy data taken for twice its length; after: 0.96, 0.21 s, 0. The structure search starts
+from the default lags stretched to the same time span: with 8 candidates detection 0.93 (from
+the 20 ms lags: 0.78)."""
 
 from __future__ import annotations
 
@@ -42,6 +44,9 @@ def test_at_10_ms_the_settings_keep_their_time_constants():
     assert d10.detector.filter_x == pytest.approx(s.filter_x**0.5)
     assert d10.class_filter_x == pytest.approx(s.class_filter_x**0.5)
     assert d10.warmup_samples == 2 * s.warmup_samples  # 3 s either way
+    # the regressors reach as far back in time: twice the lags (1, 2) -> (1, 2, 3, 4)
+    assert d20.model.config.y_lags[0] == (1, 2) and d10.model.config.y_lags[0] == (1, 2, 3, 4)
+    assert d10.model.config.u_lags[1] == (0, 1, 2)
 
 
 @pytest.fixture(scope="module")
@@ -60,9 +65,7 @@ def vehicle(tmp_path_factory):
     argv = ["train", "--signals", str(SIGNALS), "--dbc", str(DBC), "--healthy"]
     argv += [str(d / f"h{s}.log") for s in (11, 12, 13, 14, 15)]
     argv += ["--faults", str(d / "f.log"), "--truth", str(d / "f.csv")]
-    # the default search budget: the default structure's lags are 20 ms samples, and at 10 ms
-    # the search has to find longer ones (with 8 candidates: detection 0.78)
-    assert main(argv + ["--out", str(d / "veh")]) == 0
+    assert main(argv + ["--out", str(d / "veh"), "--budget", "8"]) == 0
     return d
 
 
