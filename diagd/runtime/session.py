@@ -116,8 +116,8 @@ class SequenceWatch:
     irregular too: a restarted ECU or a stalled one (diagd.diagnosis.gaps, rule 6); the next
     sample tells: on schedule, the ECU restarted and the model restarts before it; early, the
     stalled sender is sending what it held (unless the stream ran faster than real time before
-    the silence: then early says nothing, and the silence is taken as a restart). :meth:`step` is one sample (streaming), :meth:`run` a batch of them with the
-    same result (bulk replay)."""
+    the silence: then early says nothing, and the silence is taken as a restart). :meth:`step`
+    is one sample (streaming), :meth:`run` a batch of them with the same result (bulk replay)."""
 
     last_t: float = float("nan")  # time of the last sample (NaN: none, or not finite)
     last_c: int = -1  # its alive counter (-1: none)
