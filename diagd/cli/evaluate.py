@@ -135,14 +135,6 @@ def align_truth(
 SETTLE_S = 3.0  # far_settled leaves out this long after each fault (150 samples of 20 ms)
 
 
-def model_sample_time(diag) -> float:
-    """The model's diagnosis period, s: its signal map's ``sample_time`` (engine.dbc: 0.02)."""
-    st = diag.meta.get("sample_time_s") if isinstance(diag.meta, dict) else None
-    if st is None and diag.signals:
-        st = diag.signals.get("sample_time")
-    return float(st) if st else SAMPLE_TIME_S
-
-
 def gap_restarts(time_s: np.ndarray, gap_s: float = RESTART_GAP_S) -> list[int]:
     """Sample indices after a time gap longer than gap_s."""
     return [int(i) + 1 for i in np.flatnonzero(np.diff(np.asarray(time_s)) > gap_s)]
@@ -210,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
         arrays, stats = load_log(logs, args.dbc, diag.signals)
         if len(arrays) == 0:
             raise TruthError(f"no valid samples decoded from {', '.join(map(str, logs))}")
-        st = model_sample_time(diag)
+        st = diag.sample_time_s  # the model's diagnosis period (its signal map's sample_time)
         labels, mags = align_truth(
             arrays.time_s, args.truth, read_truth(args.truth), arrays.counter, st
         )
