@@ -13,7 +13,8 @@ virtual_ecu give byte-identical files on a CPU with the same SIMD level as the o
 them. numpy's vector loops and BLAS kernels round sums in an order that depends on the CPU
 (AVX-512 or AVX2): measured on an AVX2 AMD EPYC against files built with AVX-512, the model
 weights agree to 3e-11 and the classifier's to 1.6e-6 (1e-7 of their size), and the paper log
-sets the same five DTCs. ``--check`` rebuilds in a temporary folder and says which case holds.
+sets the same five DTCs (measured with ``--check``, which rebuilds in a temporary folder and
+says which case holds, and ``diagd replay`` of ``virtual-ecu record``'s paper log).
 """
 
 from __future__ import annotations
