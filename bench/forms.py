@@ -19,6 +19,9 @@ runs = {
 base = dataclasses.replace(DEFAULT_MODEL, u_lags=((1,), (1,), (1,)), y_lags=((1,), (1,), (1,)))
 upk = dataclasses.replace(base, u_lags=((1,), (0, 1), (1,)))
 lag2 = dataclasses.replace(upk, y_lags=((1, 2), (1, 2), (1, 2)))
+# the default until 2026-12-24: speed u(k-1), y(k-1), y(k-2)
+before = dataclasses.replace(DEFAULT_MODEL, u_lags=((1,),) + DEFAULT_MODEL.u_lags[1:],
+                             y_lags=((1, 2),) + DEFAULT_MODEL.y_lags[1:])  # fmt: skip
 rows = [
     ("paper form, RLS mu 0.98 (1 run)", PAPER_MODEL, [100]),
     (
@@ -29,7 +32,8 @@ rows = [
     ("incremental + linear, u(k-1), y(k-1)", base, range(100, 105)),
     ("+ u(k) for pressure", upk, range(100, 105)),
     ("+ 2 output lags", lag2, range(100, 105)),
-    ("default", DEFAULT_MODEL, range(100, 105)),
+    ("+ u(k..k-2), 3 output lags for temperature", before, range(100, 105)),
+    ("+ speed: u(k-1), u(k-2), y(k-2) only (default)", DEFAULT_MODEL, range(100, 105)),
     ("+ 2 output lags, 24 nodes", dataclasses.replace(lag2, n_centres=24), range(100, 105)),
     ("+ 2 output lags, 6 nodes", dataclasses.replace(lag2, n_centres=6), range(100, 105)),
     ("default, 10 training runs", DEFAULT_MODEL, range(100, 110)),

@@ -28,7 +28,9 @@ from diagd.diagnosis.model import EngineModel, ModelConfig
 U_LAG_CHOICES: tuple[tuple[int, ...], ...] = (
     (0, 1), (1,), (0, 1, 2), (1, 2), (0,), (0, 1, 2, 3), (1, 2, 3), (0, 2),
 )  # fmt: skip
-Y_LAG_CHOICES: tuple[tuple[int, ...], ...] = ((1, 2), (1,), (1, 2, 3), (1, 2, 3, 4))
+# Lag sets without 1: a slow channel's increment is mostly sensor noise, which y(k-1) shares
+# (see diagd.diagnosis.train.DEFAULT_MODEL).
+Y_LAG_CHOICES: tuple[tuple[int, ...], ...] = ((1, 2), (1,), (1, 2, 3), (2,), (1, 2, 3, 4), (2, 3))
 CENTRE_CHOICES = (12, 8, 16, 24)
 DELTA_CHOICES = (1e8, 1e5, 1e3)
 DEFAULT_BUDGET = 40

@@ -10,7 +10,7 @@ Presets:
   given in the paper: we use 0.9.
 * ``default``: chosen on validation data (see docs/method.md): per-channel networks predicting
   the increment with a linear part, current input for pressure and temperature, two or three
-  own-output lags; thresholds from fault-free validation residuals; a classifier on residuals
+  own-output lags (speed: lag 2 only, see ``DEFAULT_MODEL``); thresholds from fault-free validation residuals; a classifier on residuals
   normalised by the thresholds.
 """
 
@@ -46,12 +46,17 @@ PAPER_MODEL = ModelConfig(
     w0=1e-6,
 )
 
+# Speed sees its outputs from two samples back, not one: its increment y(k) - y(k-1) is mostly
+# the sensor noise e(k) - e(k-1), which a regressor y(k-1) shares (e(k-1)), so a fit on it learns
+# the noise and the free-running model drifts (errors in variables). Measured on the validation
+# seeds (400-423, 500; bench/generalisation.py --validation): per-sample detection 0.956 -> 0.972,
+# the injector fault at m = 0.10 0.76 -> 0.87, false alarms 0.00042 -> 0.00037 (docs/method.md).
 DEFAULT_MODEL = ModelConfig(
     form="incremental",
     shared=False,
     n_centres=12,
-    u_lags=((1,), (0, 1), (0, 1, 2)),
-    y_lags=((1, 2), (1, 2), (1, 2, 3)),
+    u_lags=((1, 2), (0, 1), (0, 1, 2)),
+    y_lags=((2,), (1, 2), (1, 2, 3)),
     linear=True,
     bias=True,
     solver="batch",
@@ -107,15 +112,15 @@ def free_run_residuals(model: EngineModel, u: np.ndarray, y: np.ndarray) -> np.n
 
 def stretched_lags(cfg: ModelConfig, k: float) -> ModelConfig:
     """``cfg`` with each regressor's lags reaching as far back in time at sample times k x 20 ms:
-    a lag range 1..L (or 0..L) becomes 1..max(1, round(L / k)). The structure search starts
-    there; measured on two vehicles: at 10 ms, 8 candidates gave detection 0.93 from the
+    a lag range a..L (a = 0, 1 or 2) becomes a..max(a, 1, round(L / k)); the first lag stays
+    (0: the current input, 2: no output one sample back). The structure search starts there; measured on two vehicles: at 10 ms, 8 candidates gave detection 0.93 from the
     stretched start against 0.78 from the 20 ms one; at 100 ms, 40 gave 0.975 against 0.91."""
 
     def one(lags: tuple[int, ...]) -> tuple[int, ...]:
         top = max(lags)
         if top == 0:
             return lags
-        return tuple(range(min(lags), max(1, round(top / k)) + 1))
+        return tuple(range(min(lags), max(min(lags), 1, round(top / k)) + 1))
 
     return replace(
         cfg,

@@ -44,8 +44,10 @@ def test_at_10_ms_the_settings_keep_their_time_constants():
     assert d10.detector.filter_x == pytest.approx(s.filter_x**0.5)
     assert d10.class_filter_x == pytest.approx(s.class_filter_x**0.5)
     assert d10.warmup_samples == 2 * s.warmup_samples  # 3 s either way
-    # the regressors reach as far back in time: twice the lags (1, 2) -> (1, 2, 3, 4)
-    assert d20.model.config.y_lags[0] == (1, 2) and d10.model.config.y_lags[0] == (1, 2, 3, 4)
+    # the regressors reach as far back in time: speed's output lag 2 (40 ms) -> 2..4, its first
+    # lag kept (no output one sample back)
+    assert d20.model.config.y_lags[0] == (2,) and d10.model.config.y_lags[0] == (2, 3, 4)
+    assert d10.model.config.u_lags[0] == (1, 2, 3, 4)
     assert d10.model.config.u_lags[1] == (0, 1, 2)
 
 

@@ -115,8 +115,8 @@ def test_model_for_another_dbc_is_refused(tmp_path):
 
 def test_inconsistent_metadata_is_one_clear_error(tmp_path):
     p = _copy(tmp_path)
-    # arrays no longer fit the regressor layout: net0 sees 7 columns, its centres have 8
-    _edit(p, lambda m: m["model"].update(u_lags=[[1], [1], [1]]))
+    # arrays no longer fit the regressor layout: net1 sees 8 columns, its centres have 10
+    _edit(p, lambda m: m["model"].update(u_lags=[[1, 2], [1], [1]]))
     with pytest.raises(ModelFileError, match=r"model\.net1\.W: shape \(23, 1\)"):
         load_diagnoser(p)
     _edit(p, lambda m: m.update(format_version=99))

@@ -101,4 +101,10 @@ def test_default_model_detects_and_isolates_the_paper_faults(diag, paper_run):
         assert ev["detected"] and ev["delay_s"] < 1.0, ev
         assert ev["isolation"] > 0.5, ev
     assert s["far_settled"] == 0.0  # no false alarm outside the fault windows and their settling
-    assert v.fault[v.detected & (paper_run.fault == NO_FAULT)].size < 300
+    # what is detected outside the windows are tails: within the 3 s after a fault ends (the
+    # engine's speed still recovering; diagd.dtc.manager counts them for that fault)
+    f = paper_run.fault
+    ends = [k for k in range(1, len(f)) if f[k] == NO_FAULT and f[k - 1] != NO_FAULT]
+    out = np.flatnonzero(v.detected & (f == NO_FAULT))
+    since_end = [min((k - e for e in ends if k >= e), default=None) for k in out]
+    assert all(d is not None and d < 150 for d in since_end), since_end

@@ -75,7 +75,7 @@ def test_the_estimate_is_what_the_pipeline_does_with_the_fault_injected(healthy)
 
     assert alarms(det, e_inj, combined_residual(e_inj)).tolist() == det_inj.tolist()
     assert {ch.channel: ch.min_fault for ch in rep.channels} == {
-        "speed": 0.02,
+        "speed": 0.05,
         "pressure": 0.05,
         "temperature": 0.1,
     }
