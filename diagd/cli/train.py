@@ -73,8 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_BUDGET,  # kept here so --help imports no numerics
         metavar="N",
         help="model structures to try (lags per channel, nodes, ridge), each judged by its "
-        "free-running error on held-out healthy data; about 1 s each for 10 min of driving; "
-        "0 keeps the preset's structure",
+        "free-running error on held-out healthy data (the 99.9th percentile after the "
+        "detector's filter, where the thresholds sit; the MAE printed beside it); about 1 s "
+        "each for 10 min of driving; 0 keeps the preset's structure",
     )
     p.add_argument(
         "--false-alarms-per-hour",
@@ -193,10 +194,19 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"structure: {describe_config(sel.config)}; validation MAE "
             + ", ".join(f"{a:.4f} -> {b:.4f}" for a, b in zip(sel.start_mae, sel.mae, strict=True))
+            + "; filtered error, 99.9th percentile (what the choice minimises) "
+            + ", ".join(
+                f"{a:.4f} -> {b:.4f}" for a, b in zip(sel.start_tail, sel.tail, strict=True)
+            )
         )
         for c in sel.candidates:
             mark = "kept" if c.kept else "    "
-            print(f"  {mark} {c.what:<34} MAE " + ", ".join(f"{v:.4f}" for v in c.mae))
+            print(
+                f"  {mark} {c.what:<34} MAE "
+                + ", ".join(f"{v:.4f}" for v in c.mae)
+                + "; p99.9 "
+                + ", ".join(f"{v:.4f}" for v in c.tail)
+            )
     if rep.calibration is not None:
         cal = rep.calibration
         print(

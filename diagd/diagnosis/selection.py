@@ -10,8 +10,12 @@ driving here). It starts from the default structure and walks coordinate by coor
 2. the node count per network;
 3. the ridge (the prior's ``delta``: ridge = 1/delta).
 
-A change is kept when the sum over channels of MAE / starting MAE falls. Every candidate tried
-is reported with its validation MAE.
+A change is kept when the sum over channels of tail / starting tail falls, the tail being the
+99.9th percentile of the absolute eq. 8 filtered free-running error: what the thresholds are
+set on, where the MAE rewards a model that is close on average and far off at its worst.
+Measured (`bench/generalisation.py --engine`, chosen on set_a, slow_mat_2l0, small_1l2): per-
+sample detection 0.949 -> 0.961, 0.853 -> 0.938, 0.763 -> 0.806 against the MAE criterion.
+Every candidate tried is reported with its validation MAE and tail.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from diagd.diagnosis.detect import eq8_filter
 from diagd.diagnosis.model import EngineModel, ModelConfig
 
 U_LAG_CHOICES: tuple[tuple[int, ...], ...] = (
@@ -34,6 +39,7 @@ Y_LAG_CHOICES: tuple[tuple[int, ...], ...] = ((1, 2), (1,), (1, 2, 3), (2,), (1,
 CENTRE_CHOICES = (12, 8, 16, 24)
 DELTA_CHOICES = (1e8, 1e5, 1e3)
 DEFAULT_BUDGET = 40
+TAIL_QUANTILE = 0.999  # 0.9999 chose models whose thresholds failed on one engine (FAR 0.0036)
 
 
 @dataclass(frozen=True)
@@ -41,8 +47,9 @@ class Candidate:
     what: str  # e.g. "temperature u_lags (0, 1)"
     config: ModelConfig
     mae: tuple[float, ...]  # free-running validation MAE per channel (scaled)
-    score: float  # sum of mae / starting mae
+    score: float  # sum of tail / starting tail
     kept: bool
+    tail: tuple[float, ...] = ()  # TAIL_QUANTILE of |filtered free-running error| per channel
 
 
 @dataclass(frozen=True)
@@ -52,14 +59,31 @@ class Selection:
     start_mae: tuple[float, ...]
     mae: tuple[float, ...]
     candidates: tuple[Candidate, ...]
+    start_tail: tuple[float, ...] = ()
+    tail: tuple[float, ...] = ()
 
 
 def free_run_mae(
     model: EngineModel, runs: Sequence[tuple[np.ndarray, np.ndarray]], warmup: int
 ) -> tuple[float, ...]:
     """Mean absolute free-running error per channel (scaled) over held-out runs (u, y)."""
-    errs = [model.scaling_.y(y)[warmup:] - model.simulate(u, y[0])[warmup:] for u, y in runs]
-    return tuple(float(v) for v in np.mean(np.abs(np.vstack(errs)), axis=0))
+    return free_run_errors(model, runs, warmup)[0]
+
+
+def free_run_errors(
+    model: EngineModel,
+    runs: Sequence[tuple[np.ndarray, np.ndarray]],
+    warmup: int,
+    filter_x: float = 0.9,
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(MAE, tail) per channel (scaled) of the free-running error over held-out runs (u, y):
+    the tail is the TAIL_QUANTILE of its absolute value after the eq. 8 filter (filter_x)."""
+    errs = [model.scaling_.y(y) - model.simulate(u, y[0]) for u, y in runs]
+    raw = np.vstack([e[warmup:] for e in errs])
+    filt = np.vstack([eq8_filter(e, filter_x)[warmup:] for e in errs])
+    mae = tuple(float(v) for v in np.mean(np.abs(raw), axis=0))
+    tail = tuple(float(v) for v in np.quantile(np.abs(filt), TAIL_QUANTILE, axis=0))
+    return mae, tail
 
 
 Move = tuple[str, Any]  # ("u" | "y", (channel, lags)), ("centres", n) or ("delta", d)
@@ -114,30 +138,33 @@ def select_structure(
     *,
     budget: int = DEFAULT_BUDGET,
     warmup: int = 150,
+    filter_x: float = 0.9,
 ) -> Selection:
     """Search from ``base`` within ``budget`` candidates; ``train``/``validation``: runs as
-    (u (N, 2), y (N, 3)) in physical units. Deterministic for the same data and budget."""
+    (u (N, 2), y (N, 3)) in physical units; ``filter_x``: the eq. 8 filter the tails are
+    judged after (the detector's). Deterministic for the same data and budget."""
 
     def fit(cfg: ModelConfig) -> EngineModel:
         return EngineModel(cfg).fit([u for u, _ in train], [y for _, y in train])
 
     best_cfg = base
     best_model = fit(base)
-    start = free_run_mae(best_model, validation, warmup)
-    norm = np.maximum(np.asarray(start), 1e-12)
-    best_score = float(np.sum(np.asarray(start) / norm))
-    best_mae = start
+    start, start_tail = free_run_errors(best_model, validation, warmup, filter_x)
+    norm = np.maximum(np.asarray(start_tail), 1e-12)
+    best_score = float(np.sum(np.asarray(start_tail) / norm))
+    best_mae, best_tail = start, start_tail
     tried: list[Candidate] = []
     for move in _moves(base)[: max(int(budget), 0)]:
         cfg, what = _apply(best_cfg, move)
         try:
             model = fit(cfg)
-            mae = free_run_mae(model, validation, warmup)
+            mae, tail = free_run_errors(model, validation, warmup, filter_x)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             continue  # a structure this data cannot fit: not a candidate
-        score = float(np.sum(np.asarray(mae) / norm))
+        score = float(np.sum(np.asarray(tail) / norm))
         kept = bool(np.isfinite(score) and score < best_score)
-        tried.append(Candidate(what, cfg, mae, score, kept))
+        tried.append(Candidate(what, cfg, mae, score, kept, tail))
         if kept:
-            best_cfg, best_model, best_score, best_mae = cfg, model, score, mae
-    return Selection(best_cfg, best_model, start, best_mae, tuple(tried))
+            best_cfg, best_model, best_score = cfg, model, score
+            best_mae, best_tail = mae, tail
+    return Selection(best_cfg, best_model, start, best_mae, tuple(tried), start_tail, best_tail)

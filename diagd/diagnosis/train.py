@@ -188,7 +188,7 @@ def train_diagnoser(
     if budget > 0 and preset != "paper":
         selection = select_structure(
             [(u, y) for _, u, y in h], [(u, y) for _, u, y in v], cfg, budget=budget,
-            warmup=warm,
+            warmup=warm, filter_x=s.filter_x,
         )  # fmt: skip
         model = selection.model
         notes.append(
@@ -261,8 +261,11 @@ def train_diagnoser(
         info["selection"] = {
             "start_mae": list(selection.start_mae),
             "mae": list(selection.mae),
+            "start_tail": list(selection.start_tail),
+            "tail": list(selection.tail),
             "candidates": [
-                {"what": c.what, "mae": list(c.mae), "kept": c.kept} for c in selection.candidates
+                {"what": c.what, "mae": list(c.mae), "tail": list(c.tail), "kept": c.kept}
+                for c in selection.candidates
             ],
         }
     if calibration is not None:

@@ -35,8 +35,27 @@ def test_structure_search_is_deterministic_and_never_worse():
     b = selection.select_structure(train, val, DEFAULT_MODEL, budget=3)
     assert a.config == b.config and [c.mae for c in a.candidates] == [c.mae for c in b.candidates]
     assert len(a.candidates) <= 3
-    norm = np.asarray(a.start_mae)
-    assert np.sum(np.asarray(a.mae) / norm) <= 3.0 + 1e-12
+    norm = np.asarray(a.start_tail)
+    assert np.sum(np.asarray(a.tail) / norm) <= 3.0 + 1e-12
+
+
+def test_the_search_keeps_what_lowers_the_filtered_errors_tail():
+    """The choice is judged on the 99.9th percentile of the eq. 8 filtered free-running error
+    (what thresholds are set on), not on the MAE, which is reported beside it."""
+    sc = dataclasses.replace(load_scenario("healthy"), samples=2500)
+    runs = [io_arrays(simulate(sc.with_seed(s)))[1:] for s in (41, 42, 43)]
+    train, val = runs[:2], runs[2:]
+    sel = selection.select_structure(train, val, DEFAULT_MODEL, budget=6, filter_x=0.9)
+    norm = np.asarray(sel.start_tail)
+    best = 3.0
+    for c in sel.candidates:
+        assert c.score == pytest.approx(float(np.sum(np.asarray(c.tail) / norm)), rel=1e-12)
+        assert c.kept == (c.score < best)
+        best = min(best, c.score) if c.kept else best
+    mae, tail = selection.free_run_errors(sel.model, val, 150, 0.9)
+    assert (mae, tail) == (sel.mae, sel.tail)
+    # the tail is after the detector's filter: another filter gives another tail
+    assert selection.free_run_errors(sel.model, val, 150, 0.5)[1] != tail
 
 
 def test_coverage_gaps_name_the_missing_range():
