@@ -347,6 +347,7 @@ def run(args: argparse.Namespace) -> int:
             frames_rejected=st.rejected,
             bus_rejected=bad if isinstance(bad, int) else 0,
             samples_held=session.stats.held,
+            dtc_tail_results=parts["dtc"].tail_results,
         )
         if metrics is not None:
             metrics.close()

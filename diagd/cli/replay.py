@@ -153,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
             "cycles": 1 + len(summary.cycles),
             "decoder": summary.decoder,
             "wall_s": round(wall, 3),
+            # detections isolated as another fault in a fault's tail, counted for that fault
+            "dtc_tail_results": parts["dtc"].tail_results,
             "dtcs": [
                 {
                     "code": r.code,
@@ -165,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         }
         print(json.dumps(out))
     elif not args.quiet:
-        _print_summary(summary, records, wall)
+        _print_summary(summary, records, wall, parts["dtc"].tail_results)
     return rc
 
 
@@ -205,7 +207,7 @@ def _input_problem(summary, parts, *, keep_going: bool) -> str | None:
     )
 
 
-def _print_summary(summary, records, wall: float) -> None:
+def _print_summary(summary, records, wall: float, tail_results: int = 0) -> None:
     dec = summary.decoder
     rate = summary.frames / wall if wall > 0 else float("inf")
     cycles = 1 + len(summary.cycles)
@@ -220,6 +222,11 @@ def _print_summary(summary, records, wall: float) -> None:
     )
     for line in summary.bad_lines_shown[:5]:
         print(f"  {line}")
+    if tail_results:
+        print(
+            f"fault tails: {tail_results} detections isolated as another fault while the engine "
+            "settled after one were counted for that fault (docs/dtcs.md)"
+        )
     if not records:
         print("DTCs: none")
         return

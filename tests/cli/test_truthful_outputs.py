@@ -63,6 +63,22 @@ def test_one_ecu_is_not_a_second_sender(recorded, tmp_path):
     assert "second_sender" not in ev.read_text()
 
 
+def test_replay_says_how_many_results_a_faults_tail_moved(recorded):
+    """The paper log's air-leak tail is isolated as the injector fault; the DTC memory counts
+    it for the leak, and replay says so: each DTC once, the count in the JSON and the text."""
+    r = run(BIN / "diagd", "replay", recorded / "paper.log", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["dtc_tail_results"] > 0
+    assert {d["code"]: d["occurrence"] for d in out["dtcs"]} == dict.fromkeys(
+        ("P0336", "P0106", "P0111", "P026C", "P2279"), 1
+    )
+    text = run(BIN / "diagd", "replay", recorded / "paper.log").stdout
+    assert f"fault tails: {out['dtc_tail_results']} detections" in text
+    quiet = run(BIN / "diagd", "replay", recorded / "a.log", "--json")
+    assert json.loads(quiet.stdout)["dtc_tail_results"] == 0
+
+
 def test_events_to_a_closed_pipe_end_quietly(recorded):
     p = subprocess.run(
         f"'{BIN / 'diagd'}' replay '{recorded / 'paper.log'}' --events - --quiet | head -3",
