@@ -416,3 +416,17 @@ def test_run_resume_goes_on_from_steps(kern, presets, paper_run):
         np.testing.assert_allclose(v.residuals, w.residuals, rtol=0, atol=TOL)
         np.testing.assert_allclose(v.class_outputs, w.class_outputs, rtol=0, atol=TOL)
     _same_steps(ref[:2110], head)
+
+
+def test_the_compiled_steps_verdict_maker_builds_the_same_verdict():
+    from diagd.diagnosis.pipeline import _new_verdict
+    from diagd.schema import Verdict
+
+    kw = dict(sample=7, time_s=0.14, residuals=(0.1, -0.2, 0.3), combined=0.37, detected=True,
+              fault="air_leak", confidence=0.8, class_outputs=(0.0, 0.1, 0.0, 0.0, 0.8),
+              warming_up=False)  # fmt: skip
+    made = _new_verdict(*kw.values())
+    assert type(made) is Verdict and made == Verdict(**kw) and hash(made) == hash(Verdict(**kw))
+    assert repr(made) == repr(Verdict(**kw))
+    with pytest.raises(AttributeError):  # as frozen as the dataclass's own
+        made.fault = "none"
