@@ -478,6 +478,10 @@ class DtcManager:
             else:
                 raise ValueError(f"DTC group {group & 0xFFFFFFFF:#08x} is not supported")
             changes = []
+            if self._own is not None and any(
+                k == self._own[0] for k, e in self._faults if e in targets
+            ):
+                self._own = None  # a cleared fault's tail takes nothing over
             for e in targets:
                 if e.is_fresh():
                     continue

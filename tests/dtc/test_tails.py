@@ -70,6 +70,16 @@ def test_the_tail_ends_and_a_moment_at_an_onset_takes_nothing_over():
     assert _confirmed(m) == {"P2279"} and m.tail_results == 100
 
 
+def test_a_cleared_fault_has_no_tail():
+    m = DtcManager()
+    _feed(m, [(NO_FAULT, 1.0), ("air_leak", 5.0)])
+    m.clear()  # a tester clears the memory while the leak goes away
+    k0 = 300
+    for k in range(150):  # 3 s more isolated as the injector: its own now
+        m.update(Verdict(k0 + k, (k0 + k) * DT, (0.0, 0.0, 0.0), 0.0, True, "injector", 0.9))
+    assert _confirmed(m) == {"P026C"} and m.tail_results == 0
+
+
 def test_tail_s_is_checked():
     for bad in (-1.0, float("nan"), "4"):
         with pytest.raises(ValueError, match="tail_s"):
