@@ -6,7 +6,7 @@ paper's target matrix, Figure 10), residual vectors follow CHANNELS (the --trace
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 # Classifier output order = paper Figure 10 columns (speed, pressure, temperature, fuel, leak).
 FAULTS: tuple[str, ...] = ("speed_sensor", "map_sensor", "mat_sensor", "injector", "air_leak")
@@ -77,3 +77,24 @@ class Verdict:
     confidence: float  # filtered classifier output of `fault`, 0..1 (0 when NO_FAULT)
     class_outputs: tuple[float, ...] = ()  # filtered classifier outputs, FAULTS order
     warming_up: bool = False  # model still settling after (re)start: no verdict is trusted
+
+
+def slots_constructor(cls):
+    """A constructor of the frozen, slotted dataclass ``cls`` taking its fields in order.
+
+    The frozen ``__init__`` sets each slot through ``object.__setattr__``; setting them
+    through the slot descriptors gives the same object (equal, same hash and repr, as frozen)
+    in under half the time: a replay makes one Sample per 20 ms of log, the compiled step one
+    Verdict per sample (1.7 -> 0.7 us). Generated the way dataclasses generate ``__init__``.
+    Falls back to ``cls`` itself if a field is not a slot.
+    """
+    names = [f.name for f in fields(cls)]
+    if not all(type(cls.__dict__.get(n)).__name__ == "member_descriptor" for n in names):
+        return cls
+    env = {f"_set{i}": cls.__dict__[n].__set__ for i, n in enumerate(names)}
+    env.update(_new=object.__new__, _cls=cls)
+    body = "".join(f"    _set{i}(o, {n})\n" for i, n in enumerate(names))
+    exec(f"def make({', '.join(names)}):\n    o = _new(_cls)\n{body}    return o\n", env)
+    make = env["make"]
+    make.__doc__ = f"{cls.__name__}({', '.join(names)}), built through its slots."
+    return make

@@ -65,7 +65,7 @@ from diagd.can.checks import (
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, load_database
 from diagd.can.e2e import CRC8_TABLE16, profile2_crc
 from diagd.can.layout import FrameLayout, compile_layouts
-from diagd.schema import Sample
+from diagd.schema import Sample, slots_constructor
 
 logger = logging.getLogger(__name__)
 
@@ -73,31 +73,11 @@ _WORDS_1_TO_7 = struct.Struct(">x3HB")  # bytes 1-2, 3-4, 5-6 big-endian words, 
 
 
 def _sample_maker():
-    """A fast Sample constructor: the slot descriptors, skipping frozen ``__setattr__``.
-
-    The frozen dataclass ``__init__`` costs about twice as much, and a replay makes one Sample
-    per 20 ms of log. Falls back to the constructor if Sample ever stops using slots.
-    """
-    names = [f.name for f in fields(Sample)]
-    if names != list(SAMPLE_DTYPES)[:7] or not all(
-        type(Sample.__dict__.get(n)).__name__ == "member_descriptor" for n in names
-    ):
+    """A fast Sample constructor (``diagd.schema.slots_constructor``), if Sample's fields are
+    still those the decoder fills in this order; else the constructor."""
+    if [f.name for f in fields(Sample)] != list(SAMPLE_DTYPES)[:7]:
         return Sample
-    s0, s1, s2, s3, s4, s5, s6 = (Sample.__dict__[n].__set__ for n in names)
-    new = object.__new__
-
-    def make(time_s, counter, map_kpa, mat_degc, speed_rpm, throttle_deg, fuel_gps):
-        o = new(Sample)
-        s0(o, time_s)
-        s1(o, counter)
-        s2(o, map_kpa)
-        s3(o, mat_degc)
-        s4(o, speed_rpm)
-        s5(o, throttle_deg)
-        s6(o, fuel_gps)
-        return o
-
-    return make
+    return slots_constructor(Sample)
 
 
 _make_sample = _sample_maker()

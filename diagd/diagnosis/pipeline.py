@@ -34,7 +34,7 @@ sample bridges it as a missing sample).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,38 +48,13 @@ from diagd.diagnosis.detect import (
 )
 from diagd.diagnosis.gaps import _counter_of, missing_before
 from diagd.diagnosis.model import EngineModel
-from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, Sample, Verdict
+from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, Sample, Verdict, slots_constructor
 
 _FAULT_NAMES = FAULTS
 
 
-def _verdict_maker():
-    """A Verdict from its fields in order, for the compiled step: the frozen dataclass's
-    __init__ sets each slot through object.__setattr__ (1.7 us of a 6 us step); setting the
-    slots through their descriptors gives the same object in 0.7 us."""
-    sets = tuple(getattr(Verdict, f.name).__set__ for f in fields(Verdict))
-    if len(sets) != 9:  # fields changed: the plain constructor
-        return Verdict
-    s0, s1, s2, s3, s4, s5, s6, s7, s8 = sets
-    new = object.__new__
-
-    def make(a0, a1, a2, a3, a4, a5, a6, a7, a8):
-        v = new(Verdict)
-        s0(v, a0)
-        s1(v, a1)
-        s2(v, a2)
-        s3(v, a3)
-        s4(v, a4)
-        s5(v, a5)
-        s6(v, a6)
-        s7(v, a7)
-        s8(v, a8)
-        return v
-
-    return make
-
-
-_new_verdict = _verdict_maker()
+# Verdict(sample, time_s, residuals, ...) by position, for the compiled step
+_new_verdict = slots_constructor(Verdict)
 # The daemon's communication timeout (0.5 s = 25 samples) resets the diagnoser anyway; a gap
 # up to that is bridged by advancing the model, a longer one restarts it.
 MAX_GAP_SAMPLES = 25

@@ -430,3 +430,12 @@ def test_the_compiled_steps_verdict_maker_builds_the_same_verdict():
     assert repr(made) == repr(Verdict(**kw))
     with pytest.raises(AttributeError):  # as frozen as the dataclass's own
         made.fault = "none"
+    import dataclasses
+
+    from diagd.schema import slots_constructor
+
+    @dataclasses.dataclass(frozen=True)
+    class Plain:  # no slots: nothing to set them through, the class itself is the constructor
+        a: int
+
+    assert slots_constructor(Plain) is Plain
