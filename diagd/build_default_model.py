@@ -11,8 +11,9 @@ The paper scenario (seed 1) and the generalisation scenarios (seeds from 1000) a
 Writes ``diagd/models/default.npz`` and ``default.json`` (or ``--out PATH``); the same code and
 virtual_ecu give byte-identical files on a CPU with the same SIMD level as the one that built
 them. numpy's vector loops and BLAS kernels round sums in an order that depends on the CPU
-(AVX-512 or AVX2): measured on an AVX2 AMD EPYC against files built with AVX-512, the model
-weights agree to 3e-11 and the classifier's to 1.6e-6 (1e-7 of their size), and the paper log
+(AVX-512 or AVX2; the shipped files of 2026-12-24 were built on an AVX2 AMD EPYC): measured
+on that machine against files built with AVX-512, the model weights agree to 3e-11 and the
+classifier's to 1.6e-6 (1e-7 of their size), and the paper log
 sets the same five DTCs (measured with ``--check``, which rebuilds in a temporary folder and
 says which case holds, and ``diagd replay`` of ``virtual-ecu record``'s paper log).
 """
