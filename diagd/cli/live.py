@@ -196,7 +196,7 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
             store, moved = DtcStore.open_or_recover(store_path)
         except StoreError as exc:
             raise SystemExit(_err(str(exc))) from None
-    dtc = DtcManager(store=store)
+    dtc = DtcManager(store=store, sample_time_s=diagnoser.sample_time_s)
     return {
         "db": db,
         "signals": smap,

@@ -48,7 +48,7 @@ from diagd.dtc.table import (
     encode_dtc,
     validate_table,
 )
-from diagd.schema import NO_FAULT, Verdict
+from diagd.schema import NO_FAULT, SAMPLE_TIME_S, Verdict
 
 # DtcChange and DtcRecord are what DtcManager returns.
 __all__ = ["DtcChange", "DtcManager", "DtcRecord"]
@@ -91,7 +91,8 @@ class DtcManager:
 
     ``store``: a `DtcStore` to load from and save every change to (None: memory only). The
     manager does not close the store. ``table``: the DTC definitions (`DEFAULT_TABLE`).
-    ``tail_s``: a detection isolated as fault B within this many seconds (verdict time) of the
+    ``tail_s``: a detection isolated as fault B within this many seconds (engine time: verdict
+    sample numbers x ``sample_time_s``, the diagnoser's sample period) of the
     last detection isolated as fault A != B, once A has been isolated for `ESTABLISHED_S`, is a
     result for A's DTC, not B's, while no second of `QUIET_S` without a detection came between:
     the engine still settling after A (see `TAIL_S`; 0: every verdict as it is isolated).
@@ -107,11 +108,19 @@ class DtcManager:
         store: DtcStore | None = None,
         table: Sequence[DtcDef] = DEFAULT_TABLE,
         tail_s: float = TAIL_S,
+        sample_time_s: float = SAMPLE_TIME_S,
     ):
         validate_table(table)
         if not (isinstance(tail_s, int | float) and math.isfinite(tail_s) and tail_s >= 0):
             raise ValueError(f"tail_s must be a number >= 0 (seconds), got {tail_s!r}")
+        if not (
+            isinstance(sample_time_s, int | float)
+            and math.isfinite(sample_time_s)
+            and sample_time_s > 0
+        ):
+            raise ValueError(f"sample_time_s must be a number > 0 (seconds), got {sample_time_s!r}")
         self.tail_s = float(tail_s)
+        self.sample_time_s = float(sample_time_s)
         # (fault, first, last verdict time) of the fault isolated last, while it goes on
         self._own: tuple[str, float, float] | None = None
         self._last_detected: float | None = None  # verdict time of the last detection
@@ -185,7 +194,9 @@ class DtcManager:
                 fault = verdict.fault if verdict.detected else NO_FAULT
                 if fault != NO_FAULT and not any(fault == k for k, _ in self._faults):
                     self.unknown_faults += 1
-                fault = self._tail_of(fault, t, verdict.detected)
+                # the engine's time, counted in samples: a replay faster than real time
+                # stamps verdicts closer together than the engine ran
+                fault = self._tail_of(fault, verdict.sample * self.sample_time_s, verdict.detected)
                 conf = finite_or_none(verdict.confidence) or 0.0
                 for kind, e in self._faults:
                     c = self._report(e, PREFAILED if fault == kind else PREPASSED, t, conf)

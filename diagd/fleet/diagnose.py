@@ -93,7 +93,7 @@ def build_session(model: str | Path | None = None, dbc: str | Path | None = None
     diagnoser = Diagnoser(**load_parts(model, dbc))
     # Any, as diagd.cli.live.make_session passes them: the session's ports are narrower
     # protocols than these classes' own signatures spell out
-    dtc: Any = DtcManager(store=None)
+    dtc: Any = DtcManager(store=None, sample_time_s=diagnoser.sample_time_s)
     decoder: Any = decoder_for(db, signal_map_of(diagnoser.signals))  # a vehicle's map too
     session = DiagSession(decoder=decoder, diagnoser=diagnoser, dtc=dtc, events=EventLog())
     return session, dtc, diagnoser

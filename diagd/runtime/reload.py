@@ -43,6 +43,8 @@ def swap_model(
     calibration settings that could not be applied (as `SettingsApplier.apply`)."""
     with session.lock:
         session.diagnoser = diagnoser
+        if hasattr(session.dtc, "sample_time_s"):  # the DTC memory counts tails in its samples
+            session.dtc.sample_time_s = diagnoser.sample_time_s
         problems = applier.rebind(diagnoser, *layers)
         if uds is not None:
             uds.set_model(

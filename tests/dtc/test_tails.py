@@ -21,15 +21,17 @@ from virtual_ecu.simulate import simulate
 DT = 0.02
 
 
-def _feed(m: DtcManager, spans: list[tuple[str, float]]) -> None:
-    """Verdicts every 20 ms: each span is (isolated fault or NO_FAULT, seconds)."""
+def _feed(
+    m: DtcManager, spans: list[tuple[str, float]], stamp_s: float = DT, sample_s: float = DT
+) -> None:
+    """A sample every ``sample_s`` of engine time, stamped every ``stamp_s`` (less: a replay
+    faster than real time): each span is (isolated fault or NO_FAULT, seconds of engine time)."""
     k = 0
     for fault, seconds in spans:
-        for _ in range(round(seconds / DT)):
+        for _ in range(round(seconds / sample_s)):
             detected = fault != NO_FAULT
-            m.update(
-                Verdict(k, k * DT, (0.0, 0.0, 0.0), 0.0, detected, fault, 0.9 if detected else 0.0)
-            )
+            conf = 0.9 if detected else 0.0
+            m.update(Verdict(k, k * stamp_s, (0.0, 0.0, 0.0), 0.0, detected, fault, conf))
             k += 1
 
 
@@ -68,6 +70,25 @@ def test_the_tail_ends_and_a_moment_at_an_onset_takes_nothing_over():
     m = DtcManager()
     _feed(m, [("air_leak", 5.0), ("injector", 1.0), (NO_FAULT, 0.1), ("injector", 1.0)])
     assert _confirmed(m) == {"P2279"} and m.tail_results == 100
+
+
+def test_the_tail_is_engine_time_in_a_replay_faster_than_real_time():
+    """At 20x (verdicts stamped 1 ms apart) the windows are the engine's seconds, counted in
+    samples, as at real time: the paper scenario's faults 6 s apart stay apart."""
+    spans = [(NO_FAULT, 1.0), ("injector", 5.0), (NO_FAULT, 3.0), ("air_leak", 5.0),
+             ("injector", 2.0), (NO_FAULT, 2.0)]  # fmt: skip
+    for stamp_s, sample_s in ((DT, DT), (DT / 20, DT), (0.1, 0.1), (0.005, 0.1)):
+        m = DtcManager(sample_time_s=sample_s)  # (0.1: a vehicle sampled every 100 ms)
+        _feed(m, spans, stamp_s, sample_s)
+        assert _confirmed(m) == {"P026C", "P2279"}, (stamp_s, sample_s)
+        assert m.record("P026C").occurrence == 1 and m.tail_results > 0
+    # windows counted in the stamps of a 20x replay (as a manager told 1 ms samples counts
+    # them) cover 20 times the engine's time: the faults run together
+    m = DtcManager(sample_time_s=DT / 20)
+    _feed(m, spans, DT / 20)
+    assert (_confirmed(m), m.record("P026C").occurrence) != ({"P026C", "P2279"}, 1)
+    with pytest.raises(ValueError, match="sample_time_s"):
+        DtcManager(sample_time_s=0)
 
 
 def test_a_cleared_fault_has_no_tail():
