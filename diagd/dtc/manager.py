@@ -70,7 +70,7 @@ _AVAILABLE = int(STATUS_AVAILABILITY_MASK)  # all eight bits
 # After a fault goes away the engine takes seconds to settle (speed recovers through its
 # inertia): a speed-only residual then looks like the injector fault's. Detections isolated as
 # another fault within this long after a fault's last own detection count for that fault.
-# Measured with the shipped model (50 single-fault runs, docs/dtcs.md): without it every
+# Measured with the shipped model (bench/single_faults.py, 50 runs): without it every
 # air-leak run also confirmed P026C; the tails last up to 3.7 s (evaluate's settling is 3 s).
 TAIL_S = 4.0
 # ... once that fault has been isolated for this long (a fault isolated for a moment at another's
