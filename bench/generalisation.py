@@ -201,10 +201,11 @@ def format_table(res: dict) -> str:
 TRAIN_SEEDS = (100, 101, 102, 103, 104)  # 5 x 2 minutes of healthy driving per engine
 
 
-def train_on_engine(engine, minutes: int = 10):
+def train_on_engine(engine, minutes: int = 10, model_seed: int = 0):
     """A model trained as `diagd train` trains (budget 40, 0.1 false alarms/h) on ``minutes``
-    of ``engine``'s healthy driving (2-minute runs) and its paper-scenario fault run."""
-    from diagd.diagnosis.train import train_diagnoser
+    of ``engine``'s healthy driving (2-minute runs) and its paper-scenario fault run.
+    ``model_seed``: the k-means seed of the networks (`diagd train` uses 0)."""
+    from diagd.diagnosis.train import DEFAULT_MODEL, train_diagnoser
     from virtual_ecu.scenario import load_scenario
     from virtual_ecu.simulate import simulate
 
@@ -214,10 +215,13 @@ def train_on_engine(engine, minutes: int = 10):
     h = load_scenario("healthy")
     healthy = [sim(dataclasses.replace(h, seed=s)) for s in TRAIN_SEEDS[: max(1, minutes // 2)]]
     run = sim(load_scenario("paper"))
-    return train_diagnoser(healthy, [(run, run.fault)], budget=40, false_alarms_per_hour=0.1)
+    cfg = dataclasses.replace(DEFAULT_MODEL, seed=model_seed)
+    return train_diagnoser(
+        healthy, [(run, run.fault)], budget=40, false_alarms_per_hour=0.1, model_config=cfg
+    )
 
 
-def engine_rows(names, as_json: bool = False) -> int:
+def engine_rows(names, as_json: bool = False, model_seed: int = 0) -> int:
     """One row per engine (module docstring of --engine)."""
     from diagd.diagnosis.calibrate import CalibrationError
     from virtual_ecu.engine import load_engine, shipped_engines
@@ -230,11 +234,11 @@ def engine_rows(names, as_json: bool = False) -> int:
     for name in names:
         engine = load_engine(name)
         t0 = time.perf_counter()
-        diag, rep = train_on_engine(engine)
+        diag, rep = train_on_engine(engine, model_seed=model_seed)
         train_s = time.perf_counter() - t0
         res = evaluate(diag, engine=engine)
         try:
-            short, _ = train_on_engine(engine, minutes=2)
+            short, _ = train_on_engine(engine, minutes=2, model_seed=model_seed)
             r2 = _far_only(short, engine)
             two = f"FAR {r2:.5f}"
         except CalibrationError as exc:
@@ -301,9 +305,17 @@ def main(argv=None) -> int:
         "does: structure search, GPD thresholds for 0.1 false alarms/h), score, one row each; "
         "also trains on 2 minutes and reports its FAR or the refusal",
     )
+    ap.add_argument(
+        "--model-seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with --engine: the networks' k-means seed (`diagd train` uses 0); other seeds "
+        "show how much of a row is the draw of the Gaussians' centres",
+    )
     args = ap.parse_args(argv)
     if args.engine:
-        return engine_rows(args.engine, as_json=args.json)
+        return engine_rows(args.engine, as_json=args.json, model_seed=args.model_seed)
     diag = Diagnoser.from_file(args.model)
     if args.validation:
         res = evaluate(diag, VALIDATION_SEEDS, VALIDATION_FAR_SEED)
