@@ -51,10 +51,9 @@ from diagd.diagnosis.model import EngineModel
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, Sample, Verdict, slots_constructor
 
 _FAULT_NAMES = FAULTS
-
-
 # Verdict(sample, time_s, residuals, ...) by position, for the compiled step
 _new_verdict = slots_constructor(Verdict)
+
 # The daemon's communication timeout (0.5 s = 25 samples) resets the diagnoser anyway; a gap
 # up to that is bridged by advancing the model, a longer one restarts it.
 MAX_GAP_SAMPLES = 25

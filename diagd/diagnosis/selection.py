@@ -63,13 +63,6 @@ class Selection:
     tail: tuple[float, ...] = ()
 
 
-def free_run_mae(
-    model: EngineModel, runs: Sequence[tuple[np.ndarray, np.ndarray]], warmup: int
-) -> tuple[float, ...]:
-    """Mean absolute free-running error per channel (scaled) over held-out runs (u, y)."""
-    return free_run_errors(model, runs, warmup)[0]
-
-
 def free_run_errors(
     model: EngineModel,
     runs: Sequence[tuple[np.ndarray, np.ndarray]],

@@ -10,8 +10,8 @@ Presets:
   given in the paper: we use 0.9.
 * ``default``: chosen on validation data (see docs/method.md): per-channel networks predicting
   the increment with a linear part, current input for pressure and temperature, two or three
-  own-output lags (speed: lag 2 only, see ``DEFAULT_MODEL``); thresholds from fault-free validation residuals; a classifier on residuals
-  normalised by the thresholds.
+  own-output lags (speed: lag 2 only, see ``DEFAULT_MODEL``); thresholds from fault-free
+  validation residuals; a classifier on residuals normalised by the thresholds.
 """
 
 from __future__ import annotations
@@ -113,8 +113,10 @@ def free_run_residuals(model: EngineModel, u: np.ndarray, y: np.ndarray) -> np.n
 def stretched_lags(cfg: ModelConfig, k: float) -> ModelConfig:
     """``cfg`` with each regressor's lags reaching as far back in time at sample times k x 20 ms:
     a lag range a..L (a = 0, 1 or 2) becomes a..max(a, 1, round(L / k)); the first lag stays
-    (0: the current input, 2: no output one sample back). The structure search starts there; measured on two vehicles: at 10 ms, 8 candidates gave detection 0.93 from the
-    stretched start against 0.78 from the 20 ms one; at 100 ms, 40 gave 0.975 against 0.91."""
+    (0: the current input, 2: no output one sample back). The structure search starts there;
+    measured on two vehicles (2026-12-23, docs/vehicles.md): at 10 ms, 8 candidates gave
+    detection 0.93 from the stretched start against 0.78 from the 20 ms one; at 100 ms, 40 gave
+    0.975 against 0.91."""
 
     def one(lags: tuple[int, ...]) -> tuple[int, ...]:
         top = max(lags)
