@@ -261,7 +261,7 @@ def detectability_lines(det: dict | None, where: str = ", from the model file") 
     """The model file's detectability estimate (``diagd train`` made it), as printed lines."""
     if not det:
         return []
-    out = [f"detectability (sensor faults injected into held-out healthy data{where}):"]
+    out = [f"detectability (sensor faults injected into healthy data{where}):"]
     for ch in det["channels"]:
         m, d = ch["min_fault"], ch.get("delay_s")
         out.append(

@@ -1,4 +1,4 @@
-"""Thresholds for a false-alarm rate the user asks for, from held-out healthy residuals.
+"""Thresholds for a false-alarm rate the user asks for, from healthy filtered residuals.
 
 A false alarm is one detection *episode* on fault-free driving, however many samples it lasts.
 Per side of each channel (and the combined residual), the filtered residual's excursions above a
@@ -151,7 +151,8 @@ def calibrate_thresholds(
     seed: int = 0,
 ) -> Calibration:
     """Thresholds for ``false_alarms_per_hour`` episodes in total over the seven sides, from
-    held-out healthy filtered residuals (a list of (N, 3) runs, warm-up already removed).
+    healthy filtered residuals (a list of (N, 3) runs, warm-up already removed; `diagd train`
+    gives the running model's own, see diagd.diagnosis.train.own_residuals).
 
     :raises CalibrationError: too few episodes above the base level for a tail fit."""
     if not false_alarms_per_hour > 0:

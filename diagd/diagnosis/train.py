@@ -213,11 +213,18 @@ def train_diagnoser(
         det = thresholds_from_validation(e, s.filter_x, s.quantile, s.margin)
         class_x = s.class_filter_x
         if false_alarms_per_hour is not None:
-            # Thresholds from every healthy sample, each judged by a model that did not see it
-            # (two folds); the diagnoser's model then learns from all of it.
+            # The diagnoser's model learns from all the healthy driving, and the thresholds come
+            # from that same model's free-running residuals over all of it (and the validation
+            # runs, when given apart). Fold models were other k-means draws on half the data:
+            # their tails, not the running model's, set the thresholds, and the same engine's
+            # detection then spread 0.86-0.96 over draws of near-equal models (docs/method.md).
+            # A network has ~25 weights on ~30,000 samples, so its own residuals are not
+            # optimistic: see :func:`own_residuals`.
             cfg_final = selection.config if selection is not None else cfg
             full = [io_arrays(a) for a in healthy]
-            filt = cross_fitted_residuals(full, cfg_final, s.filter_x, warm)
+            model = EngineModel(cfg_final).fit([r[1] for r in full], [r[2] for r in full])
+            judged = full + ([io_arrays(a) for a in validation] if validation else [])
+            filt = own_residuals(model, judged, s.filter_x, warm)
             try:
                 calibration = calibrate_thresholds(
                     filt, s.filter_x, sample_time_s, false_alarms_per_hour
@@ -227,7 +234,6 @@ def train_diagnoser(
                 if not force:
                     raise
                 warnings.append(f"{exc}; trained anyway (--force) with quantile thresholds")
-            model = EngineModel(cfg_final).fit([r[1] for r in full], [r[2] for r in full])
 
     clf = None
     n_fault = 0
@@ -298,24 +304,15 @@ def train_diagnoser(
     return diag, rep
 
 
-def _folds(runs):
-    """Two folds of (t, u, y) runs: alternate runs, or the halves of a single run."""
-    if len(runs) >= 2:
-        return [runs[0::2], runs[1::2]]
-    t, u, y = runs[0]
-    k = len(t) // 2
-    return [[(t[:k], u[:k], y[:k])], [(t[k:], u[k:], y[k:])]]
+def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[np.ndarray]:
+    """Filtered free-running residuals (warm-up removed) of ``model`` over the (t, u, y) runs.
 
-
-def cross_fitted_residuals(runs, cfg: ModelConfig, filter_x: float, warm: int) -> list[np.ndarray]:
-    """Filtered free-running residuals of every run, each from a model fitted on the other fold
-    (out-of-sample for all of the healthy data), warm-up removed."""
-    a, b = _folds(runs)
-    out = []
-    for fit_on, judge in ((b, a), (a, b)):
-        m = EngineModel(cfg).fit([r[1] for r in fit_on], [r[2] for r in fit_on])
-        out += [eq8_filter(free_run_residuals(m, u, y), filter_x)[warm:] for _, u, y in judge]
-    return out
+    For the calibration these are the runs the model learnt from: its free-running error is
+    not what the fit minimised (that is the one-step error), and a network's ~25 weights on
+    ~30,000 samples leave it no room to learn the noise. Measured on two engines x four
+    k-means draws (bench/generalisation.py --model-seed): the thresholds follow the model that
+    runs, and the false alarms on 20 unseen minutes stay <= 0.0003 per sample."""
+    return [eq8_filter(free_run_residuals(model, u, y), filter_x)[warm:] for _, u, y in runs]
 
 
 def describe_config(cfg: ModelConfig) -> str:

@@ -100,7 +100,7 @@ def test_evaluate_on_the_vehicle_scores_like_the_field(vehicle, capsys):
     assert rc == 0, err
     rep = json.loads(out)
     assert rep["tdr"] >= 0.9 and rep["far_settled"] <= 0.001
-    # the detectability estimate train made on held-out healthy data, shown by evaluate
+    # the detectability estimate train made on healthy data, shown by evaluate
     det = {c["channel"]: c for c in rep["detectability"]["channels"]}
     assert det["speed"]["min_fault"] is not None and 0 < det["speed"]["delay_s"] < 2.0
     assert rep["isolation_accuracy"] >= 0.9
