@@ -1,7 +1,8 @@
 """`diagd train --healthy LOG [--faults LOG --truth CSV] [--signals FILE --dbc DBC] --out MODEL`.
 
 Decodes candump logs with the DBC (read through the signal map, default engine.dbc's), trains the independent engine model on the healthy log(s)
-(the last third of each held out for validation and thresholds), the fault classifier on the
+(structures judged by two-fold cross-validation over them; thresholds from the trained model's
+own free-running residuals over all of them), the fault classifier on the
 labelled fault log, and writes MODEL (.npz + .json).
 """
 
@@ -27,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "  diagd train --healthy short.log --out my --force      train on too little data anyway\n"
         "  diagd train --signals car.toml --dbc car.dbc --healthy car.log --out car\n"
         "                                     a vehicle's own DBC (docs/vehicles.md)\n\n"
-        "Healthy logs: their last third is held out to choose the structure and the thresholds.\n"
+        "Healthy logs: dealt into two folds, each judging the structures fitted on the other;\n"
+        "the thresholds come from the chosen model's free-running residuals over all of them.\n"
         "Too little healthy driving for the threshold fit, or fault runs in an operating range\n"
         "the healthy logs do not cover, stop training with one line saying what is missing.\n\n"
         + exit_codes(),
@@ -73,8 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_BUDGET,  # kept here so --help imports no numerics
         metavar="N",
         help="model structures to try (lags per channel, nodes, ridge), each judged by its "
-        "free-running error on held-out healthy data (the 99.9th percentile after the "
-        "detector's filter, where the thresholds sit; the MAE printed beside it); about 1 s "
+        "free-running error on held-out healthy data (two folds; the 99th percentile after "
+        "the detector's filter, where the thresholds sit; the MAE printed beside it); about 2 s "
         "each for 10 min of driving; 0 keeps the preset's structure",
     )
     p.add_argument(
@@ -82,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=0.1,
         metavar="R",
-        help="thresholds calibrated on held-out healthy data (peaks over threshold, GPD tail) "
+        help="thresholds calibrated on the healthy data (peaks over threshold, GPD tail) "
         "for R false-alarm episodes per hour of fault-free driving",
     )
     p.add_argument(
@@ -204,14 +206,14 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"  {mark} {c.what:<34} MAE "
                 + ", ".join(f"{v:.4f}" for v in c.mae)
-                + "; p99.9 "
+                + "; p99 "
                 + ", ".join(f"{v:.4f}" for v in c.tail)
             )
     if rep.calibration is not None:
         cal = rep.calibration
         print(
             f"thresholds for {cal.rate_per_hour:g} false alarms/h from {cal.hours * 60:.1f} min "
-            "of held-out healthy driving (GPD tail fit; 90 % interval):"
+            "of healthy driving (the model's free-running residuals; GPD tail fit; 90 % interval):"
         )
         for f in cal.fits:
             print(
@@ -243,7 +245,9 @@ def ambient_note(smap) -> str:
 
 
 def _detectability(diag, healthy, sample_time_s: float) -> dict | None:
-    """The detectability estimate on the last healthy run's held-out third, as JSON."""
+    """The detectability estimate on the last healthy run's last third, as JSON (the model learnt
+    it too; its free-running residuals are not optimistic there: tests/diagnosis/
+    test_own_residuals.py)."""
     from diagd.diagnosis.detectability import DetectabilityError, estimate_detectability
 
     a = healthy[-1]

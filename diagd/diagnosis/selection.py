@@ -3,18 +3,20 @@
 Candidates are judged by what the diagnoser lives on, the *free-running* error on held-out
 healthy runs (the model started from the measurements and never corrected), as the paper
 judges its models. The search is deterministic and counted in candidates (``budget``): one
-candidate = one model fitted and run free on the validation data (about 1 s for 10 minutes of
-driving here). It starts from the default structure and walks coordinate by coordinate:
+candidate = two models fitted, one per fold, each run free on the other fold (about 2 s for 10
+minutes of driving here). It starts from the default structure and walks coordinate by coordinate:
 
 1. per channel, in turn, other input/output lags (one channel's lags changed at a time);
 2. the node count per network;
 3. the ridge (the prior's ``delta``: ridge = 1/delta).
 
-A change is kept when the sum over channels of tail / starting tail falls, the tail being the
-99.9th percentile of the absolute eq. 8 filtered free-running error: what the thresholds are
-set on, where the MAE rewards a model that is close on average and far off at its worst.
-Measured (`bench/generalisation.py --engine`, chosen on set_a, slow_mat_2l0, small_1l2): per-
-sample detection 0.949 -> 0.961, 0.853 -> 0.938, 0.763 -> 0.806 against the MAE criterion.
+A change is kept when the sum over channels of tail / starting tail falls by more than
+``KEEP_MARGIN``, the tail being the 99th percentile of the absolute eq. 8 filtered
+free-running error (where the thresholds are set; the MAE rewards a model that is close on
+average and far off at its worst), cross-validated over two folds of the healthy runs so that
+every sample judges a model that did not learn it. The 99.9th percentile of a 3-minute
+validation part, the rule before 2026-12-24, rested on a few excursions: the search kept lucky
+candidates, and Set A's detection spread 0.81-0.96 over three k-means draws (docs/method.md).
 Every candidate tried is reported with its validation MAE and tail.
 """
 
@@ -39,7 +41,13 @@ Y_LAG_CHOICES: tuple[tuple[int, ...], ...] = ((1, 2), (1,), (1, 2, 3), (2,), (1,
 CENTRE_CHOICES = (12, 8, 16, 24)
 DELTA_CHOICES = (1e8, 1e5, 1e3)
 DEFAULT_BUDGET = 40
-TAIL_QUANTILE = 0.999  # 0.9999 chose models whose thresholds failed on one engine (FAR 0.0036)
+# The 99th percentile: the 99.9th of ten minutes rests on a handful of excursions, and 40
+# candidates kept on such a noisy score chose the lucky ones (fresh-run tails up to twice the
+# validation's); 0.9999 had chosen models whose thresholds failed on one engine (FAR 0.0036).
+TAIL_QUANTILE = 0.99
+# A move is kept when it lowers the score (3.0 at the start) by more than this: smaller gains
+# are within the score's noise between two draws of the same structure.
+KEEP_MARGIN = 0.03
 
 
 @dataclass(frozen=True)
@@ -71,7 +79,12 @@ def free_run_errors(
 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """(MAE, tail) per channel (scaled) of the free-running error over held-out runs (u, y):
     the tail is the TAIL_QUANTILE of its absolute value after the eq. 8 filter (filter_x)."""
-    errs = [model.scaling_.y(y) - model.simulate(u, y[0]) for u, y in runs]
+    return _errors(
+        [model.scaling_.y(y) - model.simulate(u, y[0]) for u, y in runs], warmup, filter_x
+    )
+
+
+def _errors(errs: list[np.ndarray], warmup: int, filter_x: float):
     raw = np.vstack([e[warmup:] for e in errs])
     filt = np.vstack([eq8_filter(e, filter_x)[warmup:] for e in errs])
     mae = tuple(float(v) for v in np.mean(np.abs(raw), axis=0))
@@ -124,6 +137,21 @@ def _apply(cfg: ModelConfig, move: Move) -> tuple[ModelConfig, str]:
     return dataclasses.replace(cfg, delta=float(arg)), f"ridge {1.0 / float(arg):g}"
 
 
+def cross_validated_errors(
+    cfg: ModelConfig,
+    folds: tuple[Sequence[tuple[np.ndarray, np.ndarray]], Sequence[tuple[np.ndarray, np.ndarray]]],
+    warmup: int,
+    filter_x: float = 0.9,
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(MAE, tail) per channel as :func:`free_run_errors`, over both folds' runs, each judged by
+    a model of structure ``cfg`` fitted on the other fold."""
+    errs = []
+    for fit_on, judge in ((folds[0], folds[1]), (folds[1], folds[0])):
+        m = EngineModel(cfg).fit([u for u, _ in fit_on], [y for _, y in fit_on])
+        errs += [m.scaling_.y(y) - m.simulate(u, y[0]) for u, y in judge]
+    return _errors(errs, warmup, filter_x)
+
+
 def select_structure(
     train: Sequence[tuple[np.ndarray, np.ndarray]],
     validation: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -135,14 +163,17 @@ def select_structure(
 ) -> Selection:
     """Search from ``base`` within ``budget`` candidates; ``train``/``validation``: runs as
     (u (N, 2), y (N, 3)) in physical units; ``filter_x``: the eq. 8 filter the tails are
-    judged after (the detector's). Deterministic for the same data and budget."""
+    judged after (the detector's). Deterministic for the same data and budget.
 
-    def fit(cfg: ModelConfig) -> EngineModel:
-        return EngineModel(cfg).fit([u for u, _ in train], [y for _, y in train])
+    Each candidate is judged by two-fold cross-validation: the runs of ``train`` and
+    ``validation`` together, dealt alternately into two folds, each fold judged free-running
+    by the candidate fitted on the other, so every sample is held-out once. The returned
+    ``model`` is the chosen structure fitted on ``train``."""
+    runs = list(train) + list(validation)
+    folds = (runs[0::2], runs[1::2])
 
     best_cfg = base
-    best_model = fit(base)
-    start, start_tail = free_run_errors(best_model, validation, warmup, filter_x)
+    start, start_tail = cross_validated_errors(base, folds, warmup, filter_x)
     norm = np.maximum(np.asarray(start_tail), 1e-12)
     best_score = float(np.sum(np.asarray(start_tail) / norm))
     best_mae, best_tail = start, start_tail
@@ -150,14 +181,14 @@ def select_structure(
     for move in _moves(base)[: max(int(budget), 0)]:
         cfg, what = _apply(best_cfg, move)
         try:
-            model = fit(cfg)
-            mae, tail = free_run_errors(model, validation, warmup, filter_x)
+            mae, tail = cross_validated_errors(cfg, folds, warmup, filter_x)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             continue  # a structure this data cannot fit: not a candidate
         score = float(np.sum(np.asarray(tail) / norm))
-        kept = bool(np.isfinite(score) and score < best_score)
+        kept = bool(np.isfinite(score) and score < best_score - KEEP_MARGIN)
         tried.append(Candidate(what, cfg, mae, score, kept, tail))
         if kept:
-            best_cfg, best_model, best_score = cfg, model, score
+            best_cfg, best_score = cfg, score
             best_mae, best_tail = mae, tail
-    return Selection(best_cfg, best_model, start, best_mae, tuple(tried), start_tail, best_tail)
+    model = EngineModel(best_cfg).fit([u for u, _ in train], [y for _, y in train])
+    return Selection(best_cfg, model, start, best_mae, tuple(tried), start_tail, best_tail)

@@ -40,8 +40,9 @@ def test_structure_search_is_deterministic_and_never_worse():
 
 
 def test_the_search_keeps_what_lowers_the_filtered_errors_tail():
-    """The choice is judged on the 99.9th percentile of the eq. 8 filtered free-running error
-    (what thresholds are set on), not on the MAE, which is reported beside it."""
+    """The choice is judged on the 99th percentile of the eq. 8 filtered free-running error
+    (where thresholds are set), cross-validated, not on the MAE, which is reported beside it;
+    a move is kept only when it gains more than the score's noise (KEEP_MARGIN)."""
     sc = dataclasses.replace(load_scenario("healthy"), samples=2500)
     runs = [io_arrays(simulate(sc.with_seed(s)))[1:] for s in (41, 42, 43)]
     train, val = runs[:2], runs[2:]
@@ -50,12 +51,37 @@ def test_the_search_keeps_what_lowers_the_filtered_errors_tail():
     best = 3.0
     for c in sel.candidates:
         assert c.score == pytest.approx(float(np.sum(np.asarray(c.tail) / norm)), rel=1e-12)
-        assert c.kept == (c.score < best)
-        best = min(best, c.score) if c.kept else best
-    mae, tail = selection.free_run_errors(sel.model, val, 150, 0.9)
+        assert c.kept == (c.score < best - selection.KEEP_MARGIN)
+        best = c.score if c.kept else best
+    folds = ((train + val)[0::2], (train + val)[1::2])
+    mae, tail = selection.cross_validated_errors(sel.config, folds, 150, 0.9)
     assert (mae, tail) == (sel.mae, sel.tail)
     # the tail is after the detector's filter: another filter gives another tail
-    assert selection.free_run_errors(sel.model, val, 150, 0.5)[1] != tail
+    assert selection.cross_validated_errors(sel.config, folds, 150, 0.5)[1] != tail
+    # the model returned is the chosen structure fitted on the training runs
+    assert sel.model.config == sel.config
+    assert selection.free_run_errors(sel.model, val, 150, 0.9)[1] != tail
+
+
+def test_every_run_is_judged_by_a_model_that_did_not_learn_it():
+    """Two-fold cross-validation: each fold's runs are judged by the model of the other fold."""
+    from diagd.diagnosis.model import EngineModel
+
+    sc = dataclasses.replace(load_scenario("healthy"), samples=2500)
+    r = [io_arrays(simulate(sc.with_seed(s)))[1:] for s in (41, 42, 43, 44)]
+    a, b = [r[0], r[2]], [r[1], r[3]]
+
+    def fit(runs):
+        return EngineModel(DEFAULT_MODEL).fit([u for u, _ in runs], [y for _, y in runs])
+
+    ma, mb = fit(a), fit(b)
+    errs = [ma.scaling_.y(y) - ma.simulate(u, y[0]) for u, y in b]
+    errs += [mb.scaling_.y(y) - mb.simulate(u, y[0]) for u, y in a]
+    want = selection._errors(errs, 150, 0.9)
+    assert selection.cross_validated_errors(DEFAULT_MODEL, (a, b), 150, 0.9) == want
+    # judged in-sample instead, the same runs give another (smaller) error
+    own = [m.scaling_.y(y) - m.simulate(u, y[0]) for m, runs in ((ma, a), (mb, b)) for u, y in runs]
+    assert selection._errors(own, 150, 0.9) != want
 
 
 def test_coverage_gaps_name_the_missing_range():
