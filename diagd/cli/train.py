@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"structure: {describe_config(sel.config)}; validation MAE "
             + ", ".join(f"{a:.4f} -> {b:.4f}" for a, b in zip(sel.start_mae, sel.mae, strict=True))
-            + "; filtered error, 99.9th percentile (what the choice minimises) "
+            + "; filtered error, 99th percentile, two folds (what the choice minimises) "
             + ", ".join(
                 f"{a:.4f} -> {b:.4f}" for a, b in zip(sel.start_tail, sel.tail, strict=True)
             )
