@@ -194,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     if rep.selection is not None:
         sel = rep.selection
         print(
-            f"structure: {describe_config(sel.config)}; validation MAE "
+            f"structure: {describe_config(sel.config)}; cross-validated MAE "
             + ", ".join(f"{a:.4f} -> {b:.4f}" for a, b in zip(sel.start_mae, sel.mae, strict=True))
             + "; filtered error, 99th percentile, two folds (what the choice minimises) "
             + ", ".join(

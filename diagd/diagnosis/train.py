@@ -173,7 +173,7 @@ def train_diagnoser(
     notes = []
     if not v:
         h, v = _split_runs(h, 4000 / 6000)
-        notes.append("validation: last third of each healthy run")
+        notes.append("validation: last third of each healthy run (the MAE above)")
     cfg = model_config or (PAPER_MODEL if preset == "paper" else DEFAULT_MODEL)
     if preset != "paper" and sample_time_s != SAMPLE_TIME_S:
         k = sample_time_s / SAMPLE_TIME_S  # the settings' time constants, kept in seconds
