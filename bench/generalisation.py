@@ -96,6 +96,7 @@ def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED, en
     far_run_s = time.perf_counter() - t1
     valid = ~v.warming_up
     far = float(v.detected[valid].mean())
+    episodes = detection_episodes(v.detected & valid)
     delays = [e["delay_s"] for e in events if e["delay_s"] is not None]
     big_delays = [
         e["delay_s"] for e in events if e["delay_s"] is not None and e["magnitude"] >= 0.1 - 1e-9
@@ -138,6 +139,9 @@ def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED, en
         "far_20min": far,
         "far_false_alarms": int(v.detected[valid].sum()),
         "far_samples": int(valid.sum()),
+        # false alarms as `diagd train --false-alarms-per-hour` counts them: episodes
+        "far_episodes": episodes,
+        "far_episodes_per_h": episodes / (FAR_SAMPLES * 0.02 / 3600.0),
         "median_delay_s": float(np.median(delays)) if delays else None,
         "median_delay_ge_0.10_s": float(np.median(big_delays)) if big_delays else None,
         "missed_events": [
@@ -149,6 +153,15 @@ def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED, en
         "smallest_detected_magnitude": smallest,
         "timing_s": {"simulate": sim_s, "diagnose": diag_s, "far_run_diagnose": far_run_s},
     }
+
+
+def detection_episodes(detected: np.ndarray) -> int:
+    """Detection episodes in a boolean per-sample series: detections closer than the
+    calibration's EPISODE_GAP samples are one (diagd.diagnosis.calibrate)."""
+    from diagd.diagnosis.calibrate import EPISODE_GAP
+
+    idx = np.flatnonzero(detected)
+    return 0 if len(idx) == 0 else 1 + int((np.diff(idx) >= EPISODE_GAP).sum())
 
 
 def format_table(res: dict) -> str:
@@ -165,7 +178,7 @@ def format_table(res: dict) -> str:
         "|---|---|---|---|",
         f"| per-sample TDR, m >= 0.10 | >= {t['tdr']} | {res['tdr_ge_0.10']:.4f} | {ok(res['tdr_ge_0.10'], t['tdr'])} |",
         f"| isolation accuracy, m >= 0.10 | >= {t['isolation']} | {res['isolation_ge_0.10']:.4f} | {ok(res['isolation_ge_0.10'], t['isolation'])} |",
-        f"| FAR, 20 min fault-free | <= {t['far']} | {res['far_20min']:.5f} ({res['far_false_alarms']} samples) | {ok(res['far_20min'], t['far'], True)} |",
+        f"| FAR, 20 min fault-free | <= {t['far']} | {res['far_20min']:.5f} ({res['far_false_alarms']} samples, {res['far_episodes']} episodes) | {ok(res['far_20min'], t['far'], True)} |",
         f"| median detection delay (all events) | <= {t['median_delay_s']} s | {res['median_delay_s']:.2f} s | {ok(res['median_delay_s'], t['median_delay_s'], True)} |",
         f"| per-sample TDR, m < 0.10 | (report) | {res['tdr_lt_0.10']:.4f} | |",
         f"| isolation accuracy, m < 0.10 | (report) | {res['isolation_lt_0.10']:.4f} | |",
@@ -273,7 +286,8 @@ def _fault_tdr(res: dict, fault: str) -> float | None:
 
 ROW_HEADER = (
     "| engine | TDR m>=0.10 | isolation | per fault TDR (speed, MAP, MAT, injector, leak) "
-    "| FAR 20 min | median delay | 2 min healthy | validation MAE |\n|---|---|---|---|---|---|---|---|"
+    "| FAR 20 min (episodes) | median delay | 2 min healthy | validation MAE |\n"
+    "|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -282,7 +296,8 @@ def _row(r: dict) -> str:
     d = r["median_delay_s"]
     return (
         f"| {r['engine']} | {r['tdr_ge_0.10']:.3f} | {r['isolation_ge_0.10']:.3f} | {pf} "
-        f"| {r['far_20min']:.5f} | {'-' if d is None else f'{d:.2f} s'} | {r['two_minutes']} "
+        f"| {r['far_20min']:.5f} ({r['far_episodes']}) | {'-' if d is None else f'{d:.2f} s'} "
+        f"| {r['two_minutes']} "
         f"| {', '.join(f'{m:.4f}' for m in r['mae'])} |"
     )
 
