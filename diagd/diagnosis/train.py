@@ -216,8 +216,8 @@ def train_diagnoser(
             # The diagnoser's model learns from all the healthy driving, and the thresholds come
             # from that same model's free-running residuals over all of it (and the validation
             # runs, when given apart). Fold models were other k-means draws on half the data:
-            # their tails, not the running model's, set the thresholds, and the same engine's
-            # detection then spread 0.86-0.96 over draws of near-equal models (docs/method.md).
+            # their tails, not the running model's, set the thresholds, and Set A's detection
+            # spread 0.81-0.96 over three draws (docs/method.md).
             # A network has ~25 weights on ~30,000 samples, so its own residuals are not
             # optimistic: see :func:`own_residuals`.
             cfg_final = selection.config if selection is not None else cfg
@@ -309,9 +309,10 @@ def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[
 
     For the calibration these are the runs the model learnt from: its free-running error is
     not what the fit minimised (that is the one-step error), and a network's ~25 weights on
-    ~30,000 samples leave it no room to learn the noise. Measured on two engines x four
-    k-means draws (bench/generalisation.py --model-seed): the thresholds follow the model that
-    runs, and the false alarms on 20 unseen minutes stay <= 0.0003 per sample."""
+    ~30,000 samples leave it no room to learn the noise: tests/diagnosis/test_own_residuals.py
+    (in-sample against unseen 99th percentile 1.02 / 1.07 / 0.93 on Set A), and per-sample
+    false alarms <= 0.0008 on 20 unseen minutes for five engines x three k-means draws
+    (``bench/generalisation.py --engine all --model-seed 0``, 1, 2)."""
     return [eq8_filter(free_run_residuals(model, u, y), filter_x)[warm:] for _, u, y in runs]
 
 
