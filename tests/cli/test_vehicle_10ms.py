@@ -75,8 +75,8 @@ def vehicle(tmp_path_factory):
 def test_a_10_ms_vehicle_trains_and_scores_like_the_20_ms_one(vehicle, capsys):
     meta = json.loads((vehicle / "veh.json").read_text())
     cal = meta["info"]["calibration"]
-    # five 2-minute logs, each judged by a model that did not see it (less the warm-ups): not
-    # the 20 minutes that 20 ms samples would make of them
+    # five 2-minute logs (less the warm-ups) of the running model's residuals: not the 20
+    # minutes that 20 ms samples would make of them
     assert 0.15 < cal["healthy_hours"] < 0.17, cal
     capsys.readouterr()
     rc = main(["evaluate", str(vehicle / "g.log"), "--truth", str(vehicle / "g.csv"),
