@@ -526,3 +526,9 @@ class FreeRunner:
             out[k] = y
             src[:n_c] = y
             src[n_c:] = zy
+
+
+def free_run_residuals(model: EngineModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Unfiltered scaled residuals (N, 3) of ``model`` run free on physical inputs u (N, 2)
+    against outputs y (N, 3), started from y[0]."""
+    return model.scaling_.y(y) - model.simulate(u, y[0])

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from diagd.diagnosis.detect import eq8_filter
-from diagd.diagnosis.model import EngineModel, ModelConfig
+from diagd.diagnosis.model import EngineModel, ModelConfig, free_run_residuals
 
 U_LAG_CHOICES: tuple[tuple[int, ...], ...] = (
     (0, 1), (1,), (0, 1, 2), (1, 2), (0,), (0, 1, 2, 3), (1, 2, 3), (0, 2),
@@ -79,9 +79,7 @@ def free_run_errors(
 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """(MAE, tail) per channel (scaled) of the free-running error over held-out runs (u, y):
     the tail is the TAIL_QUANTILE of its absolute value after the eq. 8 filter (filter_x)."""
-    return _errors(
-        [model.scaling_.y(y) - model.simulate(u, y[0]) for u, y in runs], warmup, filter_x
-    )
+    return _errors([free_run_residuals(model, u, y) for u, y in runs], warmup, filter_x)
 
 
 def _errors(errs: list[np.ndarray], warmup: int, filter_x: float):
@@ -148,7 +146,7 @@ def cross_validated_errors(
     errs = []
     for fit_on, judge in ((folds[0], folds[1]), (folds[1], folds[0])):
         m = EngineModel(cfg).fit([u for u, _ in fit_on], [y for _, y in fit_on])
-        errs += [m.scaling_.y(y) - m.simulate(u, y[0]) for u, y in judge]
+        errs += [free_run_residuals(m, u, y) for u, y in judge]
     return _errors(errs, warmup, filter_x)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from diagd.diagnosis.calibrate import CalibrationError, calibrate_thresholds
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import PAPER_DETECTOR, eq8_filter, thresholds_from_validation
-from diagd.diagnosis.model import EngineModel, ModelConfig
+from diagd.diagnosis.model import EngineModel, ModelConfig, free_run_residuals
 from diagd.diagnosis.pipeline import Diagnoser, io_arrays
 from diagd.diagnosis.selection import select_structure
 from diagd.schema import NO_FAULT, SAMPLE_TIME_S
@@ -103,11 +103,6 @@ def _split_runs(runs, frac: float):
         tr.append((t[:n], u[:n], y[:n]))
         va.append((t[n:], u[n:], y[n:]))
     return tr, va
-
-
-def free_run_residuals(model: EngineModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Unfiltered scaled residuals (N, 3) of the free-running model started at sample 0."""
-    return model.scaling_.y(y) - model.simulate(u, y[0])
 
 
 def stretched_lags(cfg: ModelConfig, k: float) -> ModelConfig:
