@@ -270,9 +270,12 @@ class _Segment:
                     self.lost = True
             if self.lost and m:
                 restarts.append(0)
-        for j in range(m):
-            lo, hi = int(f[j]) + 1, (int(f[j + 1]) + 1 if j + 1 < m else n)
-            if lo < hi and runmax[hi - 1] - ts[j] > timeout:
+        if m:  # per sample j, its frames after it up to the next sample's (vectorised: rare)
+            lo_a = f + 1
+            hi_a = np.append(f[1:] + 1, n)
+            gap = (lo_a < hi_a) & (runmax[np.maximum(hi_a, 1) - 1] - ts > timeout)
+            for j in np.flatnonzero(gap).tolist():
+                lo, hi = int(lo_a[j]), int(hi_a[j])
                 lost_at.append(lo + int(np.argmax(t[lo:hi] - ts[j] > timeout)))
                 if j + 1 < m:
                     restarts.append(j + 1)
@@ -324,12 +327,11 @@ class _Segment:
 def _counter(base: FrameCounts, outcome, f, counter_jump, frame_id, t):
     """counts_before(i): the decoder's counters before frame i of a round, as streaming has them."""
     drop_codes = [OUTCOMES.index(r) for r in DROP_REASONS]
-    is_drop = np.isin(outcome, drop_codes)
-    cum_drop = np.concatenate(([0], np.cumsum(is_drop)))
+    drop_pos = np.flatnonzero(np.isin(outcome, drop_codes))
     reason_pos = {r: np.flatnonzero(outcome == OUTCOMES.index(r)) for r in DROP_REASONS}
     jump_frames = f[np.flatnonzero(counter_jump)]
 
-    def counts_before(i: int) -> FrameCounts:
+    def counts_before(i: int) -> FrameCounts:  # one a tick: searches, no pass over the round
         by_reason = dict(base.by_reason)
         for r, pos in reason_pos.items():
             by_reason[r] = by_reason.get(r, 0) + int(np.searchsorted(pos, i))
@@ -337,13 +339,12 @@ def _counter(base: FrameCounts, outcome, f, counter_jump, frame_id, t):
             np.searchsorted(jump_frames, i)
         )
         done = int(np.searchsorted(f, i))  # samples completed by frames before i
+        drops = int(np.searchsorted(drop_pos, i))  # dropped frames before i
         last = base.last
-        if cum_drop[i]:
-            k = int(np.flatnonzero(is_drop[:i])[-1])
+        if drops:
+            k = int(drop_pos[drops - 1])
             last = f"{OUTCOMES[outcome[k]]}: frame 0x{int(frame_id[k]):03X} at {t[k]:.6f} s"
-        return FrameCounts(
-            base.accepted + 2 * done, base.rejected + int(cum_drop[i]), by_reason, last
-        )
+        return FrameCounts(base.accepted + 2 * done, base.rejected + drops, by_reason, last)
 
     return counts_before
 
@@ -363,18 +364,21 @@ def _samples_and_ticks(
     ti = 0
     # The trace is written in bulk; the session sees every sample, but a sample without a
     # detection while nothing is open (DTCs settled, no detection/isolation edge pending) only
-    # counts (DiagSession.quiet), which is most of a healthy log.
+    # counts (DiagSession.quiet), which is most of a healthy log. Nothing but a sample that
+    # goes through on_sample or a tick changes ``quiet`` (or the second-sender watch), so a
+    # stretch of undetected samples up to the next tick is counted at once, as one by one.
     saved_on_verdict, session.on_verdict = session.on_verdict, None
-    detected = verdicts.detected.tolist()
+    detected_idx = np.flatnonzero(verdicts.detected)  # where a stretch must stop
+    held_before = np.concatenate(([0], np.cumsum(suspect, dtype=np.int64)))
     ts_l = ts.tolist()
-    sus_l = suspect.tolist()
     f_l = f.tolist()
     n_ticks = len(ticks)
     next_tick = ticks[0] if n_ticks else n
+    stop_tick = int(np.searchsorted(f, next_tick, side="left"))  # the first sample at a tick
     last_quiet = -1
     j = 0
     try:
-        for j in range(m):
+        while j < m:
             fj = f_l[j]
             if fj >= next_tick:
                 if last_quiet >= 0:  # the DTC memory's latest sample, for a freeze frame now
@@ -385,21 +389,29 @@ def _samples_and_ticks(
                     session.tick(float(t[k]), counts_before(k))
                     ti += 1
                 next_tick = ticks[ti] if ti < n_ticks else n
-            if not detected[j] and session.quiet:
-                session.count_quiet_sample(ts_l[j])
-                if sus_l[j] or session.senders.on:  # held, as on_sample counts it
-                    session.stats.held += 1
-                last_quiet = j
-            else:
-                last_quiet = -1
-                s = samples.sample(j)
-                v = verdicts.verdict(j)
-                session.on_sample(s, v, suspect=bool(suspect[j]))
-                if saved_on_verdict is not None:
-                    saved_on_verdict(s, v)
+                stop_tick = int(np.searchsorted(f, next_tick, side="left"))
+            d = int(np.searchsorted(detected_idx, j))
+            stop = min(stop_tick, int(detected_idx[d]) if d < len(detected_idx) else m)
+            if stop > j and session.quiet:  # samples j..stop-1: undetected, no tick between
+                stats = session.stats
+                held = stop - j if session.senders.on else int(held_before[stop] - held_before[j])
+                session.count_quiet_sample(ts_l[stop - 1])  # the last one's times
+                stats.samples += stop - j - 1
+                stats.held += held  # held, as on_sample counts it
+                last_quiet = stop - 1
+                if progress is not None and (j - 1) >> 10 != (stop - 1) >> 10:
+                    progress.update(stop - 1)
+                j = stop
+                continue
+            last_quiet = -1
+            s = samples.sample(j)
+            v = verdicts.verdict(j)
+            session.on_sample(s, v, suspect=bool(suspect[j]))
+            if saved_on_verdict is not None:
+                saved_on_verdict(s, v)
             if progress is not None and not j & 1023:
                 progress.update(j)
-        j = m
+            j += 1
     except KeyboardInterrupt:
         if trace is not None:  # every sample the DTC memory has seen, and no more
             trace.write_arrays(ts, verdicts, stop=j)
