@@ -1,13 +1,20 @@
-"""A healthy drive up a mountain: what the shipped model makes of it. `python bench/ambient.py`
+"""A healthy drive up a mountain, with and without ambient compensation: `python bench/ambient.py`
 
-A measurement for docs/method.md ("Considered, not built"): 20 minutes of fault-free driving
-(seed 77) while the ambient pressure falls linearly from 101.3 kPa to ``--end`` kPa (84.5: about
-1,500 m), run through the shipped model as it is, and with the measured manifold pressure
-divided by the ambient ratio (what a known ambient pressure could correct without a model of
-the engine's own response). Printed per quarter of the drive: the share of samples detected,
-the mean filtered residual per channel; the DTCs the drive confirms; and, over the last
-quarter, how much slower the engine runs than on the same drive at sea level and how much of
-that the model predicts. ``--model`` scores another model file.
+Healthy driving (seeds 77, 78; 20 minutes each) while the ambient pressure falls linearly from
+101.3 kPa to ``--end`` kPa (84.5: about 1,500 m), and 20 minutes held at ``--end`` (seed 79),
+diagnosed by
+
+* the shipped model, as it is (it holds for its training altitude only);
+* a model trained as ``diagd train --ambient-kpa 101.3`` would on the shipped model's training
+  data (``diagd.build_default_model``: sea level only): the speed channel reads the fuel, not
+  the throttle, and the manifold pressure is referred to 101.3 kPa; given the run's ambient
+  per sample ("known") and not given ("not known");
+* with ``--model PATH`` another model file instead of the shipped one.
+
+Printed per run: the DTCs confirmed, the share of samples detected per quarter of the drive,
+and over the last quarter the mean filtered residual per channel. The compensated model's
+score at sea level (the generalisation scenarios, ``bench/generalisation.py``) is printed with
+``--sea-level``. Thresholds are the quantile rule of the default preset in both models.
 """
 
 from __future__ import annotations
@@ -15,51 +22,78 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from diagd.diagnosis.pipeline import Diagnoser
-from diagd.dtc.manager import DtcManager
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from diagd.diagnosis.pipeline import Diagnoser  # noqa: E402
+from diagd.dtc.manager import DtcManager  # noqa: E402
+
+
+def compensated_model():
+    """The shipped model's training data, trained with the ambient known (101.3 kPa)."""
+    from diagd import build_default_model as b
+    from diagd.diagnosis.train import train_diagnoser
+    from virtual_ecu.scenario import load_scenario
+    from virtual_ecu.simulate import simulate
+
+    h = load_scenario("healthy")
+    healthy = [simulate(dataclasses.replace(h, seed=s)) for s in b.HEALTHY_SEEDS]
+    validation = [simulate(dataclasses.replace(h, seed=s)) for s in b.VALIDATION_SEEDS]
+    faults = [simulate(sc) for sc in b.fault_training_scenarios()]
+    diag, _ = train_diagnoser(
+        healthy, [(r, r.fault) for r in faults], validation=validation, ambient_kpa=101.3
+    )
+    return diag
+
+
+def drive(diag: Diagnoser, run, label: str) -> None:
+    v = diag.run(run)
+    dtc = DtcManager()
+    for k in range(len(run)):
+        dtc.update(v.verdict(k))
+    confirmed = sorted(x.code for x in dtc.records() if x.status & 0x08)
+    det = v.detected & ~v.warming_up
+    q = len(run) // 4
+    shares = ", ".join(f"{det[i * q : (i + 1) * q].mean():.4f}" for i in range(4))
+    res = ", ".join(f"{x:+.4f}" for x in np.nanmean(v.residuals[3 * q :], axis=0))
+    print(f"  {label:<28} DTCs {confirmed or 'none'}; detected by quarter {shares}; "
+          f"last quarter's mean residual speed/pressure/temperature {res}")  # fmt: skip
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--end", type=float, default=84.5, help="ambient at the end, kPa")
     ap.add_argument("--model", help="model file (default: the shipped model)")
+    ap.add_argument(
+        "--sea-level", action="store_true", help="also score the compensated model at sea level"
+    )
     args = ap.parse_args(argv)
     from virtual_ecu.scenario import load_scenario
     from virtual_ecu.simulate import simulate
 
-    sc = dataclasses.replace(
-        load_scenario("healthy"), seed=77, samples=60000, ambient_kpa=(101.3, args.end)
-    )
-    r = simulate(sc)
-    sea = simulate(dataclasses.replace(sc, ambient_kpa=None))
-    ratio = r.ambient_kpa / 101.3
-    diag = Diagnoser.from_file(args.model)
-    for name, run in (("as measured", r), ("MAP / ambient ratio", dataclasses.replace(r, map_kpa=r.map_kpa / ratio))):  # fmt: skip
-        v = diag.run(run)
-        dtc = DtcManager()
-        for k in range(len(r)):
-            dtc.update(v.verdict(k))
-        confirmed = sorted(x.code for x in dtc.records() if x.status & 0x08)
-        det = v.detected & ~v.warming_up
-        print(f"{name}: DTCs confirmed {confirmed or 'none'}")
-        for q in range(4):
-            a, b = q * len(r) // 4, (q + 1) * len(r) // 4
-            res = np.nanmean(v.residuals[a:b], axis=0)
-            print(
-                f"  quarter {q + 1} (ambient {r.ambient_kpa[a]:.1f}-{r.ambient_kpa[b - 1]:.1f} kPa): "
-                f"detected {det[a:b].mean():.3f}, mean residual speed/pressure/temperature "
-                + ", ".join(f"{x:+.4f}" for x in res)
-            )
-    last = slice(3 * len(r) // 4, len(r))
-    span = diag.model.scaling_.y_span[0]
-    drop = float(np.mean(r.speed_rpm[last] - sea.speed_rpm[last]))
-    pred = float(np.mean(diag.run(r).predicted[last, 0] - diag.run(sea).predicted[last, 0]))
-    print(
-        f"last quarter: the engine {drop:+.0f} rpm against sea level, the model {pred * span:+.0f} rpm"
-    )
+    h = load_scenario("healthy")
+    runs = [
+        (f"climb 101.3 -> {args.end:g} kPa, seed {s}",
+         simulate(dataclasses.replace(h, seed=s, samples=60000, ambient_kpa=(101.3, args.end))))
+        for s in (77, 78)
+    ] + [(f"held at {args.end:g} kPa, seed 79",
+          simulate(dataclasses.replace(h, seed=79, samples=60000,
+                                       ambient_kpa=(args.end, args.end))))]  # fmt: skip
+    shipped = Diagnoser.from_file(args.model)
+    comp = compensated_model()
+    for name, run in runs:
+        print(name)
+        drive(shipped, run, "shipped model")
+        drive(comp, run, "compensated, ambient known")
+        drive(comp, dataclasses.replace(run, ambient_kpa=None), "compensated, not known")
+    if args.sea_level:
+        from generalisation import evaluate, format_table
+
+        print("the compensated model at sea level (bench/generalisation.py's scenarios):")
+        print(format_table(evaluate(comp)))
     return 0
 
 

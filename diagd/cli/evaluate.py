@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagd.cli.options import DBC_HELP, HelpFormatter, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, add_ambient, exit_codes
 from diagd.errors import DiagdError
 from diagd.schema import (
     CHANNELS,
@@ -161,6 +161,26 @@ def load_log(paths, dbc=None, signals=None):
     return arrays, stats
 
 
+def use_ambient(diag, ambient_kpa: float | None) -> str | None:
+    """Give ``diag`` the run's ambient pressure (kPa, or None); returns a note for stderr when
+    the pairing of model and option deserves one, else None."""
+    comp = diag.ambient
+    if comp is None:
+        if ambient_kpa is None:
+            return None
+        return (
+            f"--ambient-kpa {ambient_kpa:g} ignored: the model was not trained for other "
+            "altitudes (diagd train --ambient-kpa) and holds at its training altitude only"
+        )
+    diag.set_ambient(ambient_kpa)
+    if ambient_kpa is None:
+        return (
+            f"the model refers the manifold pressure to the ambient; none given "
+            f"(--ambient-kpa): the run is taken at the training ambient, {comp.ref_kpa:.1f} kPa"
+        )
+    return None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
@@ -182,6 +202,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, help="model file (default: the shipped model)")
     p.add_argument("--dbc", type=Path, help=DBC_HELP)
     p.add_argument("--json", action="store_true", help="print the scores as JSON")
+    add_ambient(p)
     p.set_defaults(func=run)
 
 
@@ -209,6 +230,9 @@ def run(args: argparse.Namespace) -> int:
     except (ModelFileError, LogError, DbcError, SignalMapError, TruthError) as exc:
         print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
+    note = use_ambient(diag, args.ambient_kpa)
+    if note:
+        print(f"diagd: note: {note}", file=sys.stderr)
     verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))
     # Delays in engine time (sample numbers), right also for a log recorded faster than real time.
     engine_t = sample_numbers(arrays.time_s, arrays.counter, st) * st

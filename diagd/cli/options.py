@@ -131,3 +131,42 @@ def speed(text: str) -> float | None:
     if not v > 0:
         raise argparse.ArgumentTypeError(f"--speed must be > 0, not {text!r}")
     return v
+
+
+# kept here, not imported from diagd.diagnosis.ambient, so that --help imports no numerics
+_AMBIENT_KPA = (50.0, 110.0)
+
+
+def _ambient_kpa(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a pressure in kPa: {text!r}") from None
+    lo, hi = _AMBIENT_KPA
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(
+            f"an ambient pressure is {lo:g} to {hi:g} kPa (sea level 101.3, 1,500 m about 84.5), "
+            f"not {text!r}"
+        )
+    return v
+
+
+def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> None:
+    """``--ambient-kpa KPA``: the ambient (barometric) pressure the log(s) were driven at."""
+    if training:
+        what = (
+            "ambient (barometric) pressure the healthy logs were driven at, kPa: the model is "
+            "then trained to hold at other altitudes (speed reads the fuel, not the throttle; "
+            "the manifold pressure is referred to this ambient), at some cost in sensitivity "
+            "at this one (docs/method.md, ambient pressure); default: not known, the model "
+            "holds for the training altitude only"
+        )
+    else:
+        what = (
+            "ambient (barometric) pressure during the run, kPa, for a model trained with "
+            "--ambient-kpa (its manifold pressure is referred to the training ambient); "
+            "default: the training ambient (sea level 101.3, 1,500 m about 84.5)"
+        )
+    parser.add_argument(
+        "--ambient-kpa", type=_ambient_kpa, metavar="KPA", dest="ambient_kpa", help=what
+    )

@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from diagd.cli.options import HelpFormatter, exit_codes
+from diagd.cli.options import HelpFormatter, add_ambient, exit_codes
 
 DEFAULT_BUDGET = 40  # = diagd.diagnosis.selection.DEFAULT_BUDGET (tests/cli/test_train_search.py)
 
@@ -87,6 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="thresholds calibrated on the healthy data (peaks over threshold, GPD tail) "
         "for R false-alarm episodes per hour of fault-free driving",
     )
+    add_ambient(p, training=True)
     p.add_argument(
         "--force",
         action="store_true",
@@ -107,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         load_log,
         read_truth,
     )
+    from diagd.diagnosis.ambient import AmbientError
     from diagd.diagnosis.calibrate import CalibrationError
     from diagd.diagnosis.train import coverage_gaps, describe_config, train_diagnoser
     from diagd.schema import NO_FAULT
@@ -162,6 +164,7 @@ def run(args: argparse.Namespace) -> int:
             false_alarms_per_hour=args.false_alarms_per_hour if args.preset != "paper" else None,
             force=args.force,
             sample_time_s=smap.sample_time_s,
+            ambient_kpa=args.ambient_kpa,
         )
         if args.signals:  # without: engine.dbc's map (null), so the shipped model rebuilds as is
             diag.signals = smap.to_dict()
@@ -175,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
             diag.meta["detectability"] = report
         out = diag.save(args.out, dbc_path=args.dbc)
         bar.close()
-    except (LogError, DbcError, SignalMapError, TruthError, CalibrationError) as exc:
+    except (LogError, DbcError, SignalMapError, TruthError, CalibrationError, AmbientError) as exc:
         bar.close()
         print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
@@ -190,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in rep.notes:
         print(f"note: {note}")
-    print(f"note: {ambient_note(smap)}")
+    print(f"note: {ambient_note(smap, diag.ambient)}")
     if rep.selection is not None:
         sel = rep.selection
         print(
@@ -227,20 +230,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def ambient_note(smap) -> str:
+def ambient_note(smap, ambient=None) -> str:
     """What the model knows of the ambient: a drive at another altitude moves the manifold
     pressure like a sensor fault (measured: a climb from 101.3 to 84.5 kPa over 20 minutes set a
     false P2279 at about 97 kPa, 400 m, with the model of `diagd train`)."""
-    if "ambient_kpa" not in smap.roles:
+    if ambient is not None:
         return (
-            "ambient pressure not known (no [inputs] ambient_kpa in the signal map): the model "
-            "holds for the altitude it was trained at; about 400 m higher or lower moves the "
-            "manifold pressure like a fault (docs/vehicles.md, ambient)"
+            f"trained for other altitudes: the manifold pressure is referred to "
+            f"{ambient.ref_kpa:.1f} kPa; give the run's ambient pressure with --ambient-kpa "
+            "(diagd evaluate, replay and the daemon); driving outside the healthy logs' fuel "
+            "range still raises false alarms (docs/method.md, ambient pressure)"
         )
-    ref = smap.roles["ambient_kpa"]
+    if "ambient_kpa" not in smap.roles:
+        where = "no [inputs] ambient_kpa in the signal map, no --ambient-kpa"
+    else:
+        ref = smap.roles["ambient_kpa"]
+        where = f"{ref.message}.{ref.signal} is read and checked, not yet used; no --ambient-kpa"
     return (
-        f"ambient pressure {ref.message}.{ref.signal} is read and checked but not yet "
-        "compensated: the model holds for the altitude it was trained at"
+        f"ambient pressure not known ({where}): the model holds for the altitude it was "
+        "trained at; about 400 m higher or lower moves the manifold pressure like a fault "
+        "(train with --ambient-kpa for other altitudes; docs/method.md, ambient pressure)"
     )
 
 

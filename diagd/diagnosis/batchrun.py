@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diagd.diagnosis import kernels
+from diagd.diagnosis.ambient import referred_map_kpa
 from diagd.diagnosis.classify import isolate
 from diagd.diagnosis.detect import alarms, combined_residual, eq8_filter
 from diagd.diagnosis.gaps import _counter_array, batch_gaps, missing_before
@@ -61,6 +62,8 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     """``Diagnoser.run`` of ``d`` (see there); returns (VerdictArrays fields as a dict, the
     online state after the last sample)."""
     t, u, y = io_arrays(arrays)
+    if d.ambient is not None:
+        y[:, 1] = referred_map_kpa(d.ambient, arrays, y[:, 1], d.ambient_kpa)
     cnt = _counter_array(arrays, len(t))
     n = len(t)
     sc = d.model.scaling_

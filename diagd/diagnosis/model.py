@@ -94,6 +94,8 @@ class ModelConfig:
     u_lags / y_lags: per channel (CHANNELS order), the lags of the inputs (0 = current sample)
     and of all three own outputs (>= 1) in that channel's regressor. ``shared`` = one network
     with three outputs over a common regressor (the paper), else one network per channel.
+    u_inputs / y_channels: per channel, which of INPUTS and which of CHANNELS (indices) its
+    regressor holds; None = all of them.
     """
 
     form: str = "incremental"
@@ -111,11 +113,20 @@ class ModelConfig:
     w0: float = 1e-6
     seed: int = 0
     extra: dict = field(default_factory=dict)
+    u_inputs: tuple[tuple[int, ...], ...] | None = None
+    y_channels: tuple[tuple[int, ...], ...] | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["u_lags"] = [list(v) for v in self.u_lags]
         d["y_lags"] = [list(v) for v in self.y_lags]
+        # Left out when every channel reads every input, so files written before it existed
+        # (the shipped default among them) rebuild byte for byte.
+        for key in ("u_inputs", "y_channels"):
+            if d[key] is None:
+                del d[key]
+            else:
+                d[key] = [list(v) for v in d[key]]
         return d
 
     @classmethod
@@ -123,6 +134,9 @@ class ModelConfig:
         d = dict(d)
         d["u_lags"] = tuple(tuple(int(x) for x in v) for v in d["u_lags"])
         d["y_lags"] = tuple(tuple(int(x) for x in v) for v in d["y_lags"])
+        for key in ("u_inputs", "y_channels"):
+            if d.get(key) is not None:
+                d[key] = tuple(tuple(int(x) for x in v) for v in d[key])
         return cls(**d)
 
 
@@ -140,15 +154,23 @@ def regressor_layout(cfg: ModelConfig):
     ly = max(used_y)
     terms = [("u", j, lag) for j in range(len(INPUTS)) for lag in range(0, lu + 1)]
     terms += [("y", i, lag) for i in range(len(CHANNELS)) for lag in range(1, ly + 1)]
-    cols = []
-    for c in range(len(CHANNELS)):
-        cols.append(
-            [
-                n
-                for n, (kind, _, lag) in enumerate(terms)
-                if (kind == "u" and lag in cfg.u_lags[c]) or (kind == "y" and lag in cfg.y_lags[c])
-            ]
-        )
+    reads = {"u": cfg.u_inputs, "y": cfg.y_channels}
+    for kind, n_sig in (("u", len(INPUTS)), ("y", len(CHANNELS))):
+        every = tuple(range(n_sig))
+        reads[kind] = reads[kind] or (every,) * len(CHANNELS)
+        if len(reads[kind]) != len(CHANNELS) or any(j not in every for r in reads[kind] for j in r):
+            raise ValueError(
+                f"{kind} signal indices: one tuple per channel, each in 0..{n_sig - 1}"
+            )
+    lags = {"u": cfg.u_lags, "y": cfg.y_lags}
+    cols = [
+        [
+            n
+            for n, (kind, j, lag) in enumerate(terms)
+            if lag in lags[kind][c] and j in reads[kind][c]
+        ]
+        for c in range(len(CHANNELS))
+    ]
     if cfg.shared and len({tuple(c) for c in cols}) != 1:
         raise ValueError("a shared network needs the same lags for every channel")
     return terms, cols, lu, ly

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from diagd.diagnosis import batchrun, kernels, modelfile, stepkernel
+from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE, AmbientCompensation
 from diagd.diagnosis.batchrun import io_arrays  # noqa: F401  (its old home: train, tests)
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import (
@@ -105,6 +106,10 @@ class Diagnoser:
     warmup_samples : samples after a (re)start flagged ``warming_up``.
     preset, meta, signals : recorded in model files (signals: the signal map, plain data).
     sample_time_s : the model's step, s (``meta["sample_time_s"]`` if given, else 0.02 s).
+    ambient : ``AmbientCompensation`` of a model trained to hold at other altitudes, or None
+        (the model holds at its training altitude only). ``set_ambient`` gives it the
+        run's ambient pressure; a run's own ``ambient_kpa`` array (``run``) or a sample's
+        ``ambient_kpa`` attribute (``step``) comes first where it is a finite number.
     max_gap_samples : up to this many missing samples are bridged; more restart the model.
     gap_step_tol, gap_hold_base, gap_hold_per : after a bridged gap of m samples across which an
         input moved by more than gap_step_tol (scaled), the filters hold for the next
@@ -130,6 +135,7 @@ class Diagnoser:
         meta: dict | None = None,
         signals: dict | None = None,
         sample_time_s: float | None = None,
+        ambient: AmbientCompensation | None = None,
         max_gap_samples: int = MAX_GAP_SAMPLES,
         gap_step_tol: float = 0.05,
         gap_hold_base: int = 3,
@@ -147,6 +153,9 @@ class Diagnoser:
         self.sample_time_s = float(st if st is not None else SAMPLE_TIME_S)
         if not (math.isfinite(self.sample_time_s) and self.sample_time_s > 0.0):
             raise ValueError(f"sample_time_s must be a positive number, got {st!r}")
+        self.ambient = ambient
+        self.ambient_kpa: float | None = None  # the run's ambient (set_ambient)
+        self._map_gain: float | None = None  # ref / ambient_kpa, when both are known
         self.max_gap_samples = int(max_gap_samples)
         self.gap_step_tol = float(gap_step_tol)
         self.gap_hold_base = int(gap_hold_base)
@@ -195,6 +204,34 @@ class Diagnoser:
             self.set_online_state(st)
         return self._cstep is not None
 
+    # -- ambient --------------------------------------------------------------------------------
+    def set_ambient(self, ambient_kpa: float | None) -> None:
+        """The run's ambient pressure, kPa (a fixed value per run; None: not known).
+
+        Used only by a model with ``ambient`` compensation; a sample's own ambient comes first.
+        Raises ValueError outside ``diagd.diagnosis.ambient.AMBIENT_KPA_RANGE``."""
+        if ambient_kpa is None:
+            self.ambient_kpa = self._map_gain = None
+            return
+        lo, hi = AMBIENT_KPA_RANGE
+        a = float(ambient_kpa)
+        if not lo <= a <= hi:
+            raise ValueError(f"ambient pressure must be {lo:g} to {hi:g} kPa, got {ambient_kpa!r}")
+        self.ambient_kpa = a
+        self._map_gain = None if self.ambient is None else self.ambient.gain(a)
+
+    def _map(self, sample) -> float:
+        """The sample's manifold pressure, kPa, referred to the training ambient if known."""
+        comp = self.ambient
+        if comp is None:
+            return sample.map_kpa
+        a = getattr(sample, "ambient_kpa", None)
+        g = comp.gain(a) if a is not None and math.isfinite(a) else self._map_gain
+        if g is None:
+            return sample.map_kpa
+        p0 = comp.map_zero_kpa
+        return p0 + (sample.map_kpa - p0) * g
+
     # -- online ---------------------------------------------------------------------------------
     def set_detector(self, detector: DetectorConfig) -> None:
         """Use other thresholds / filter constant from now on (a calibration written over UDS).
@@ -226,7 +263,7 @@ class Diagnoser:
         us = ((s.throttle_deg - ul[0]) * ui[0], (s.fuel_gps - ul[1]) * ui[1])
         ys = (
             (s.speed_rpm - yl[0]) * yi[0],
-            (s.map_kpa - yl[1]) * yi[1],
+            ((s.map_kpa if self.ambient is None else self._map(s)) - yl[1]) * yi[1],
             (s.mat_degc - yl[2]) * yi[2],
         )
         return us, ys
@@ -366,13 +403,15 @@ class Diagnoser:
         assert cs is not None
         s = sample
         try:
+            m = s.map_kpa if self.ambient is None else self._map(s)
             r = cs.fn(cs.fb, cs.ib, s.time_s, c, s.throttle_deg, s.fuel_gps, s.speed_rpm,
-                      s.map_kpa, s.mat_degc)  # fmt: skip
+                      m, s.mat_degc)  # fmt: skip
         except TypeError:  # not plain numbers: as the numpy path's arithmetic takes them
             try:
                 t = float(s.time_s)
                 p = [float(v - 0.0) for v in (s.throttle_deg, s.fuel_gps, s.speed_rpm)]
-                p += [float(s.map_kpa - 0.0), float(s.mat_degc - 0.0)]
+                m = s.map_kpa if self.ambient is None else self._map(s)
+                p += [float(m - 0.0), float(s.mat_degc - 0.0)]
             except (TypeError, ValueError):
                 return self._skipped(k, getattr(s, "time_s", math.nan))
             r = cs.fn(cs.fb, cs.ib, t, c, *p)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from diagd.diagnosis.ambient import AmbientCompensation, referred_map_kpa, zero_flow_pressure
 from diagd.diagnosis.calibrate import CalibrationError, calibrate_thresholds
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import PAPER_DETECTOR, eq8_filter, thresholds_from_validation
@@ -62,6 +63,17 @@ DEFAULT_MODEL = ModelConfig(
     solver="batch",
     mu=1.0,
     delta=1e8,
+)
+
+# The default with the speed channel reading only the fuel and its own past: the structure that
+# holds at another altitude once the manifold pressure is referred to the training ambient
+# (diagd.diagnosis.ambient). The throttle's air flow falls with the ambient, so a speed model
+# that reads the throttle (or the pressure, referred) expects sea-level torque at altitude.
+# It costs accuracy at the training altitude, so it is used only when the ambient is known.
+AMBIENT_MODEL = replace(
+    DEFAULT_MODEL,
+    u_inputs=((1,), (0, 1), (0, 1)),
+    y_channels=((0,), (0, 1, 2), (0, 1, 2)),
 )
 
 
@@ -139,6 +151,7 @@ def train_diagnoser(
     false_alarms_per_hour: float | None = None,
     force: bool = False,
     sample_time_s: float = SAMPLE_TIME_S,
+    ambient_kpa: float | None = None,
 ) -> tuple[Diagnoser, TrainReport]:
     """Train a Diagnoser.
 
@@ -155,21 +168,38 @@ def train_diagnoser(
     (x ** (sample_time_s / 0.02)) and the warm-up its 3 s, and the default structure's lags
     reach as far back in time (:func:`stretched_lags`). The paper preset stays per sample.
 
+    ambient_kpa: the healthy driving's ambient pressure, kPa, when known (a run's own
+    ``ambient_kpa`` array, where finite, comes first): the model is then trained to hold at
+    other altitudes (``AMBIENT_MODEL`` as the structure unless ``model_config`` is given, the
+    manifold pressure referred to this ambient, ``diagd.diagnosis.ambient``); None: the model
+    holds at the training altitude only. Not for the paper preset.
+
     :raises CalibrationError: too little healthy data for the calibration, unless ``force``.
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(PRESETS)}")
     t0 = time.perf_counter()
     s = settings or DefaultSettings()
-    h = [io_arrays(a) for a in healthy]
-    if not h:
+    if not healthy:
         raise ValueError("need at least one healthy run")
-    v = [io_arrays(a) for a in validation]
     notes = []
+    ambient = None
+    if ambient_kpa is not None:
+        if preset == "paper":
+            raise ValueError("the paper preset has no ambient compensation")
+        ambient = ambient_compensation(healthy, ambient_kpa)
+        notes.append(
+            f"ambient: manifold pressure referred to {ambient.ref_kpa:.1f} kPa "
+            f"(zero-flow pressure {ambient.map_zero_kpa:.1f} kPa); speed reads the fuel only"
+        )
+    io = _io_arrays_at(ambient, ambient_kpa)
+    h = [io(a) for a in healthy]
+    v = [io(a) for a in validation]
     if not v:
         h, v = _split_runs(h, 4000 / 6000)
         notes.append("validation: last third of each healthy run (the MAE above)")
-    cfg = model_config or (PAPER_MODEL if preset == "paper" else DEFAULT_MODEL)
+    base = AMBIENT_MODEL if ambient is not None else DEFAULT_MODEL
+    cfg = model_config or (PAPER_MODEL if preset == "paper" else base)
     if preset != "paper" and sample_time_s != SAMPLE_TIME_S:
         k = sample_time_s / SAMPLE_TIME_S  # the settings' time constants, kept in seconds
         if model_config is None:
@@ -216,9 +246,9 @@ def train_diagnoser(
             # A network has ~25 weights on ~30,000 samples, so its own residuals are not
             # optimistic: see :func:`own_residuals`.
             cfg_final = selection.config if selection is not None else cfg
-            full = [io_arrays(a) for a in healthy]
+            full = [io(a) for a in healthy]
             model = EngineModel(cfg_final).fit([r[1] for r in full], [r[2] for r in full])
-            judged = full + ([io_arrays(a) for a in validation] if validation else [])
+            judged = full + ([io(a) for a in validation] if validation else [])
             filt = own_residuals(model, judged, s.filter_x, warm)
             try:
                 calibration = calibrate_thresholds(
@@ -235,7 +265,7 @@ def train_diagnoser(
     if faults:
         E, L = [], []
         for arrays, labels in faults:
-            _, u, y = io_arrays(arrays)
+            _, u, y = io(arrays)
             e = eq8_filter(free_run_residuals(model, u, y), det.filter_x)
             E.append(e[warm:])
             L.append(np.asarray(labels, dtype=object)[warm:])
@@ -283,6 +313,7 @@ def train_diagnoser(
         warmup_samples=warm,
         preset=preset,
         meta=info,
+        ambient=ambient,
     )
     rep = TrainReport(
         preset=preset,
@@ -297,6 +328,31 @@ def train_diagnoser(
         warnings=warnings,
     )
     return diag, rep
+
+
+def ambient_compensation(healthy, ambient_kpa: float) -> AmbientCompensation:
+    """The compensation for healthy runs driven at ``ambient_kpa`` (kPa; a run's own finite
+    ``ambient_kpa`` per sample comes first): the zero-flow pressure from all of them.
+
+    Raises AmbientError when it cannot be estimated (docs/method.md, "Ambient pressure")."""
+    ref = float(ambient_kpa)
+    AmbientCompensation(ref, 0.0)  # checks the range
+    t, u, y = (np.concatenate(c) for c in zip(*(io_arrays(a) for a in healthy), strict=True))
+    p0 = zero_flow_pressure(y[:, 1], y[:, 2], y[:, 0], u[:, 1])
+    return AmbientCompensation(ref, p0)
+
+
+def _io_arrays_at(ambient: AmbientCompensation | None, ambient_kpa: float | None):
+    """``io_arrays`` with the manifold pressure referred to the training ambient (if any)."""
+    if ambient is None:
+        return io_arrays
+
+    def io(arrays):
+        t, u, y = io_arrays(arrays)
+        y[:, 1] = referred_map_kpa(ambient, arrays, y[:, 1], ambient_kpa)
+        return t, u, y
+
+    return io
 
 
 def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[np.ndarray]:

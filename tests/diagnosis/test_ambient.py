@@ -1,0 +1,198 @@
+"""Ambient pressure: a model trained with the ambient known holds at another altitude.
+
+The manifold pressure is referred to the training ambient (p0 + (p - p0) ref / p_a, p0 the
+zero-flow pressure of the speed-density port flow) and the speed channel reads the fuel and its
+own past only; see diagd.diagnosis.ambient.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diagd.diagnosis.ambient import (
+    AmbientCompensation,
+    AmbientError,
+    referred_map_kpa,
+    zero_flow_pressure,
+)
+from diagd.diagnosis.model import ModelConfig, regressor_layout
+from diagd.diagnosis.modelfile import ModelFileError
+from diagd.diagnosis.pipeline import Diagnoser
+from diagd.diagnosis.train import AMBIENT_MODEL, DEFAULT_MODEL, train_diagnoser
+from diagd.schema import Sample
+from virtual_ecu.mvem import SET_A
+from virtual_ecu.record import record
+from virtual_ecu.scenario import load_scenario
+from virtual_ecu.simulate import simulate
+
+BIN = Path(sys.executable).parent
+HEALTHY = load_scenario("healthy")
+
+
+def test_the_pressure_is_referred_to_the_training_ambient():
+    c = AmbientCompensation(100.0, 10.0)
+    assert c.map_kpa(55.0, 80.0) == pytest.approx(10.0 + 45.0 * 100.0 / 80.0)
+    assert c.map_kpa(55.0, 100.0) == pytest.approx(55.0)
+    out = c.map_kpa(np.array([55.0, 55.0]), np.array([80.0, np.nan]))
+    assert out[0] == pytest.approx(66.25) and out[1] == 55.0  # no ambient: as it is
+    assert c.gain(80.0) == pytest.approx(1.25) and c.gain(math.nan) == 1.0
+    for bad in ((120.0, 10.0), (100.0, -1.0), (100.0, 60.0)):
+        with pytest.raises(ValueError, match="ambient"):
+            AmbientCompensation(*bad)
+
+
+def test_a_runs_own_ambient_comes_first_then_the_fixed_one():
+    c = AmbientCompensation(100.0, 0.0)
+    p = np.full(3, 50.0)
+    own = {"ambient_kpa": np.array([80.0, np.nan, 100.0])}
+    assert referred_map_kpa(c, own, p).tolist() == [62.5, 50.0, 50.0]
+    assert referred_map_kpa(c, own, p, 50.0).tolist() == [62.5, 100.0, 50.0]
+    assert referred_map_kpa(c, {}, p, 80.0).tolist() == [62.5] * 3
+    assert referred_map_kpa(c, {"ambient_kpa": 80.0}, p).tolist() == [62.5] * 3
+    with pytest.raises(ValueError, match="ambient_kpa: 2 values for 3 samples"):
+        referred_map_kpa(c, {"ambient_kpa": [1.0, 2.0]}, p)
+
+
+def test_the_zero_flow_pressure_is_the_engines_residual_gas_offset():
+    r = simulate(HEALTHY.with_seed(5))
+    p0 = zero_flow_pressure(r.map_kpa, r.mat_degc, r.speed_rpm, r.fuel_gps)
+    assert p0 == pytest.approx(100.0 * SET_A.y_i_bar / SET_A.s_i, abs=0.5)  # 8.33 kPa
+    with pytest.raises(AmbientError, match="no fuel command"):
+        zero_flow_pressure(r.map_kpa, r.mat_degc, r.speed_rpm, 0.0 * r.fuel_gps)
+    with pytest.raises(AmbientError, match="too little manifold pressure"):
+        zero_flow_pressure(0.0 * r.map_kpa + 50.0, r.mat_degc, r.speed_rpm, r.fuel_gps)
+
+
+def test_which_inputs_and_outputs_a_channel_reads():
+    terms, cols, _, _ = regressor_layout(AMBIENT_MODEL)
+    speed = {terms[n][:2] for n in cols[0]}
+    assert speed == {("u", 1), ("y", 0)}  # the fuel and its own past only
+    assert {terms[n][:2] for n in cols[1]} >= {("u", 0), ("u", 1), ("y", 1)}
+    d = AMBIENT_MODEL.to_dict()
+    assert ModelConfig.from_dict(d) == AMBIENT_MODEL
+    # a structure reading everything writes neither key (the shipped files stay as they are)
+    assert "u_inputs" not in DEFAULT_MODEL.to_dict() and "y_channels" not in DEFAULT_MODEL.to_dict()
+    with pytest.raises(ValueError, match="u signal indices"):
+        regressor_layout(dataclasses.replace(DEFAULT_MODEL, u_inputs=((2,), (0,), (0,))))
+
+
+@pytest.fixture(scope="module")
+def compensated():
+    """Trained on sea-level driving only, with its ambient (101.3 kPa) given."""
+    healthy = [simulate(HEALTHY.with_seed(s)) for s in (61, 62, 63)]
+    diag, rep = train_diagnoser(healthy, ambient_kpa=101.3)
+    assert diag.model.config.u_inputs == AMBIENT_MODEL.u_inputs
+    assert any(n.startswith("ambient: manifold pressure referred to 101.3 kPa") for n in rep.notes)
+    return diag
+
+
+@pytest.fixture(scope="module")
+def high():
+    """Healthy driving held at 84.5 kPa, about 1,500 m."""
+    return simulate(dataclasses.replace(HEALTHY.with_seed(64), ambient_kpa=(84.5, 84.5)))
+
+
+def test_at_1500_m_the_residuals_stay_near_zero_only_when_the_ambient_is_known(compensated, high):
+    known = compensated.run(high)
+    unknown = compensated.run(dataclasses.replace(high, ambient_kpa=None))
+    ok = ~known.warming_up
+    e_known = np.mean(known.residuals[ok], axis=0)
+    e_unknown = np.mean(unknown.residuals[ok], axis=0)
+    # the pressure reads 17 % low without the ambient: far beyond its threshold
+    assert e_unknown[1] < -compensated.detector.lo[1]
+    assert abs(e_known[1]) < 0.2 * abs(e_unknown[1])
+    # the speed channel does not read the throttle, so it follows the thinner air's torque
+    assert abs(e_known[0]) < 0.3 * compensated.detector.hi[0]
+    assert known.detected.mean() < 0.2 * unknown.detected.mean()
+
+
+def test_step_refers_the_pressure_as_run_does(compensated, high):
+    n = 400
+    fields = ("time_s", "map_kpa", "mat_degc", "speed_rpm", "throttle_deg", "fuel_gps")
+    part = {f: getattr(high, f)[:n] for f in fields}
+    batch = compensated.run({**part, "ambient_kpa": np.full(n, 84.5)})
+    for fixed in (True, False):
+        compensated.reset()
+        compensated.set_ambient(84.5 if fixed else None)
+        res = []
+        for k in range(n):
+            s = Sample(part["time_s"][k], k % 16, *(part[f][k] for f in fields[1:]))
+            if not fixed:  # the sample's own ambient instead
+                s = _WithAmbient(s, 84.5)
+            res.append(compensated.step(s).residuals)
+        assert np.abs(np.asarray(res) - batch.residuals).max() < 1e-12
+    compensated.set_ambient(None)
+    with pytest.raises(ValueError, match="ambient pressure must be 50 to 110 kPa"):
+        compensated.set_ambient(30.0)
+
+
+class _WithAmbient:
+    def __init__(self, s, a):
+        self._s, self.ambient_kpa = s, a
+
+    def __getattr__(self, k):
+        return getattr(self._s, k)
+
+
+def test_the_model_file_keeps_the_compensation(compensated, high, tmp_path):
+    path = compensated.save(tmp_path / "m.npz")
+    back = Diagnoser.from_file(path)
+    assert back.ambient == compensated.ambient
+    assert back.model.config == compensated.model.config
+    a, b = back.run(high), compensated.run(high)
+    assert np.array_equal(a.residuals, b.residuals)
+    js = tmp_path / "m.json"
+    for key, val, where in (
+        ("ambient", {"ref_kpa": 200.0, "map_zero_kpa": 8.0}, "ambient.ref_kpa"),
+        ("ambient", {"ref_kpa": 100.0}, "ambient.map_zero_kpa: missing"),
+        ("model", None, "model.u_inputs[0]"),
+    ):
+        meta = json.loads(js.read_text())
+        if key == "model":
+            meta["model"]["u_inputs"] = [[5], [0], [0, 1]]
+        else:
+            meta[key] = val
+        meta.pop("json_sha256")
+        from diagd.diagnosis.modelfile import json_sha256
+
+        meta["json_sha256"] = json_sha256(meta)
+        js.write_text(json.dumps(meta))
+        with pytest.raises(ModelFileError, match=where.replace("[", r"\[").replace("]", r"\]")):
+            Diagnoser.from_file(path)
+
+
+def test_the_paper_preset_has_no_compensation():
+    with pytest.raises(ValueError, match="paper preset"):
+        train_diagnoser([simulate(HEALTHY.with_seed(65))], preset="paper", ambient_kpa=101.3)
+
+
+def _diagd(*args, timeout=300):
+    return subprocess.run(
+        [BIN / "diagd", *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_the_commands_take_the_ambient(tmp_path):
+    record(HEALTHY.with_seed(66), tmp_path / "h.log", tmp_path / "h.csv")
+    r = _diagd("train", "--healthy", tmp_path / "h.log", "--out", tmp_path / "m", "--budget", 0,
+               "--force", "--ambient-kpa", 101.3)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "note: trained for other altitudes" in r.stdout
+    assert json.loads((tmp_path / "m.json").read_text())["ambient"]["ref_kpa"] == 101.3
+    ev = ("evaluate", tmp_path / "h.log", "--truth", tmp_path / "h.csv")
+    r = _diagd(*ev, "--model", tmp_path / "m.npz")
+    assert r.returncode == 0 and "none given (--ambient-kpa)" in r.stderr, r.stderr
+    r = _diagd(*ev, "--model", tmp_path / "m.npz", "--ambient-kpa", 101.3)
+    assert r.returncode == 0 and "note" not in r.stderr, r.stderr
+    r = _diagd(*ev, "--ambient-kpa", 84.5)  # the shipped model: not trained for it
+    assert r.returncode == 0 and "--ambient-kpa 84.5 ignored" in r.stderr, r.stderr
+    r = _diagd(*ev, "--ambient-kpa", 250)
+    assert r.returncode == 2 and "an ambient pressure is 50 to 110 kPa" in r.stderr, r.stderr
