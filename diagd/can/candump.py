@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-
-import can
+from typing import TYPE_CHECKING
 
 from diagd.can.checks import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
+
+if TYPE_CHECKING:
+    import can
 
 MAX_LINE_CHARS = 512  # longest sane candump line is ~160 chars (CAN FD, 64 bytes)
 # Readers keep at most this many bytes of a line (the rest up to its newline is skipped unread
@@ -187,6 +189,8 @@ def parse_record(line: str) -> CandumpRecord | None:
 
 def record_message(rec: CandumpRecord) -> can.Message:
     """The record as a ``can.Message`` (channel an int when it is all digits)."""
+    import can  # here: the bulk path (numpy arrays) never builds a can.Message
+
     channel: str | int = int(rec.channel) if rec.channel.isdigit() else rec.channel
     return can.Message(
         timestamp=rec.timestamp,

@@ -13,14 +13,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-
-import cantools
+from typing import TYPE_CHECKING
 
 from diagd.can.e2e import profile2_crc
 from diagd.errors import DbcError
 from diagd.resources import DBC_NAME, dbc_sha256, default_dbc_path
 
 __all__ = ["DBC_NAME", "DbcError", "dbc_sha256", "default_dbc_path"]  # re-exported
+
+if TYPE_CHECKING:
+    import cantools
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +39,8 @@ def _load_cached(path: str) -> tuple[cantools.database.can.Database, str | None]
     """(database, None), or (database, why strict loading failed) for a DBC that cantools
     loads only with ``strict=False`` (overlapping or out-of-range signals: vehicle DBCs as
     they come)."""
+    import cantools  # here, not at the top: replay with a cached layout never parses a DBC
+
     problem = None
     try:
         db = cantools.database.load_file(path, strict=True)

@@ -57,16 +57,15 @@ class FrameLayout:
     values: Any  # data -> physical values tuple, or None when one is implausible (hot path)
 
 
-def compile_layout(
-    db, name: str, data_id: int, limits: Mapping[str, tuple[float, float] | None]
-) -> FrameLayout:
-    """Struct/numpy layout of a message's physical signals; DbcError if it can't be compiled.
+def frame_spec(db, name: str, data_id: int) -> dict[str, Any]:
+    """What the fast decoders read of a message, as plain data (JSON-able: the DBC layout
+    cache stores it, :mod:`diagd.can.dbc_cache`); DbcError if it can't be compiled.
 
     The fast decoders handle byte-aligned little-endian integer signals of 8/16/32 bits, which
     is what engine.dbc uses; anything else would need cantools' general decoder.
     """
     msg = db.get_message_by_name(name)
-    sigs: list[Signal] = []
+    sigs: list[dict[str, Any]] = []
     for fname in _SAMPLE_FIELDS_OF_FRAME[name]:
         sname = SIGNAL_OF_FIELD[fname]
         try:
@@ -86,23 +85,53 @@ def compile_layout(
                 f"signal {name}.{sname} is not a byte-aligned little-endian integer of 8/16/32 "
                 "bits; the fast decoder cannot handle it"
             )
-        lo = -math.inf if s.minimum is None else float(s.minimum)
-        hi = math.inf if s.maximum is None else float(s.maximum)
+        kind = "i" if s.is_signed else "u"
+        sigs.append(
+            {
+                "field": fname,
+                "name": sname,
+                "unit": s.unit or "",
+                "scale": s.scale,  # int or float, as cantools gives it (kept by JSON)
+                "offset": s.offset,
+                "minimum": s.minimum,  # None: no DBC limit
+                "maximum": s.maximum,
+                "byte_offset": s.start // 8,
+                "np_format": f"<{kind}{s.length // 8}",
+            }
+        )
+    return {
+        "frame_id": msg.frame_id,
+        "name": name,
+        "length": msg.length,
+        "data_id": data_id,
+        "signals": sigs,
+    }
+
+
+def layout_of(
+    spec: Mapping[str, Any], limits: Mapping[str, tuple[float, float] | None]
+) -> FrameLayout:
+    """The compiled layout of a :func:`frame_spec`, its ranges narrowed by ``limits``."""
+    name, length = spec["name"], spec["length"]
+    sigs: list[Signal] = []
+    for d in spec["signals"]:
+        fname = d["field"]
+        lo = -math.inf if d["minimum"] is None else float(d["minimum"])
+        hi = math.inf if d["maximum"] is None else float(d["maximum"])
         lim = limits.get(fname)
         if lim is not None:
             lo, hi = max(lo, float(lim[0])), min(hi, float(lim[1]))
-        kind = "i" if s.is_signed else "u"
         sigs.append(
             Signal(
                 field=fname,
-                name=sname,
-                unit=s.unit or "",
-                scale=s.scale,
-                offset=s.offset,
+                name=d["name"],
+                unit=d["unit"],
+                scale=d["scale"],
+                offset=d["offset"],
                 low=lo,
                 high=hi,
-                byte_offset=s.start // 8,
-                np_format=f"<{kind}{s.length // 8}",
+                byte_offset=d["byte_offset"],
+                np_format=d["np_format"],
             )
         )
     fmt = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h"}
@@ -119,8 +148,8 @@ def compile_layout(
             parts.append(f"{s.byte_offset - pos}x")
         parts.append(fmt[(size * 8, s.np_format[1] == "i")])
         pos = s.byte_offset + size
-    if pos < msg.length:
-        parts.append(f"{msg.length - pos}x")
+    if pos < length:
+        parts.append(f"{length - pos}x")
     st = struct.Struct("".join(parts))
     if order != sorted(order):
         raise DbcError(f"signals of {name} are not in byte order in the DBC")
@@ -129,20 +158,27 @@ def compile_layout(
             "names": [s.field for s in sigs],
             "formats": [s.np_format for s in sigs],
             "offsets": [s.byte_offset for s in sigs],
-            "itemsize": msg.length,
+            "itemsize": length,
         }
     )
     return FrameLayout(
-        frame_id=msg.frame_id,
+        frame_id=spec["frame_id"],
         name=name,
-        length=msg.length,
-        data_id=data_id,
+        length=length,
+        data_id=spec["data_id"],
         signals=tuple(sigs),
         unpack=st.unpack,
         np_dtype=dtype,
         conv=tuple((s.scale, s.offset, s.low, s.high) for s in sigs),
         values=_values_function(st.unpack, tuple((s.scale, s.offset, s.low, s.high) for s in sigs)),
     )
+
+
+def compile_layout(
+    db, name: str, data_id: int, limits: Mapping[str, tuple[float, float] | None]
+) -> FrameLayout:
+    """Struct/numpy layout of a message's physical signals; DbcError if it can't be compiled."""
+    return layout_of(frame_spec(db, name, data_id), limits)
 
 
 def _values_function(unpack, conv):
@@ -180,20 +216,49 @@ def _values_function(unpack, conv):
         return tuple(out)
 
 
-def compile_layouts(db, limits: Mapping[str, tuple[float, float] | None]) -> dict[int, FrameLayout]:
-    """Frame ID -> layout of ECM_AirPath and ECM_Actuation; DbcError when the DBC does not fit."""
+def frame_specs(db) -> list[dict[str, Any]]:
+    """The :func:`frame_spec` of ECM_AirPath and ECM_Actuation, checked as
+    :func:`compile_layouts` checks them (the same DbcError, in the same order)."""
     require_messages(db, ("ECM_AirPath", "ECM_Actuation"))
     profiles = e2e_profiles(db)
-    layouts = {}
+    specs = []
     for fid, name in ((AIRPATH_ID, "ECM_AirPath"), (ACTUATION_ID, "ECM_Actuation")):
         if fid not in profiles:
             raise DbcError(f"message {name} (0x{fid:03X}) has no E2E profile P02 in the DBC")
         if not 0 <= profiles[fid].data_id <= 0xFF:
             raise DbcError(f"E2E_DataID of {name} must be 0..255 for profile 2")
-        layouts[fid] = compile_layout(db, name, profiles[fid].data_id, limits)
-        if layouts[fid].frame_id != fid:
-            raise DbcError(f"message {name} has ID 0x{layouts[fid].frame_id:X}, not 0x{fid:X}")
-    return layouts
+        spec = frame_spec(db, name, profiles[fid].data_id)
+        layout_of(spec, {})  # its own checks (overlap, order) before the ID's, as ever
+        if spec["frame_id"] != fid:
+            raise DbcError(f"message {name} has ID 0x{spec['frame_id']:X}, not 0x{fid:X}")
+        specs.append(spec)
+    return specs
 
 
-__all__ = ["FrameLayout", "Signal", "compile_layout", "compile_layouts"]
+def layouts_from_specs(
+    specs: list[dict[str, Any]], limits: Mapping[str, tuple[float, float] | None]
+) -> dict[int, FrameLayout]:
+    """Frame ID -> layout, from :func:`frame_specs` (or the DBC layout cache's copy of them)."""
+    return {spec["frame_id"]: layout_of(spec, limits) for spec in specs}
+
+
+def compile_layouts(db, limits: Mapping[str, tuple[float, float] | None]) -> dict[int, FrameLayout]:
+    """Frame ID -> layout of ECM_AirPath and ECM_Actuation; DbcError when the DBC does not fit.
+
+    ``db`` may be a :class:`diagd.can.dbc_cache.CachedDatabase`: its ``frame_specs`` come from
+    the cache without parsing the DBC (or are derived once and stored)."""
+    own = getattr(type(db), "frame_specs", None)
+    specs = own(db) if own is not None else frame_specs(db)
+    return layouts_from_specs(specs, limits)
+
+
+__all__ = [
+    "FrameLayout",
+    "Signal",
+    "compile_layout",
+    "compile_layouts",
+    "frame_spec",
+    "frame_specs",
+    "layout_of",
+    "layouts_from_specs",
+]

@@ -26,9 +26,7 @@ import sys
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import can
+from typing import TYPE_CHECKING, Any
 
 from diagd.can.candump import record_message
 from diagd.can.candump_blocks import Block, byte_blocks, line_groups, parse_block
@@ -42,6 +40,9 @@ from diagd.can.logerrors import (
     OnBad,
     report_bad,
 )
+
+if TYPE_CHECKING:
+    import can
 
 logger = logging.getLogger(__name__)
 
@@ -59,7 +60,9 @@ GZIP_MAX_BYTES = 64 << 30
 class LogReader:
     """How one log format is read."""
 
-    python_can: type | None  # python-can reader class; None: candump -L text, parsed here
+    # python-can's reader class, by name (python-can is imported only to read such a log);
+    # None: candump -L text, parsed here
+    python_can: str | None
     binary: bool = False  # a gzipped log is opened in binary mode (else text)
     gzip: bool = True  # may be gzipped
     kwargs: Mapping[str, Any] = field(default_factory=dict)  # for the reader
@@ -68,12 +71,12 @@ class LogReader:
 LOG_READERS: dict[str, LogReader] = {
     ".log": LogReader(None),
     # absolute times, as the other formats give (ASC defaults to time since its start)
-    ".asc": LogReader(can.ASCReader, kwargs={"relative_timestamp": False}),
-    ".blf": LogReader(can.BLFReader, binary=True),
-    ".csv": LogReader(can.CSVReader),
-    ".trc": LogReader(can.TRCReader),
-    ".mf4": LogReader(can.MF4Reader, binary=True),
-    ".db": LogReader(can.SqliteReader, gzip=False),
+    ".asc": LogReader("ASCReader", kwargs={"relative_timestamp": False}),
+    ".blf": LogReader("BLFReader", binary=True),
+    ".csv": LogReader("CSVReader"),
+    ".trc": LogReader("TRCReader"),
+    ".mf4": LogReader("MF4Reader", binary=True),
+    ".db": LogReader("SqliteReader", gzip=False),
 }
 SUPPORTED_EXTENSIONS: tuple[str, ...] = tuple(LOG_READERS)
 CANDUMP_EXTENSIONS: tuple[str, ...] = tuple(e for e, r in LOG_READERS.items() if not r.python_can)
@@ -190,9 +193,11 @@ def open_gzip(name: str, text: bool = False):
 def _python_can_reader(name: str, ext: str):
     _check_file(name)
     fmt = LOG_READERS[ext]
-    cls, kwargs = fmt.python_can, dict(fmt.kwargs)
-    if cls is None:
+    if fmt.python_can is None:
         raise LogFormatError(f"cannot read {name}: {ext} is candump text, not a python-can format")
+    import can
+
+    cls, kwargs = getattr(can, fmt.python_can), dict(fmt.kwargs)
     try:
         if name.lower().endswith(".gz"):
             f = open_gzip(name, text=not fmt.binary)
@@ -298,6 +303,8 @@ def _block_messages(
 ) -> Iterator[can.Message]:
     """The block's frames as can.Message objects, bad lines reported in line order."""
     f = block.frames
+    import can
+
     message = can.Message
     bad = block.iter_bad()
     next_bad = next(bad, None)

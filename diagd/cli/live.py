@@ -153,12 +153,16 @@ def _err(msg: str) -> int:
     return 2
 
 
-def build_components(args: argparse.Namespace, *, store_default: bool = True) -> dict[str, Any]:
+def build_components(
+    args: argparse.Namespace, *, store_default: bool = True, cached_dbc: bool = False
+) -> dict[str, Any]:
     """DBC, signal map, decoder, diagnoser, DTC manager (+ store) from the common options; raise
     SystemExit with a clear message on any of the newcomer errors (no model, wrong DBC, bad
     store). The model's signal map says what to read; diagd's own IDs come from the command
-    line, else the map, else the defaults (``ids``)."""
+    line, else the map, else the defaults (``ids``). ``cached_dbc``: the DBC through the layout
+    cache (``diagd.can.dbc_cache``; replay: cantools only where more than the layout is used)."""
     from diagd.can.dbc import DbcError, load_database
+    from diagd.can.dbc_cache import open_database
     from diagd.can.signalmap import SignalMapError
     from diagd.can.sources import bus_ids, decoder_for, signal_map_of
     from diagd.diagnosis.modelfile import ModelFileError
@@ -170,7 +174,7 @@ def build_components(args: argparse.Namespace, *, store_default: bool = True) ->
         print(f"diagd: warning: {msg}", file=sys.stderr)
 
     try:
-        db = load_database(getattr(args, "dbc", None), warn=warn)
+        db = (open_database if cached_dbc else load_database)(getattr(args, "dbc", None), warn=warn)
     except DbcError as exc:
         raise SystemExit(_err(str(exc))) from None
     try:
@@ -216,15 +220,19 @@ _ID_OPTIONS = {"physical_rx": "uds_rx", "physical_tx": "uds_tx", "functional_rx"
 def make_session(parts: dict[str, Any], events: Any, *, send: Any = None, **kw: Any) -> Any:
     """The DiagSession over build_components' parts; with ``send`` it also transmits the DIAG
     frames (live and demo), without it it only diagnoses (replay)."""
-    from diagd.can.txframes import TxEncoder
     from diagd.runtime.session import DiagSession
 
+    tx = None
+    if send is not None:  # imported only then: the encoder imports python-can (replay: not)
+        from diagd.can.txframes import TxEncoder
+
+        tx = TxEncoder(parts["db"], parts["ids"])
     return DiagSession(
         decoder=parts["decoder"],
         diagnoser=parts["diagnoser"],
         dtc=parts["dtc"],
         events=events,
-        tx=TxEncoder(parts["db"], parts["ids"]) if send is not None else None,
+        tx=tx,
         send=send,
         **kw,
     )

@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     from diagd.runtime.trace import TraceWriter
     from diagd.views.progress import Progress
 
-    parts = build_components(args, store_default=False)
+    parts = build_components(args, store_default=False, cached_dbc=True)
     spans = parts["diagnoser"].model.scaling_.y_span
     grid = getattr(parts["decoder"], "sample_time_s", None)  # a vehicle map's sampling grid
     trace = TraceWriter(args.trace, spans=spans, grid_s=grid) if args.trace else None

@@ -33,8 +33,8 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import can
 import numpy as np
 
 from diagd.diagnosis.gaps import RESTART_SILENCE
@@ -49,6 +49,9 @@ from diagd.runtime.ports import (
     SampleSource,
 )
 from diagd.schema import NO_FAULT, SAMPLE_TIME_S, Sample, Verdict
+
+if TYPE_CHECKING:  # frames come and go as can.Message; replay in bulk never makes one
+    import can
 
 _STORED = int(Status.TEST_FAILED | STATUS_REPORTED)
 SECOND_SENDER_SHARE = 0.3  # counter jumps per sample in a period that mean two senders
