@@ -293,8 +293,6 @@ class _Segment:
                 break
             periods.append(i)
             self.deadline = float(t[i]) + session.period_s
-        assert self.counts is not None
-        counts_before = _counter(self.counts, outcome, f, samples.counter_jump, fid, t)
         # The session's per-sample watch (times and counters only): suspect samples, and the
         # model restarted after a stretch of irregular ones, as streaming has them.
         suspect, seq_restarts = session.sequence.run(ts, samples.counter, session.sample_time_s)
@@ -314,6 +312,10 @@ class _Segment:
             verdicts = dataclasses.replace(verdicts, sample=verdicts.sample + session.stats.samples)
 
         ticks: list[int] = sorted(set(periods) | set(lost_at))
+        assert self.counts is not None
+        counts_before = _counter(
+            self.counts, outcome, f, samples.counter_jump, fid, t, at=[0, *ticks, n]
+        )
         if not self.started:
             session.tick(float(t[0]), counts_before(0))  # first frame: arms the period timer
             self.started = True
@@ -324,22 +326,29 @@ class _Segment:
         self.end = (float(t[-1]), self.counts)
 
 
-def _counter(base: FrameCounts, outcome, f, counter_jump, frame_id, t):
-    """counts_before(i): the decoder's counters before frame i of a round, as streaming has them."""
+def _counter(base: FrameCounts, outcome, f, counter_jump, frame_id, t, at=()):
+    """counts_before(i): the decoder's counters before frame i of a round, as streaming has them.
+    The searches for the positions ``at`` (the round's ticks) are made at once, one numpy call
+    an array: one call a tick was most of a healthy log's per-tick cost."""
     drop_codes = [OUTCOMES.index(r) for r in DROP_REASONS]
     drop_pos = np.flatnonzero(np.isin(outcome, drop_codes))
     reason_pos = {r: np.flatnonzero(outcome == OUTCOMES.index(r)) for r in DROP_REASONS}
     jump_frames = f[np.flatnonzero(counter_jump)]
 
-    def counts_before(i: int) -> FrameCounts:  # one a tick: searches, no pass over the round
+    searched = [*reason_pos.values(), jump_frames, f, drop_pos]
+    pos = np.asarray(at, dtype=np.int64)
+    found = [np.searchsorted(arr, pos).tolist() for arr in searched]
+    memo = {i: [col[j] for col in found] for j, i in enumerate(pos.tolist())}
+
+    def counts_before(i: int) -> FrameCounts:  # searches, no pass over the round
+        got = memo.get(i)
+        if got is None:
+            got = [int(np.searchsorted(arr, i)) for arr in searched]
+        *by_pos, jumps, done, drops = got  # done: samples completed by frames before i
         by_reason = dict(base.by_reason)
-        for r, pos in reason_pos.items():
-            by_reason[r] = by_reason.get(r, 0) + int(np.searchsorted(pos, i))
-        by_reason["counter_jump"] = by_reason.get("counter_jump", 0) + int(
-            np.searchsorted(jump_frames, i)
-        )
-        done = int(np.searchsorted(f, i))  # samples completed by frames before i
-        drops = int(np.searchsorted(drop_pos, i))  # dropped frames before i
+        for r, k in zip(reason_pos, by_pos, strict=True):
+            by_reason[r] = by_reason.get(r, 0) + k
+        by_reason["counter_jump"] = by_reason.get("counter_jump", 0) + jumps
         last = base.last
         if drops:
             k = int(drop_pos[drops - 1])
