@@ -6,6 +6,7 @@ paper's target matrix, Figure 10), residual vectors follow CHANNELS (the --trace
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 # Classifier output order = paper Figure 10 columns (speed, pressure, temperature, fuel, leak).
@@ -62,6 +63,15 @@ class Sample:
     speed_rpm: float
     throttle_deg: float
     fuel_gps: float
+
+
+@dataclass(frozen=True, slots=True)
+class AmbientSample(Sample):
+    """A Sample with the vehicle's ambient (barometric) pressure, kPa: what a signal map's
+    ``ambient_kpa`` role reads (a model trained with the ambient refers the manifold pressure
+    to its training ambient by it)."""
+
+    ambient_kpa: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,12 +8,12 @@ samples it returns (one element per sample).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from diagd.schema import Sample
+from diagd.schema import AmbientSample, Sample
 
 SAMPLE_DTYPES: dict[str, Any] = {
     "time_s": np.float64,
@@ -39,7 +39,8 @@ class SampleArrays:
     - ``counter_jump`` bool: the sample's ECM_AirPath broke alive-counter continuity (samples
       were lost just before it);
     - ``frame_index`` int64: index of the sample's last frame in the frame sequence fed (for
-      read_samples: counted over all frames of all logs, from 0).
+      read_samples: counted over all frames of all logs, from 0);
+    - ``ambient_kpa`` float64 kPa or None: the ambient pressure, when the signal map reads it.
     """
 
     time_s: np.ndarray
@@ -51,21 +52,26 @@ class SampleArrays:
     fuel_gps: np.ndarray
     counter_jump: np.ndarray
     frame_index: np.ndarray
+    ambient_kpa: np.ndarray | None = None  # float64 kPa, when the signal map reads it
 
     def __len__(self) -> int:
         return int(self.time_s.shape[0])
 
     def sample(self, i: int) -> Sample:
-        """Sample ``i`` as a :class:`diagd.schema.Sample`."""
-        return Sample(
-            time_s=float(self.time_s[i]),
-            counter=int(self.counter[i]),
-            map_kpa=float(self.map_kpa[i]),
-            mat_degc=float(self.mat_degc[i]),
-            speed_rpm=float(self.speed_rpm[i]),
-            throttle_deg=float(self.throttle_deg[i]),
-            fuel_gps=float(self.fuel_gps[i]),
+        """Sample ``i`` as a :class:`diagd.schema.Sample` (an ``AmbientSample`` when the
+        arrays carry the ambient)."""
+        values = (
+            float(self.time_s[i]),
+            int(self.counter[i]),
+            float(self.map_kpa[i]),
+            float(self.mat_degc[i]),
+            float(self.speed_rpm[i]),
+            float(self.throttle_deg[i]),
+            float(self.fuel_gps[i]),
         )
+        if self.ambient_kpa is None:
+            return Sample(*values)
+        return AmbientSample(*values, float(self.ambient_kpa[i]))
 
     def to_samples(self) -> list[Sample]:
         return [self.sample(i) for i in range(len(self))]
@@ -81,14 +87,15 @@ class SampleArrays:
     def concatenate(cls, parts: Sequence[SampleArrays]) -> SampleArrays:
         if not parts:
             return cls.empty()
-        return cls(
-            **{
-                f.name: np.concatenate([getattr(p, f.name) for p in parts]).astype(
-                    SAMPLE_DTYPES[f.name], copy=False
-                )
-                for f in fields(cls)
-            }
-        )
+        out = {
+            name: np.concatenate([getattr(p, name) for p in parts]).astype(dt, copy=False)
+            for name, dt in SAMPLE_DTYPES.items()
+        }
+        if any(p.ambient_kpa is not None for p in parts):  # NaN where a part has none
+            out["ambient_kpa"] = np.concatenate(
+                [np.full(len(p), np.nan) if p.ambient_kpa is None else p.ambient_kpa for p in parts]
+            ).astype(np.float64, copy=False)
+        return cls(**out)
 
     @classmethod
     def from_samples(cls, samples: Sequence[Sample]) -> SampleArrays:
@@ -102,6 +109,8 @@ class SampleArrays:
                 out[name] = np.full(n, -1, dtype=dt)
             else:
                 out[name] = np.array([getattr(s, name) for s in samples], dtype=dt)
+        if samples and all(hasattr(s, "ambient_kpa") for s in samples):
+            out["ambient_kpa"] = np.array([s.ambient_kpa for s in samples], dtype=np.float64)
         return cls(**out)
 
 

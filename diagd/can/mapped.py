@@ -46,13 +46,15 @@ from diagd.can.checks import (
 )
 from diagd.can.e2e import profile2_crc
 from diagd.can.signalmap import OUTPUT_ROLES, CrcSpec, SignalMap
-from diagd.schema import Sample
+from diagd.schema import AmbientSample, Sample
 
 logger = logging.getLogger(__name__)
 
-# Roles in Sample order; ambient roles are read (and checked) but not yet part of a Sample.
+# Roles in Sample order, then the ambient roles: ambient_kpa goes into an AmbientSample,
+# ambient_degc is read (and checked) but not yet part of a sample.
 SAMPLE_ROLES: tuple[str, ...] = ("map_kpa", "mat_degc", "speed_rpm", "throttle_deg", "fuel_gps")
 ALL_ROLES: tuple[str, ...] = (*SAMPLE_ROLES, "ambient_kpa", "ambient_degc")
+_AMBIENT = ALL_ROLES.index("ambient_kpa")
 PERIOD_INTERVALS = 16  # refresh intervals measured before a role's period is fixed
 PROVISIONAL_MAX_AGE_S = 1.0  # before a role's period is known
 MAX_EMIT_PER_FRAME = 100_000
@@ -140,6 +142,7 @@ class MappedDecoder:
             self.plans[(plan.frame_id, plan.extended)] = plan
         self.mapped = tuple(r for r in ALL_ROLES if r in signal_map.roles)
         self.has_fuel = "fuel_gps" in signal_map.roles
+        self.has_ambient = "ambient_kpa" in signal_map.roles
         self.role_max_age: list[float | None] = [None] * len(ALL_ROLES)
         for plan in self.plans.values():
             for rd in plan.reads:
@@ -414,7 +417,11 @@ class MappedDecoder:
         v = st.values
         for k in range(st.k, stop):
             tk = st.t0 + k * ts
-            sample = Sample(tk, k & 0x0F, v[0], v[1], v[2], v[3], v[4] if self.has_fuel else 0.0)
+            fuel = v[4] if self.has_fuel else 0.0
+            if self.has_ambient:
+                sample = AmbientSample(tk, k & 0x0F, v[0], v[1], v[2], v[3], fuel, v[_AMBIENT])
+            else:
+                sample = Sample(tk, k & 0x0F, v[0], v[1], v[2], v[3], fuel)
             self._ready.append((sample, index))
             self.stats_.samples += 1
         if due > stop:
@@ -495,6 +502,8 @@ def _arrays(samples: list[tuple[Sample, int]]) -> SampleArrays:
             cols[name][j] = getattr(s, name)
         cols["frame_index"][j] = idx
     cols["counter_jump"][:] = False
+    if samples and isinstance(samples[0][0], AmbientSample):
+        cols["ambient_kpa"] = np.array([s.ambient_kpa for s, _ in samples], dtype=np.float64)
     return SampleArrays(**cols)
 
 

@@ -154,6 +154,9 @@ def run(args: argparse.Namespace) -> int:
             )
             if not args.force:
                 raise TruthError(coverage_warning + " (or --force)")
+        ambient_kpa = args.ambient_kpa
+        if ambient_kpa is None and "ambient_kpa" in smap.roles:
+            ambient_kpa = logged_ambient_kpa(healthy)  # the map reads it: the logs' own
         bar.update(label=f"training ({args.preset} preset, {args.budget} structures)")
         diag, rep = train_diagnoser(
             healthy,
@@ -164,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
             false_alarms_per_hour=args.false_alarms_per_hour if args.preset != "paper" else None,
             force=args.force,
             sample_time_s=smap.sample_time_s,
-            ambient_kpa=args.ambient_kpa,
+            ambient_kpa=ambient_kpa,
         )
         if args.signals:  # without: engine.dbc's map (null), so the shipped model rebuilds as is
             diag.signals = smap.to_dict()
@@ -193,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in rep.notes:
         print(f"note: {note}")
-    print(f"note: {ambient_note(smap, diag.ambient)}")
+    print(f"note: {ambient_note(diag.ambient)}")
     if rep.selection is not None:
         sel = rep.selection
         print(
@@ -230,27 +233,36 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def ambient_note(smap, ambient=None) -> str:
+def ambient_note(ambient=None) -> str:
     """What the model knows of the ambient: a drive at another altitude moves the manifold
     pressure like a sensor fault (measured: a climb from 101.3 to 84.5 kPa over 20 minutes set a
     false P2279 at about 97 kPa, 400 m, with the model of `diagd train`)."""
     if ambient is not None:
         return (
             f"trained for other altitudes: the manifold pressure is referred to "
-            f"{ambient.ref_kpa:.1f} kPa; give the run's ambient pressure with --ambient-kpa "
-            "(diagd evaluate, replay and the daemon); driving outside the healthy logs' fuel "
-            "range still raises false alarms (docs/method.md, ambient pressure)"
+            f"{ambient.ref_kpa:.1f} kPa; the run's ambient comes from the signal map's "
+            "ambient_kpa, else from --ambient-kpa; a healthy drive at 1,500 m still raises "
+            "some false alarms (docs/method.md, ambient pressure)"
         )
-    if "ambient_kpa" not in smap.roles:
-        where = "no [inputs] ambient_kpa in the signal map, no --ambient-kpa"
-    else:
-        ref = smap.roles["ambient_kpa"]
-        where = f"{ref.message}.{ref.signal} is read and checked, not yet used; no --ambient-kpa"
     return (
-        f"ambient pressure not known ({where}): the model holds for the altitude it was "
+        "ambient pressure not known (no [inputs] ambient_kpa in the signal map, no "
+        "--ambient-kpa): the model holds for the altitude it was "
         "trained at; about 400 m higher or lower moves the manifold pressure like a fault "
         "(train with --ambient-kpa for other altitudes; docs/method.md, ambient pressure)"
     )
+
+
+def logged_ambient_kpa(healthy) -> float:
+    """The healthy logs' median ambient pressure, kPa (their ``ambient_kpa`` samples)."""
+    import numpy as np
+
+    from diagd.cli.evaluate import TruthError
+
+    amb = np.concatenate([a.ambient_kpa for a in healthy if a.ambient_kpa is not None])
+    amb = amb[np.isfinite(amb)]
+    if not len(amb):
+        raise TruthError("the signal map reads ambient_kpa, but no healthy log has a value")
+    return float(np.median(amb))
 
 
 def _detectability(diag, healthy, sample_time_s: float) -> dict | None:

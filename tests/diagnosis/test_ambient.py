@@ -196,3 +196,67 @@ def test_the_commands_take_the_ambient(tmp_path):
     assert r.returncode == 0 and "--ambient-kpa 84.5 ignored" in r.stderr, r.stderr
     r = _diagd(*ev, "--ambient-kpa", 250)
     assert r.returncode == 2 and "an ambient pressure is 50 to 110 kPa" in r.stderr, r.stderr
+
+
+def test_sample_arrays_keep_the_ambient_where_a_part_has_it():
+    from diagd.can.arrays import SampleArrays
+    from diagd.schema import AmbientSample
+
+    s = Sample(0.0, 0, 50.0, 20.0, 3000.0, 30.0, 1.0)
+    a = SampleArrays.from_samples([s, s])
+    b = SampleArrays.from_samples([AmbientSample(*(getattr(s, f) for f in s.__slots__), 84.5)])
+    assert a.ambient_kpa is None and b.ambient_kpa.tolist() == [84.5]
+    both = SampleArrays.concatenate([a, b])
+    assert np.isnan(both.ambient_kpa[:2]).all() and both.ambient_kpa[2] == 84.5
+    assert (
+        both.sample(2).ambient_kpa == 84.5 and SampleArrays.concatenate([a, a]).ambient_kpa is None
+    )
+
+
+def test_a_vehicle_map_carries_the_ambient_from_training_to_diagnosis(tmp_path):
+    """The example vehicle's map with ambient_kpa = Ambient.BaroPress: train takes its reference
+    from the healthy logs, and a run at 1,500 m is referred by the ambient it logs."""
+    from diagd.can.signalmap import load_signal_map
+    from diagd.cli.evaluate import load_log
+    from virtual_ecu.vehicle import VehicleEncoder, load_vehicle
+
+    veh = Path(__file__).resolve().parents[2] / "docs" / "examples" / "vehicle"
+    dbc = veh / "vehicle.dbc"
+    text = (veh / "vehicle.signals.toml").read_text()
+    text = text.replace(
+        "[messages.EngineStatus]",
+        'ambient_kpa = { message = "Ambient", signal = "BaroPress" }\n\n[messages.EngineStatus]',
+    )
+    smap_path = tmp_path / "veh.toml"
+    smap_path.write_text(text)
+    assert "ambient_kpa" in load_signal_map(smap_path).roles
+    enc = VehicleEncoder(*load_vehicle(smap_path, dbc))
+    logs = []
+    for s in (71, 72, 73):
+        logs.append(tmp_path / f"h{s}.log")
+        record(HEALTHY.with_seed(s), logs[-1], vehicle=enc)
+    r = _diagd("train", "--signals", smap_path, "--dbc", dbc, "--healthy", *logs,
+               "--out", tmp_path / "m", "--budget", 0, "--force")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "trained for other altitudes: the manifold pressure is referred to 101.3" in r.stdout
+    high = dataclasses.replace(HEALTHY.with_seed(74), ambient_kpa=(84.5, 84.5))
+    record(high, tmp_path / "high.log", vehicle=enc)
+    diag = Diagnoser.from_file(tmp_path / "m.npz", dbc_path=dbc)
+    arrays, _ = load_log([tmp_path / "high.log"], dbc, diag.signals)
+    assert np.nanmedian(arrays.ambient_kpa) == pytest.approx(84.5, abs=0.01)
+    known = diag.run(arrays)
+    unknown = diag.run(dataclasses.replace(arrays, ambient_kpa=None))
+    # the measured pressure referred by the logged ambient; the model, independent of the
+    # measurements, predicts the same once its start (from the first, referred, sample) has
+    # faded; how well the referred pressure then matches the prediction depends on the model
+    # (docs/method.md, ambient pressure)
+    half = slice(len(arrays) // 2, None)
+    assert np.allclose(known.predicted[half], unknown.predicted[half], atol=1e-9)
+    shift = diag.ambient.map_kpa(arrays.map_kpa, arrays.ambient_kpa) - arrays.map_kpa
+    gained = (known.residuals - unknown.residuals)[half, 1] * diag.model.scaling_.y_span[1]
+    assert gained.mean() == pytest.approx(shift[half].mean(), rel=0.02)
+    assert shift.mean() > 8.0  # kPa: 17 % of a ~50 kPa manifold pressure
+    # sample by sample (the daemon, a vehicle log's replay) as in the batch
+    diag.reset()
+    stepped = [diag.step(arrays.sample(k)).residuals for k in range(300)]
+    assert np.abs(np.asarray(stepped) - known.residuals[:300]).max() < 1e-12
