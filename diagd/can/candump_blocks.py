@@ -117,11 +117,13 @@ class Block:
     """What one block of lines holds, in line order."""
 
     frames: FrameArrays
-    # for the can.Message view: per frame, the careful parser's record (None where the
-    # vectorized route parsed it), and for those the channel and the R/T suffix
-    records: list[CandumpRecord | None]
-    channels: list[str]
-    rx: list[bool]
+    # For the can.Message view (``records``, ``channels``, ``rx``), made only when it is asked
+    # for: bulk replay reads the arrays alone, and a Python object a frame cost about as much
+    # as the vectorized parsing. Rows are line indices in the block.
+    kept: np.ndarray  # the frames' rows
+    parsed: dict[int, CandumpRecord]  # row -> the careful parser's record
+    channel_rows: list[tuple[np.ndarray, str]]  # rows the vectorized route parsed, channel
+    rx_rows: np.ndarray  # per row: received (the R/T suffix; True without one)
     lines: int = 0
     skipped: int = 0
     vectorized: int = 0
@@ -133,6 +135,24 @@ class Block:
     buf: bytes = b""
     name: str = ""
     errors: str = "replace"
+
+    @property
+    def records(self) -> list[CandumpRecord | None]:
+        """Per frame, the careful parser's record (None where the vectorized route parsed it)."""
+        parsed = self.parsed
+        return [parsed.get(i) for i in self.kept.tolist()] if parsed else [None] * len(self.kept)
+
+    @property
+    def channels(self) -> list[str]:
+        """Per frame, its channel where the vectorized route parsed it (else '')."""
+        chan = np.full(len(self.rx_rows), "", dtype=object)
+        for rows, name in self.channel_rows:
+            chan[rows] = name
+        return chan[self.kept].tolist()
+
+    @property
+    def rx(self) -> list[bool]:
+        return self.rx_rows[self.kept].tolist()
 
     @property
     def n_bad(self) -> int:
@@ -219,7 +239,7 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
     flags = np.zeros(n, dtype=np.int64)
     lengths = np.zeros(n, dtype=np.int64)
     data = np.zeros((n, 8), dtype=np.uint8)
-    channel_of: dict[int, str] = {}  # row -> channel, vectorized rows
+    channel_rows: list[tuple[np.ndarray, str]] = []  # vectorized rows and their channel
     rx = np.ones(n, dtype=bool)
     vectorized = 0
     fast = FAST_RE.fullmatch
@@ -243,7 +263,7 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
             hit = rows_idx[ok]
             vectorized += hit.shape[0]
             done[hit] = True
-            channel_of.update(dict.fromkeys(hit.tolist(), template.group(2)))
+            channel_rows.append((hit, template.group(2)))
             if template.group(6) is not None:
                 rx[hit] = f["rx"]
             ts[hit] = f["ts"]
@@ -305,7 +325,6 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
         bad_codes = [bad_codes[k] for k in order.tolist()]
         bad_reasons = [bad_reasons[k] for k in order.tolist()]
     idx = np.flatnonzero(keep)
-    rows = idx.tolist()
     frames = FrameArrays(
         frame_id=ids[idx],
         data=data[idx],
@@ -317,9 +336,10 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
     )
     block = Block(
         frames=frames,
-        records=[recs.get(i) for i in rows],
-        channels=[channel_of.get(i, "") for i in rows],
-        rx=rx[idx].tolist(),
+        kept=idx,
+        parsed=recs,
+        channel_rows=channel_rows,
+        rx_rows=rx,
         bad_line_no=rows_bad + line_no0,
         bad_span=np.stack((starts[rows_bad], stops[rows_bad]), axis=1),
         bad_code=bad_codes,

@@ -309,7 +309,8 @@ def _block_messages(
     bad = block.iter_bad()
     next_bad = next(bad, None)
     blob = f.data.tobytes()  # slicing bytes is much cheaper than slicing numpy rows
-    chan = {c: (int(c) if c.isdigit() else c) for c in set(block.channels)}
+    channels = block.channels
+    chan = {c: (int(c) if c.isdigit() else c) for c in set(channels)}
     for i, (ts, fid, fl, n, line_no, rec, ch, rx) in enumerate(
         zip(
             f.time_s.tolist(),
@@ -318,7 +319,7 @@ def _block_messages(
             f.length.tolist(),
             f.line_no.tolist(),
             block.records,
-            block.channels,
+            channels,
             block.rx,
             strict=True,
         )
