@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diagd.cli.options import DBC_HELP, HelpFormatter, add_ambient, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, add_ambient, exit_codes, use_ambient
 from diagd.errors import DiagdError
 from diagd.schema import (
     CHANNELS,
@@ -159,26 +159,6 @@ def load_log(paths, dbc=None, signals=None):
     if why is not None:
         raise LogError(f"{', '.join(map(str, paths))}: no sample: {why}")
     return arrays, stats
-
-
-def use_ambient(diag, ambient_kpa: float | None) -> str | None:
-    """Give ``diag`` the run's ambient pressure (kPa, or None); returns a note for stderr when
-    the pairing of model and option deserves one, else None."""
-    comp = diag.ambient
-    if comp is None:
-        if ambient_kpa is None:
-            return None
-        return (
-            f"--ambient-kpa {ambient_kpa:g} ignored: the model was not trained for other "
-            "altitudes (diagd train --ambient-kpa) and holds at its training altitude only"
-        )
-    diag.set_ambient(ambient_kpa)
-    if ambient_kpa is None:
-        return (
-            f"the model refers the manifold pressure to the ambient; none given "
-            f"(--ambient-kpa): the run is taken at the training ambient, {comp.ref_kpa:.1f} kPa"
-        )
-    return None
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from diagd.cli import service_config
-from diagd.cli.options import Parser, add_bus_options, add_duration, bus_args
+from diagd.cli.options import (
+    Parser,
+    add_ambient,
+    add_bus_options,
+    add_duration,
+    bus_args,
+    use_ambient,
+)
 from diagd.dtc.status import STATUS_REPORTED
 from diagd.errors import DiagdError
 from diagd.views.status_text import dtc_change_line, status_short
@@ -100,6 +107,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ADDR",
         help="address the metrics are served on ('::1' under the shipped systemd unit)",
     )
+    add_ambient(live)
     add_duration(live, "until SIGINT/SIGTERM (scripted runs: stop after S seconds)")
     live.add_argument(
         "-q", "--quiet", action="store_true", help="print only errors, not each DTC change"
@@ -185,6 +193,9 @@ def build_components(
         raise SystemExit(_err(str(exc))) from None
     for warning in diagnoser.meta.get("warnings") or ():  # e.g. trained with --force
         print(f"diagd: warning: the model file says: {warning}", file=sys.stderr)
+    note = use_ambient(diagnoser, getattr(args, "ambient_kpa", None))
+    if note and not getattr(args, "quiet", False):
+        print(f"diagd: note: {note}", file=sys.stderr)
     try:
         smap = signal_map_of(diagnoser.signals)
         decoder = decoder_for(db, smap)
@@ -470,6 +481,7 @@ class LiveService:
         try:
             calibration = _load_config(new)
             diagnoser = Diagnoser.from_file(new.model, dbc_path=args.dbc)
+            use_ambient(diagnoser, getattr(args, "ambient_kpa", None))  # a change needs a restart
             version, model_hash = model_identity(new.model, diagnoser)
         except (DiagdError, OSError) as exc:
             events.emit("reload_refused", time.time(), error=str(exc))

@@ -170,3 +170,23 @@ def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> N
     parser.add_argument(
         "--ambient-kpa", type=_ambient_kpa, metavar="KPA", dest="ambient_kpa", help=what
     )
+
+
+def use_ambient(diag, ambient_kpa: float | None) -> str | None:
+    """Give ``diag`` the run's ambient pressure (kPa, or None); returns a note for stderr when
+    the pairing of model and option deserves one, else None."""
+    comp = diag.ambient
+    if comp is None:
+        if ambient_kpa is None:
+            return None
+        return (
+            f"--ambient-kpa {ambient_kpa:g} ignored: the model was not trained for other "
+            "altitudes (diagd train --ambient-kpa) and holds at its training altitude only"
+        )
+    diag.set_ambient(ambient_kpa)
+    if ambient_kpa is None:
+        return (
+            f"the model refers the manifold pressure to the ambient; none given "
+            f"(--ambient-kpa): the run is taken at the training ambient, {comp.ref_kpa:.1f} kPa"
+        )
+    return None

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from diagd.cli.options import DBC_HELP, HelpFormatter, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, add_ambient, exit_codes
 from diagd.dtc.status import STATUS_REPORTED, status_names
 from diagd.views.status_text import STATUS_LEGEND, status_short
 
@@ -56,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="process frame by frame as the live daemon does (default for '-'; files are "
         "processed in bulk, same results, several times faster)",
     )
+    add_ambient(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no summary, only errors")
     p.set_defaults(func=run)

@@ -180,6 +180,13 @@ def _diagd(*args, timeout=300):
     )
 
 
+def _detected(trace: Path) -> int:
+    import csv
+
+    with trace.open(newline="") as f:
+        return sum(int(r["detected"]) for r in csv.DictReader(f))
+
+
 def test_the_commands_take_the_ambient(tmp_path):
     record(HEALTHY.with_seed(66), tmp_path / "h.log", tmp_path / "h.csv")
     r = _diagd("train", "--healthy", tmp_path / "h.log", "--out", tmp_path / "m", "--budget", 0,
@@ -195,6 +202,20 @@ def test_the_commands_take_the_ambient(tmp_path):
     r = _diagd(*ev, "--ambient-kpa", 84.5)  # the shipped model: not trained for it
     assert r.returncode == 0 and "--ambient-kpa 84.5 ignored" in r.stderr, r.stderr
     r = _diagd(*ev, "--ambient-kpa", 250)
+    assert r.returncode == 2 and "an ambient pressure is 50 to 110 kPa" in r.stderr, r.stderr
+    # replay (bulk and frame by frame) and the daemon take it the same way
+    for extra in ((), ("--stream",)):
+        tr = tmp_path / "t.csv"
+        rep = ("replay", tmp_path / "h.log", "--model", tmp_path / "m.npz", "--trace", tr, *extra)
+        r = _diagd(*rep)
+        assert r.returncode == 0 and "none given (--ambient-kpa)" in r.stderr, r.stderr
+        r = _diagd(*rep, "--ambient-kpa", 101.3)
+        assert r.returncode == 0 and "note" not in r.stderr, r.stderr
+        at_sea = _detected(tr)
+        # a sea-level log said to be at 84.5 kPa: its pressure referred 20 % up, detected
+        assert _diagd(*rep, "--ambient-kpa", 84.5).returncode == 0
+        assert _detected(tr) > 0.5 * 6000 > 10 * at_sea
+    r = _diagd("--interface", "virtual", "--channel", "amb", "--duration", 1, "--ambient-kpa", 40)
     assert r.returncode == 2 and "an ambient pressure is 50 to 110 kPa" in r.stderr, r.stderr
 
 
