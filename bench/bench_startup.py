@@ -8,7 +8,9 @@ alike); printed: the median wall time, and the ratio to the peer measured in the
 frame). The floor, ``python -c pass`` (the interpreter alone), is printed too. For each command
 the heavy libraries it imported are listed (``-X importtime``): `diagd --help` and `diagd
 replay --help` should import none of them; replay of a 2-frame log (its start-up, issue 14)
-imports python-can, cantools and numpy; the daemon those and numba for its compiled step.
+imports numpy (python-can and cantools only on the first run with a DBC, which fills the DBC
+layout cache, diagd/can/dbc_cache.py); the daemon python-can, cantools, numpy and numba for its
+compiled step.
 
 The daemon's start is ``diagd -i virtual --no-uds --duration 0.01``: options, DBC, model, the
 compiled step's load (numba, from its cache), the DTC store, the bus, READY, then an immediate
