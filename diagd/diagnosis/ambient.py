@@ -38,10 +38,15 @@ class AmbientCompensation:
 
     ref_kpa: the healthy training drive's ambient pressure, kPa.
     map_zero_kpa: manifold pressure at which the port air flow extrapolates to zero, kPa.
+    range_hold_s: the verdicts are held (not detected, flagged ``warming_up``) while an input
+        (throttle, fuel) was outside its trained range within the last range_hold_s seconds,
+        s; 0: never. At altitude the low-throttle driving needs less fuel than any at sea
+        level, and the networks extrapolate there (:func:`input_guard`).
     """
 
     ref_kpa: float
     map_zero_kpa: float
+    range_hold_s: float = 2.0
 
     def __post_init__(self):
         lo, hi = AMBIENT_KPA_RANGE
@@ -51,6 +56,8 @@ class AmbientCompensation:
             raise ValueError(
                 f"ambient map_zero_kpa must be in 0..{lo:g} kPa, got {self.map_zero_kpa!r}"
             )
+        if not (isinstance(self.range_hold_s, float | int) and 0.0 <= self.range_hold_s <= 60.0):
+            raise ValueError(f"ambient range_hold_s must be in 0..60 s, got {self.range_hold_s!r}")
 
     def map_kpa(self, map_kpa, ambient_kpa):
         """The manifold pressure (kPa, scalar or array) at ``ambient_kpa`` (kPa, scalar or
@@ -66,11 +73,38 @@ class AmbientCompensation:
         return self.ref_kpa / a if math.isfinite(a) and a > 0.0 else 1.0
 
     def to_dict(self) -> dict:
-        return {"ref_kpa": float(self.ref_kpa), "map_zero_kpa": float(self.map_zero_kpa)}
+        return {
+            "ref_kpa": float(self.ref_kpa),
+            "map_zero_kpa": float(self.map_zero_kpa),
+            "range_hold_s": float(self.range_hold_s),
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> AmbientCompensation:
-        return cls(float(d["ref_kpa"]), float(d["map_zero_kpa"]))
+        return cls(float(d["ref_kpa"]), float(d["map_zero_kpa"]), float(d["range_hold_s"]))
+
+
+def out_of_range(us: np.ndarray) -> np.ndarray:
+    """Rows of the scaled inputs ``us`` (N, 2; the trained range is 0..1) outside it."""
+    with np.errstate(invalid="ignore"):
+        return ((us < 0.0) | (us > 1.0)).any(axis=1)
+
+
+def input_guard(out: np.ndarray, hold: int, left: int = 0) -> tuple[np.ndarray, int]:
+    """Which of a row of diagnosed samples are held, and the hold left after them.
+
+    A sample with an input out of range (``out``) holds itself and the next ``hold - 1``;
+    ``left``: samples still to hold from before. As ``Diagnoser.step`` counts: at each sample,
+    ``left = hold`` if out; held if ``left > 0``, which then counts down by one.
+    """
+    n = len(out)
+    pos = np.arange(n)
+    last = np.maximum.accumulate(np.where(out, pos, -1)) if n else pos
+    held = ((last >= 0) & (pos - last < hold)) | ((last < 0) & (pos < left))
+    if n == 0:
+        return held, left
+    after = hold - n + int(last[-1]) if last[-1] >= 0 else left - n
+    return held, max(after, 0)
 
 
 def referred_map_kpa(

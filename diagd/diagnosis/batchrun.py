@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diagd.diagnosis import kernels
-from diagd.diagnosis.ambient import referred_map_kpa
+from diagd.diagnosis.ambient import input_guard, out_of_range, referred_map_kpa
 from diagd.diagnosis.classify import isolate
 from diagd.diagnosis.detect import alarms, combined_residual, eq8_filter
 from diagd.diagnosis.gaps import _counter_array, batch_gaps, missing_before
@@ -39,6 +39,7 @@ class OnlineState:
     last_us: tuple[float, float] | None = None  # its scaled inputs
     hold_left: int = 0
     since_start: int = 0
+    guard_left: int = 0  # samples still held after an input outside its trained range
 
     @property
     def co_array(self) -> np.ndarray:
@@ -74,6 +75,7 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     st = d.online_state() if resume else OnlineState()
     if 0 in cuts_at:
         st = OnlineState()
+    st_in = st
     bounds = sorted({0, *(r for r in cuts_at if r > 0), n})
     pred = np.full((n, 3), np.nan)
     e = np.zeros((n, 3))
@@ -111,6 +113,17 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
             last = idx[np.searchsorted(idx, later) - 1]
             e[later] = e[last]
             co[later] = co[last]
+    hold = d.range_hold_samples
+    if hold:
+        # an input outside its trained range holds the verdicts (``Diagnoser.step``); a
+        # restart given (the daemon's reset) clears the hold, one for a gap does not
+        out = out_of_range(us) & valid
+        left = st_in.guard_left
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            rows = a + np.flatnonzero(valid[a:b])
+            held, left = input_guard(out[rows], hold, left if a == 0 else 0)
+            warm[rows[held]] = True
+        st.guard_left = left
     re = combined_residual(e)
     detected = alarms(d.detector, e, re) & ~warm
     if d.classifier is not None:

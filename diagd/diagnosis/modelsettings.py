@@ -247,9 +247,10 @@ def _check_meta(meta: dict) -> None:
     _check_model(meta)
     _check_classifier(meta)
     if meta.get("ambient") is not None:
-        a = _section(meta, "ambient", {"ref_kpa", "map_zero_kpa"}, set())
+        a = _section(meta, "ambient", {"ref_kpa", "map_zero_kpa", "range_hold_s"}, set())
         _number(a, "ref_kpa", "ambient.", *AMBIENT_KPA_RANGE)
         _number(a, "map_zero_kpa", "ambient.", 0.0, AMBIENT_KPA_RANGE[0] - 1e-9)
+        _number(a, "range_hold_s", "ambient.", 0.0, 60.0)
     info = meta.get("info")
     if info is not None:
         if type(info) is not dict:

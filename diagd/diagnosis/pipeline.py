@@ -154,6 +154,10 @@ class Diagnoser:
         if not (math.isfinite(self.sample_time_s) and self.sample_time_s > 0.0):
             raise ValueError(f"sample_time_s must be a positive number, got {st!r}")
         self.ambient = ambient
+        # samples held after an input outside its trained range (AmbientCompensation)
+        hold_s = 0.0 if ambient is None else ambient.range_hold_s
+        self.range_hold_samples = round(hold_s / self.sample_time_s)
+        self._guard_left = 0
         self.ambient_kpa: float | None = None  # the run's ambient (set_ambient)
         self._map_gain: float | None = None  # ref / ambient_kpa, when both are known
         self.max_gap_samples = int(max_gap_samples)
@@ -232,6 +236,16 @@ class Diagnoser:
         p0 = comp.map_zero_kpa
         return p0 + (sample.map_kpa - p0) * g
 
+    def _held(self, u0: float, u1: float) -> bool:
+        """The range hold at a diagnosed sample with scaled inputs (u0, u1), counted down
+        (``diagd.diagnosis.ambient.input_guard``)."""
+        if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0):
+            self._guard_left = self.range_hold_samples
+        if self._guard_left > 0:
+            self._guard_left -= 1
+            return True
+        return False
+
     # -- online ---------------------------------------------------------------------------------
     def set_detector(self, detector: DetectorConfig) -> None:
         """Use other thresholds / filter constant from now on (a calibration written over UDS).
@@ -257,6 +271,7 @@ class Diagnoser:
         self._last_c = None  # alive counter of the last diagnosed sample
         self._last_us = None  # scaled inputs of the last diagnosed sample
         self._hold_left = 0  # samples the filters still hold after an input step in a gap
+        self._guard_left = 0  # samples still held after an input outside its trained range
 
     def _scaled(self, s: Sample):
         ul, ui, yl, yi = self._u_lo, self._u_inv, self._y_lo, self._y_inv
@@ -330,7 +345,9 @@ class Diagnoser:
         if runner.started:
             missing = self._missing(t, _counter_of(sample))
             if missing > self.max_gap_samples:
+                guard = self._guard_left  # a restart for a gap keeps the range hold
                 self.reset()  # too long to bridge: restart from this sample
+                self._guard_left = guard
             elif missing:
                 held = self._last_us
                 assert held is not None  # set by every diagnosed sample since the start
@@ -375,6 +392,8 @@ class Diagnoser:
             best = outs.index(conf)
         else:
             conf, best, outs = 0.0, 0, (0.0,) * len(FAULTS)
+        if self.range_hold_samples and self._held(us[0], us[1]):
+            warming, detected = True, False
         if detected and conf >= (self.classifier.threshold if self.classifier else math.inf):
             fault = _FAULT_NAMES[best]
         else:
@@ -416,6 +435,13 @@ class Diagnoser:
                 return self._skipped(k, getattr(s, "time_s", math.nan))
             r = cs.fn(cs.fb, cs.ib, t, c, *p)
         f = r[8]
+        if self.range_hold_samples:  # the range hold, on diagnosed (all finite) samples only
+            v = (s.throttle_deg, s.fuel_gps, s.speed_rpm, s.map_kpa, s.mat_degc)
+            if all(math.isfinite(float(x)) for x in v):
+                u0 = (float(s.throttle_deg) - self._u_lo[0]) * self._u_inv[0]
+                u1 = (float(s.fuel_gps) - self._u_lo[1]) * self._u_inv[1]
+                if self._held(u0, u1):
+                    return _new_verdict(k, r[1], r[2:5], r[5], False, NO_FAULT, 0.0, r[10:], True)
         # Verdict(sample, time_s, residuals, combined, detected, fault, confidence,
         #         class_outputs, warming_up)
         return _new_verdict(
@@ -460,7 +486,7 @@ class Diagnoser:
         """What ``step`` carries to the next sample (``run(resume=True)`` goes on from it)."""
         if self._cstep is not None:
             s = self._cstep.get()
-            return batchrun.OnlineState(**s)
+            return batchrun.OnlineState(**s, guard_left=self._guard_left)
         r = self._runner
         return batchrun.OnlineState(
             started=r.started,
@@ -472,6 +498,7 @@ class Diagnoser:
             last_us=self._last_us,
             hold_left=self._hold_left,
             since_start=self._since_start,
+            guard_left=self._guard_left,
         )
 
     def set_online_state(self, st: batchrun.OnlineState) -> None:
@@ -491,3 +518,4 @@ class Diagnoser:
         self._co = co.copy()
         self._last_t, self._last_c, self._last_us = st.last_t, st.last_c, st.last_us
         self._hold_left, self._since_start = st.hold_left, st.since_start
+        self._guard_left = st.guard_left

@@ -151,8 +151,13 @@ def test_the_model_file_keeps_the_compensation(compensated, high, tmp_path):
     assert np.array_equal(a.residuals, b.residuals)
     js = tmp_path / "m.json"
     for key, val, where in (
-        ("ambient", {"ref_kpa": 200.0, "map_zero_kpa": 8.0}, "ambient.ref_kpa"),
-        ("ambient", {"ref_kpa": 100.0}, "ambient.map_zero_kpa: missing"),
+        (
+            "ambient",
+            {"ref_kpa": 200.0, "map_zero_kpa": 8.0, "range_hold_s": 2.0},
+            "ambient.ref_kpa",
+        ),
+        ("ambient", {"ref_kpa": 100.0, "range_hold_s": 2.0}, "ambient.map_zero_kpa: missing"),
+        ("ambient", {"ref_kpa": 100.0, "map_zero_kpa": 8.0, "range_hold_s": -1}, "range_hold_s"),
         ("model", None, "model.u_inputs[0]"),
     ):
         meta = json.loads(js.read_text())
@@ -281,3 +286,89 @@ def test_a_vehicle_map_carries_the_ambient_from_training_to_diagnosis(tmp_path):
     diag.reset()
     stepped = [diag.step(arrays.sample(k)).residuals for k in range(300)]
     assert np.abs(np.asarray(stepped) - known.residuals[:300]).max() < 1e-12
+
+
+def test_the_range_hold_counts_as_step_does():
+    from diagd.diagnosis.ambient import input_guard
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n, hold, left0 = int(rng.integers(0, 40)), int(rng.integers(1, 8)), int(rng.integers(0, 8))
+        out = rng.random(n) < rng.choice([0.0, 0.05, 0.3])
+        left, want = left0, []
+        for o in out:  # Diagnoser._held
+            left = hold if o else left
+            want.append(left > 0)
+            left = max(left - 1, 0)
+        held, after = input_guard(out, hold, left0)
+        assert held.tolist() == want and after == left
+
+
+def test_the_range_hold_is_the_same_in_every_path(compensated, high):
+    """Held verdicts where an input leaves its trained range (at 1,500 m the fuel at low
+    throttle is below any at sea level): batch, numpy step, compiled step and a batch in chunks
+    agree, across a gap bridged, a gap that restarts the model and a restart given."""
+    n = 3000
+    fields = ("time_s", "map_kpa", "mat_degc", "speed_rpm", "throttle_deg", "fuel_gps")
+    part = {f: np.array(getattr(high, f)[:n], dtype=float) for f in fields}
+    part["ambient_kpa"] = np.full(n, 84.5)
+    keep = np.ones(n, dtype=bool)
+    keep[1000:1003] = False  # bridged
+    keep[2000:2040] = False  # too long: the model restarts
+    part = {k: v[keep] for k, v in part.items()}
+    m = int(keep.sum())
+    d = compensated
+    assert d.range_hold_samples == 100
+    full = d.run(part, restarts=[1500])
+    held = full.warming_up[d.warmup_samples :]
+    assert 0 < held.sum() < len(held)  # the hold acts, and not everywhere
+    chunks = []
+    for a, b in ((0, 700), (700, 1234), (1234, m)):
+        sub = {k: v[a:b] for k, v in part.items()}
+        chunks.append(d.run(sub, restarts=[1500 - a] if a <= 1500 < b else None, resume=True))
+    assert np.array_equal(np.concatenate([c.warming_up for c in chunks]), full.warming_up)
+    assert np.array_equal(np.concatenate([c.detected for c in chunks]), full.detected)
+    for compiled in (False, True):
+        d.reset()
+        d.use_compiled(compiled)
+        vs = []
+        for k in range(m):
+            if k == 1500:
+                d.reset()
+            s = _WithAmbient(
+                Sample(part["time_s"][k], k % 16, *(part[f][k] for f in fields[1:])), 84.5
+            )
+            vs.append(d.step(s))
+        assert [v.warming_up for v in vs] == full.warming_up.tolist(), compiled
+        assert [v.detected for v in vs] == full.detected.tolist(), compiled
+    d.use_compiled(None)
+    d.reset()
+
+
+@pytest.mark.slow
+def test_a_healthy_climb_to_1500_m_confirms_no_dtc_when_the_ambient_is_known():
+    """The shipped model's training data (sea level), trained with the ambient known: a
+    20-minute healthy climb from 101.3 to 84.5 kPa confirms no DTC with the ambient given,
+    and the air leak without it (as the shipped model does)."""
+    from diagd import build_default_model as b
+    from diagd.dtc.manager import DtcManager
+
+    healthy = [simulate(HEALTHY.with_seed(s)) for s in b.HEALTHY_SEEDS]
+    validation = [simulate(HEALTHY.with_seed(s)) for s in b.VALIDATION_SEEDS]
+    faults = [simulate(sc) for sc in b.fault_training_scenarios()]
+    diag, _ = train_diagnoser(
+        healthy, [(r, r.fault) for r in faults], validation=validation, ambient_kpa=101.3
+    )
+    climb = simulate(
+        dataclasses.replace(HEALTHY, seed=77, samples=60000, ambient_kpa=(101.3, 84.5))
+    )
+
+    def confirmed(run):
+        v = diag.run(run)
+        dtc = DtcManager()
+        for k in range(len(run)):
+            dtc.update(v.verdict(k))
+        return sorted(x.code for x in dtc.records() if x.status & 0x08)
+
+    assert confirmed(climb) == []
+    assert "P2279" in confirmed(dataclasses.replace(climb, ambient_kpa=None))
