@@ -109,8 +109,10 @@ class SampleArrays:
                 out[name] = np.full(n, -1, dtype=dt)
             else:
                 out[name] = np.array([getattr(s, name) for s in samples], dtype=dt)
-        if samples and all(hasattr(s, "ambient_kpa") for s in samples):
-            out["ambient_kpa"] = np.array([s.ambient_kpa for s in samples], dtype=np.float64)
+        if samples and all(isinstance(s, AmbientSample) for s in samples):
+            out["ambient_kpa"] = np.array(
+                [s.ambient_kpa for s in samples if isinstance(s, AmbientSample)], dtype=np.float64
+            )
         return cls(**out)
 
 

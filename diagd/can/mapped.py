@@ -418,6 +418,7 @@ class MappedDecoder:
         for k in range(st.k, stop):
             tk = st.t0 + k * ts
             fuel = v[4] if self.has_fuel else 0.0
+            sample: Sample
             if self.has_ambient:
                 sample = AmbientSample(tk, k & 0x0F, v[0], v[1], v[2], v[3], fuel, v[_AMBIENT])
             else:
@@ -503,7 +504,8 @@ def _arrays(samples: list[tuple[Sample, int]]) -> SampleArrays:
         cols["frame_index"][j] = idx
     cols["counter_jump"][:] = False
     if samples and isinstance(samples[0][0], AmbientSample):
-        cols["ambient_kpa"] = np.array([s.ambient_kpa for s, _ in samples], dtype=np.float64)
+        amb = [s.ambient_kpa if isinstance(s, AmbientSample) else np.nan for s, _ in samples]
+        cols["ambient_kpa"] = np.array(amb, dtype=np.float64)
     return SampleArrays(**cols)
 
 

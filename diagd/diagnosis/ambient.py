@@ -38,10 +38,11 @@ class AmbientCompensation:
 
     ref_kpa: the healthy training drive's ambient pressure, kPa.
     map_zero_kpa: manifold pressure at which the port air flow extrapolates to zero, kPa.
-    range_hold_s: the verdicts are held (not detected, flagged ``warming_up``) while an input
-        (throttle, fuel) was outside its trained range within the last range_hold_s seconds,
-        s; 0: never. At altitude the low-throttle driving needs less fuel than any at sea
-        level, and the networks extrapolate there (:func:`input_guard`).
+    range_hold_s: away from the training ambient (:func:`off_reference`), the verdicts are
+        held (not detected, flagged ``warming_up``) while an input (throttle, fuel) was outside
+        its trained range within the last range_hold_s seconds, s; 0: never. At altitude the
+        low-throttle driving needs less fuel than any at sea level, and the networks
+        extrapolate there (:func:`out_of_range`, :func:`input_guard`).
     """
 
     ref_kpa: float
@@ -84,10 +85,27 @@ class AmbientCompensation:
         return cls(float(d["ref_kpa"]), float(d["map_zero_kpa"]), float(d["range_hold_s"]))
 
 
+# The range hold acts only this far from the training ambient (kPa; about 170 m): there the
+# model is in its trained conditions, and an input below its range is as likely an air leak
+# (less air, less feed-forward fuel) as driving the healthy data missed.
+HOLD_OFF_REFERENCE_KPA = 2.0
+
+
+def off_reference(comp: AmbientCompensation | None, ambient_kpa) -> np.ndarray | bool:
+    """Whether ``ambient_kpa`` (kPa, scalar or array; None or NaN: not known) is more than
+    HOLD_OFF_REFERENCE_KPA from the training ambient of ``comp``."""
+    if comp is None or ambient_kpa is None:
+        return False
+    a = np.asarray(ambient_kpa, dtype=float)
+    with np.errstate(invalid="ignore"):
+        out = np.abs(a - comp.ref_kpa) > HOLD_OFF_REFERENCE_KPA
+    return bool(out) if out.ndim == 0 else out
+
+
 def out_of_range(us: np.ndarray) -> np.ndarray:
     """Rows of the scaled inputs ``us`` (N, 2; the trained range is 0..1) outside it."""
     with np.errstate(invalid="ignore"):
-        return ((us < 0.0) | (us > 1.0)).any(axis=1)
+        return np.asarray(((us < 0.0) | (us > 1.0)).any(axis=1))
 
 
 def input_guard(out: np.ndarray, hold: int, left: int = 0) -> tuple[np.ndarray, int]:
@@ -113,19 +131,25 @@ def referred_map_kpa(
     """``map_kpa`` (kPa, one per sample of ``arrays``) referred to ``comp.ref_kpa``: by the
     run's own ``ambient_kpa`` field (one per sample, or one for all) where it is a finite
     number, else by ``ambient_kpa`` (the run's fixed ambient, kPa), else left as it is."""
+    return comp.map_kpa(map_kpa, ambient_per_sample(arrays, len(map_kpa), ambient_kpa))
+
+
+def ambient_per_sample(arrays, n: int, ambient_kpa: float | None = None) -> np.ndarray:
+    """The ambient (kPa) at each of the ``n`` samples of ``arrays``: its own ``ambient_kpa``
+    field (one per sample, or one for all) where finite, else ``ambient_kpa``, else NaN."""
     if isinstance(arrays, dict):
         own = arrays.get("ambient_kpa")
     else:
         own = getattr(arrays, "ambient_kpa", None)
-    amb = np.full(np.shape(map_kpa), np.nan)
+    amb = np.full(n, np.nan)
     if own is not None:
         try:
             amb[:] = np.broadcast_to(np.asarray(own, dtype=float), amb.shape)
         except ValueError:
-            raise ValueError(f"ambient_kpa: {np.size(own)} values for {amb.size} samples") from None
+            raise ValueError(f"ambient_kpa: {np.size(own)} values for {n} samples") from None
     if ambient_kpa is not None:
         amb[~np.isfinite(amb)] = ambient_kpa
-    return comp.map_kpa(map_kpa, amb)
+    return amb
 
 
 def zero_flow_pressure(

@@ -19,7 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from diagd.diagnosis import kernels
-from diagd.diagnosis.ambient import input_guard, out_of_range, referred_map_kpa
+from diagd.diagnosis.ambient import (
+    ambient_per_sample,
+    input_guard,
+    off_reference,
+    out_of_range,
+    referred_map_kpa,
+)
 from diagd.diagnosis.classify import isolate
 from diagd.diagnosis.detect import alarms, combined_residual, eq8_filter
 from diagd.diagnosis.gaps import _counter_array, batch_gaps, missing_before
@@ -117,7 +123,8 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     if hold:
         # an input outside its trained range holds the verdicts (``Diagnoser.step``); a
         # restart given (the daemon's reset) clears the hold, one for a gap does not
-        out = out_of_range(us) & valid
+        amb = ambient_per_sample(arrays, n, d.ambient_kpa)
+        out = out_of_range(us) & valid & off_reference(d.ambient, amb)
         left = st_in.guard_left
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             rows = a + np.flatnonzero(valid[a:b])

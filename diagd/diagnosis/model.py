@@ -154,10 +154,10 @@ def regressor_layout(cfg: ModelConfig):
     ly = max(used_y)
     terms = [("u", j, lag) for j in range(len(INPUTS)) for lag in range(0, lu + 1)]
     terms += [("y", i, lag) for i in range(len(CHANNELS)) for lag in range(1, ly + 1)]
-    reads = {"u": cfg.u_inputs, "y": cfg.y_channels}
-    for kind, n_sig in (("u", len(INPUTS)), ("y", len(CHANNELS))):
+    reads: dict[str, tuple[tuple[int, ...], ...]] = {}
+    for kind, given, n_sig in (("u", cfg.u_inputs, len(INPUTS)), ("y", cfg.y_channels, len(CHANNELS))):  # fmt: skip
         every = tuple(range(n_sig))
-        reads[kind] = reads[kind] or (every,) * len(CHANNELS)
+        reads[kind] = given or (every,) * len(CHANNELS)
         if len(reads[kind]) != len(CHANNELS) or any(j not in every for r in reads[kind] for j in r):
             raise ValueError(
                 f"{kind} signal indices: one tuple per channel, each in 0..{n_sig - 1}"

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from diagd.diagnosis import batchrun, kernels, modelfile, stepkernel
-from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE, AmbientCompensation
+from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE, AmbientCompensation, off_reference
 from diagd.diagnosis.batchrun import io_arrays  # noqa: F401  (its old home: train, tests)
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import (
@@ -224,6 +224,11 @@ class Diagnoser:
         self.ambient_kpa = a
         self._map_gain = None if self.ambient is None else self.ambient.gain(a)
 
+    def _ambient_of(self, sample) -> float | None:
+        """The ambient at ``sample``, kPa: its own where finite, else the run's (or None)."""
+        a = getattr(sample, "ambient_kpa", None)
+        return a if a is not None and math.isfinite(a) else self.ambient_kpa
+
     def _map(self, sample) -> float:
         """The sample's manifold pressure, kPa, referred to the training ambient if known."""
         comp = self.ambient
@@ -236,10 +241,12 @@ class Diagnoser:
         p0 = comp.map_zero_kpa
         return p0 + (sample.map_kpa - p0) * g
 
-    def _held(self, u0: float, u1: float) -> bool:
+    def _held(self, u0: float, u1: float, sample) -> bool:
         """The range hold at a diagnosed sample with scaled inputs (u0, u1), counted down
         (``diagd.diagnosis.ambient.input_guard``)."""
-        if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0):
+        if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0) and off_reference(
+            self.ambient, self._ambient_of(sample)
+        ):  # as ambient.out_of_range
             self._guard_left = self.range_hold_samples
         if self._guard_left > 0:
             self._guard_left -= 1
@@ -392,7 +399,7 @@ class Diagnoser:
             best = outs.index(conf)
         else:
             conf, best, outs = 0.0, 0, (0.0,) * len(FAULTS)
-        if self.range_hold_samples and self._held(us[0], us[1]):
+        if self.range_hold_samples and self._held(us[0], us[1], sample):
             warming, detected = True, False
         if detected and conf >= (self.classifier.threshold if self.classifier else math.inf):
             fault = _FAULT_NAMES[best]
@@ -440,7 +447,7 @@ class Diagnoser:
             if all(math.isfinite(float(x)) for x in v):
                 u0 = (float(s.throttle_deg) - self._u_lo[0]) * self._u_inv[0]
                 u1 = (float(s.fuel_gps) - self._u_lo[1]) * self._u_inv[1]
-                if self._held(u0, u1):
+                if self._held(u0, u1, s):
                     return _new_verdict(k, r[1], r[2:5], r[5], False, NO_FAULT, 0.0, r[10:], True)
         # Verdict(sample, time_s, residuals, combined, detected, fault, confidence,
         #         class_outputs, warming_up)

@@ -192,6 +192,7 @@ def _detected(trace: Path) -> int:
         return sum(int(r["detected"]) for r in csv.DictReader(f))
 
 
+@pytest.mark.slow  # end to end: logs recorded, trained and replayed by the commands
 def test_the_commands_take_the_ambient(tmp_path):
     record(HEALTHY.with_seed(66), tmp_path / "h.log", tmp_path / "h.csv")
     r = _diagd("train", "--healthy", tmp_path / "h.log", "--out", tmp_path / "m", "--budget", 0,
@@ -239,6 +240,7 @@ def test_sample_arrays_keep_the_ambient_where_a_part_has_it():
     )
 
 
+@pytest.mark.slow  # end to end: logs recorded, trained and replayed by the commands
 def test_a_vehicle_map_carries_the_ambient_from_training_to_diagnosis(tmp_path):
     """The example vehicle's map with ambient_kpa = Ambient.BaroPress: train takes its reference
     from the healthy logs, and a run at 1,500 m is referred by the ambient it logs."""
