@@ -129,14 +129,15 @@ def referred_map_kpa(
     comp: AmbientCompensation, arrays, map_kpa: np.ndarray, ambient_kpa: float | None = None
 ) -> np.ndarray:
     """``map_kpa`` (kPa, one per sample of ``arrays``) referred to ``comp.ref_kpa``: by the
-    run's own ``ambient_kpa`` field (one per sample, or one for all) where it is a finite
+    run's own ``ambient_kpa`` field (one per sample, or one for all) where it is a positive
     number, else by ``ambient_kpa`` (the run's fixed ambient, kPa), else left as it is."""
     return comp.map_kpa(map_kpa, ambient_per_sample(arrays, len(map_kpa), ambient_kpa))
 
 
 def ambient_per_sample(arrays, n: int, ambient_kpa: float | None = None) -> np.ndarray:
     """The ambient (kPa) at each of the ``n`` samples of ``arrays``: its own ``ambient_kpa``
-    field (one per sample, or one for all) where finite, else ``ambient_kpa``, else NaN."""
+    field (one per sample, or one for all) where a positive number, else ``ambient_kpa``,
+    else NaN."""
     if isinstance(arrays, dict):
         own = arrays.get("ambient_kpa")
     else:
@@ -147,8 +148,8 @@ def ambient_per_sample(arrays, n: int, ambient_kpa: float | None = None) -> np.n
             amb[:] = np.broadcast_to(np.asarray(own, dtype=float), amb.shape)
         except ValueError:
             raise ValueError(f"ambient_kpa: {np.size(own)} values for {n} samples") from None
-    if ambient_kpa is not None:
-        amb[~np.isfinite(amb)] = ambient_kpa
+    with np.errstate(invalid="ignore"):
+        amb[~(np.isfinite(amb) & (amb > 0.0))] = np.nan if ambient_kpa is None else ambient_kpa
     return amb
 
 

@@ -159,7 +159,6 @@ class Diagnoser:
         self.range_hold_samples = round(hold_s / self.sample_time_s)
         self._guard_left = 0
         self.ambient_kpa: float | None = None  # the run's ambient (set_ambient)
-        self._map_gain: float | None = None  # ref / ambient_kpa, when both are known
         self.max_gap_samples = int(max_gap_samples)
         self.gap_step_tol = float(gap_step_tol)
         self.gap_hold_base = int(gap_hold_base)
@@ -215,31 +214,27 @@ class Diagnoser:
         Used only by a model with ``ambient`` compensation; a sample's own ambient comes first.
         Raises ValueError outside ``diagd.diagnosis.ambient.AMBIENT_KPA_RANGE``."""
         if ambient_kpa is None:
-            self.ambient_kpa = self._map_gain = None
+            self.ambient_kpa = None
             return
         lo, hi = AMBIENT_KPA_RANGE
         a = float(ambient_kpa)
         if not lo <= a <= hi:
             raise ValueError(f"ambient pressure must be {lo:g} to {hi:g} kPa, got {ambient_kpa!r}")
         self.ambient_kpa = a
-        self._map_gain = None if self.ambient is None else self.ambient.gain(a)
 
     def _ambient_of(self, sample) -> float | None:
-        """The ambient at ``sample``, kPa: its own where finite, else the run's (or None)."""
+        """The ambient at ``sample``, kPa: its own where a positive number, else the run's (or
+        None), as ``diagd.diagnosis.ambient.ambient_per_sample``."""
         a = getattr(sample, "ambient_kpa", None)
-        return a if a is not None and math.isfinite(a) else self.ambient_kpa
+        return a if a is not None and math.isfinite(a) and a > 0.0 else self.ambient_kpa
 
     def _map(self, sample) -> float:
         """The sample's manifold pressure, kPa, referred to the training ambient if known."""
-        comp = self.ambient
-        if comp is None:
-            return sample.map_kpa
-        a = getattr(sample, "ambient_kpa", None)
-        g = comp.gain(a) if a is not None and math.isfinite(a) else self._map_gain
-        if g is None:
+        comp, a = self.ambient, self._ambient_of(sample)
+        if comp is None or a is None:
             return sample.map_kpa
         p0 = comp.map_zero_kpa
-        return p0 + (sample.map_kpa - p0) * g
+        return p0 + (sample.map_kpa - p0) * comp.gain(a)
 
     def _held(self, u0: float, u1: float, sample) -> bool:
         """The range hold at a diagnosed sample with scaled inputs (u0, u1), counted down

@@ -57,6 +57,10 @@ def test_a_runs_own_ambient_comes_first_then_the_fixed_one():
     assert referred_map_kpa(c, own, p, 50.0).tolist() == [62.5, 100.0, 50.0]
     assert referred_map_kpa(c, {}, p, 80.0).tolist() == [62.5] * 3
     assert referred_map_kpa(c, {"ambient_kpa": 80.0}, p).tolist() == [62.5] * 3
+    # a decoded 0 or a negative value is no ambient: the run's fixed one, in step as in run
+    bad = {"ambient_kpa": np.array([0.0, -5.0, np.inf])}
+    assert referred_map_kpa(c, bad, p, 80.0).tolist() == [62.5] * 3
+    assert referred_map_kpa(c, bad, p).tolist() == [50.0] * 3
     with pytest.raises(ValueError, match="ambient_kpa: 2 values for 3 samples"):
         referred_map_kpa(c, {"ambient_kpa": [1.0, 2.0]}, p)
 
