@@ -49,6 +49,13 @@ def test_the_pressure_is_referred_to_the_training_ambient():
             AmbientCompensation(*bad)
 
 
+def test_the_commands_range_is_the_librarys():
+    from diagd.cli import options
+    from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE
+
+    assert options._AMBIENT_KPA == AMBIENT_KPA_RANGE  # kept apart so --help imports no numpy
+
+
 def test_a_runs_own_ambient_comes_first_then_the_fixed_one():
     c = AmbientCompensation(100.0, 0.0)
     p = np.full(3, 50.0)
