@@ -157,9 +157,11 @@ def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> N
         what = (
             "ambient (barometric) pressure the healthy logs were driven at, kPa: the model is "
             "then trained to hold at other altitudes (speed reads the fuel, not the throttle; "
-            "the manifold pressure is referred to this ambient), at some cost in sensitivity "
-            "at this one (docs/method.md, ambient pressure); default: not known, the model "
-            "holds for the training altitude only"
+            "the manifold pressure is referred to this ambient; away from it, verdicts are held "
+            "where an input leaves its trained range), at some cost in sensitivity at this one "
+            "(docs/method.md, ambient pressure); default: the signal map's ambient_kpa (the "
+            "healthy logs' median) if it reads one, else not known: the model holds for the "
+            "training altitude only"
         )
     else:
         what = (
