@@ -68,6 +68,11 @@ class AmbientCompensation:
         out = self.map_zero_kpa + (np.asarray(map_kpa, dtype=float) - self.map_zero_kpa) * k
         return float(out) if out.ndim == 0 else out
 
+    def refer(self, map_kpa: float, ambient_kpa: float) -> float:
+        """``map_kpa`` for one sample (the per-sample path: no numpy), as :meth:`map_kpa`."""
+        p0 = self.map_zero_kpa
+        return p0 + (map_kpa - p0) * self.gain(ambient_kpa)
+
     def gain(self, ambient_kpa: float) -> float:
         """ref_kpa / ambient_kpa for one ambient (1.0 when it is not a finite number)."""
         a = float(ambient_kpa)

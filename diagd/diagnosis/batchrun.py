@@ -20,6 +20,7 @@ import numpy as np
 
 from diagd.diagnosis import kernels
 from diagd.diagnosis.ambient import (
+    AmbientCompensation,
     ambient_per_sample,
     input_guard,
     off_reference,
@@ -57,11 +58,18 @@ def _field(arrays, name: str) -> np.ndarray:
     return np.asarray(v, dtype=float)
 
 
-def io_arrays(arrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(time_s (N,), u (N, 2): throttle_deg, fuel_gps, y (N, 3): speed_rpm, map_kpa, mat_degc)."""
+def io_arrays(
+    arrays, ambient: AmbientCompensation | None = None, ambient_kpa: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(time_s (N,), u (N, 2): throttle_deg, fuel_gps, y (N, 3): speed_rpm, map_kpa, mat_degc).
+
+    With ``ambient``, map_kpa is referred to its training ambient by the run's own ambient,
+    else by ``ambient_kpa`` (``diagd.diagnosis.ambient.ambient_per_sample``)."""
     t = _field(arrays, "time_s")
     u = np.column_stack([_field(arrays, "throttle_deg"), _field(arrays, "fuel_gps")])
     y = np.column_stack([_field(arrays, n) for n in ("speed_rpm", "map_kpa", "mat_degc")])
+    if ambient is not None:
+        y[:, 1] = referred_map_kpa(ambient, arrays, y[:, 1], ambient_kpa)
     return t, u, y
 
 
@@ -69,10 +77,11 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     """``Diagnoser.run`` of ``d`` (see there); returns (VerdictArrays fields as a dict, the
     online state after the last sample)."""
     t, u, y = io_arrays(arrays)
-    if d.ambient is not None:
-        y[:, 1] = referred_map_kpa(d.ambient, arrays, y[:, 1], d.ambient_kpa)
-    cnt = _counter_array(arrays, len(t))
     n = len(t)
+    amb = None if d.ambient is None else ambient_per_sample(arrays, n, d.ambient_kpa)
+    if d.ambient is not None:
+        y[:, 1] = d.ambient.map_kpa(y[:, 1], amb)
+    cnt = _counter_array(arrays, len(t))
     sc = d.model.scaling_
     us, ys = sc.u(u), sc.y(y)
     with np.errstate(invalid="ignore"):
@@ -123,7 +132,6 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     if hold:
         # an input outside its trained range holds the verdicts (``Diagnoser.step``); a
         # restart given (the daemon's reset) clears the hold, one for a gap does not
-        amb = ambient_per_sample(arrays, n, d.ambient_kpa)
         out = out_of_range(us) & valid & off_reference(d.ambient, amb)
         left = st_in.guard_left
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):

@@ -109,7 +109,7 @@ class Diagnoser:
     ambient : ``AmbientCompensation`` of a model trained to hold at other altitudes, or None
         (the model holds at its training altitude only). ``set_ambient`` gives it the
         run's ambient pressure; a run's own ``ambient_kpa`` array (``run``) or a sample's
-        ``ambient_kpa`` attribute (``step``) comes first where it is a finite number.
+        ``ambient_kpa`` attribute (``step``) comes first where it is a positive number.
     max_gap_samples : up to this many missing samples are bridged; more restart the model.
     gap_step_tol, gap_hold_base, gap_hold_per : after a bridged gap of m samples across which an
         input moved by more than gap_step_tol (scaled), the filters hold for the next
@@ -231,10 +231,7 @@ class Diagnoser:
     def _map(self, sample) -> float:
         """The sample's manifold pressure, kPa, referred to the training ambient if known."""
         comp, a = self.ambient, self._ambient_of(sample)
-        if comp is None or a is None:
-            return sample.map_kpa
-        p0 = comp.map_zero_kpa
-        return p0 + (sample.map_kpa - p0) * comp.gain(a)
+        return sample.map_kpa if comp is None or a is None else comp.refer(sample.map_kpa, a)
 
     def _held(self, u0: float, u1: float, sample) -> bool:
         """The range hold at a diagnosed sample with scaled inputs (u0, u1), counted down

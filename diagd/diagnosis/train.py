@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
 
-from diagd.diagnosis.ambient import AmbientCompensation, referred_map_kpa, zero_flow_pressure
+from diagd.diagnosis.ambient import AmbientCompensation, zero_flow_pressure
 from diagd.diagnosis.calibrate import CalibrationError, calibrate_thresholds
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import PAPER_DETECTOR, eq8_filter, thresholds_from_validation
@@ -169,7 +170,7 @@ def train_diagnoser(
     reach as far back in time (:func:`stretched_lags`). The paper preset stays per sample.
 
     ambient_kpa: the healthy driving's ambient pressure, kPa, when known (a run's own
-    ``ambient_kpa`` array, where finite, comes first): the model is then trained to hold at
+    ``ambient_kpa`` array, where a positive number, comes first): the model is then trained to hold at
     other altitudes (``AMBIENT_MODEL`` as the structure unless ``model_config`` is given, the
     manifold pressure referred to this ambient, ``diagd.diagnosis.ambient``); None: the model
     holds at the training altitude only. Not for the paper preset.
@@ -192,7 +193,7 @@ def train_diagnoser(
             f"ambient: manifold pressure referred to {ambient.ref_kpa:.1f} kPa "
             f"(zero-flow pressure {ambient.map_zero_kpa:.1f} kPa); speed reads the fuel only"
         )
-    io = _io_arrays_at(ambient, ambient_kpa)
+    io = partial(io_arrays, ambient=ambient, ambient_kpa=ambient_kpa)
     h = [io(a) for a in healthy]
     v = [io(a) for a in validation]
     if not v:
@@ -331,8 +332,8 @@ def train_diagnoser(
 
 
 def ambient_compensation(healthy, ambient_kpa: float) -> AmbientCompensation:
-    """The compensation for healthy runs driven at ``ambient_kpa`` (kPa; a run's own finite
-    ``ambient_kpa`` per sample comes first): the zero-flow pressure from all of them.
+    """The compensation for healthy runs driven at ``ambient_kpa`` (kPa): the zero-flow
+    pressure from all of them (absolute pressures, so their own ambient does not matter).
 
     Raises AmbientError when it cannot be estimated (docs/method.md, "Ambient pressure")."""
     ref = float(ambient_kpa)
@@ -340,19 +341,6 @@ def ambient_compensation(healthy, ambient_kpa: float) -> AmbientCompensation:
     t, u, y = (np.concatenate(c) for c in zip(*(io_arrays(a) for a in healthy), strict=True))
     p0 = zero_flow_pressure(y[:, 1], y[:, 2], y[:, 0], u[:, 1])
     return AmbientCompensation(ref, p0)
-
-
-def _io_arrays_at(ambient: AmbientCompensation | None, ambient_kpa: float | None):
-    """``io_arrays`` with the manifold pressure referred to the training ambient (if any)."""
-    if ambient is None:
-        return io_arrays
-
-    def io(arrays):
-        t, u, y = io_arrays(arrays)
-        y[:, 1] = referred_map_kpa(ambient, arrays, y[:, 1], ambient_kpa)
-        return t, u, y
-
-    return io
 
 
 def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[np.ndarray]:
