@@ -82,13 +82,22 @@ def test_paper_scenario_live_sets_exactly_the_five_dtcs(diagnoser, tmp_path):
     t = threading.Thread(target=broadcast, args=(ecu_bus, sc), kwargs={"speed": None})
     try:
         t.start()
-        daemon.run(until=lambda: session.stats.samples >= sc.samples, duration_s=120)
+        daemon.run(until=lambda: session.stats.frames_seen >= 2 * sc.samples, duration_s=120)
         t.join()
     finally:
         daemon.stop()
         ecu_bus.shutdown()
         daemon_bus.shutdown()
-    assert session.stats.samples == sc.samples
+    # Every frame is accounted for. The in-process sender shares the GIL with the daemon and
+    # the test run's garbage collector, and the virtual bus stamps frames at send: a pause of
+    # over 0.1 s between a pair's two sends (seen on CI, once in 6000) splits the pair, which
+    # the decoder must count as unpaired (both frames), not lose or mis-pair.
+    dec = session.decoder.stats
+    unpaired = dec.rejected_by_reason["unpaired"]
+    assert session.stats.frames_seen == 2 * sc.samples
+    assert dec.accepted + unpaired == 2 * sc.samples, dec
+    assert session.stats.samples == sc.samples - unpaired // 2
+    assert unpaired <= 2 * 3, dec  # a split pair is rare; many would mean a pairing bug
     records = {r.code: r for r in session.dtc.records()}
     confirmed = {c for c, r in records.items() if r.confirmed}
     assert confirmed == FAULT_CODES
