@@ -9,9 +9,10 @@ Training never uses them, so a model file rebuilds byte for byte with or without
 
 Loading (:func:`load`) imports numba, compiles (first run: seconds) or loads the compiled code
 from numba's cache (``cache=True``: next to this file, or, where the package folder is
-read-only, ``$NUMBA_CACHE_DIR`` or ``$XDG_CACHE_HOME/diagd/numba``), and runs every kernel on a
-tiny input. ``DIAGD_NO_JIT=1`` forces the numpy path; a missing or broken numba gives the numpy
-path with one warning line.
+read-only, ``$NUMBA_CACHE_DIR`` or ``$XDG_CACHE_HOME/diagd/numba``; from the cache without
+numba's registries, which only compiling needs), and runs every kernel on a tiny input.
+``DIAGD_NO_JIT=1`` forces the numpy path; a missing or broken numba gives the numpy path with
+one warning line.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 # Diagnoser.run loads the kernels for batches at least this long: importing numba and loading
-# its cached code takes 0.4-1.2 s (4x importing numpy), the numpy model loop 7-30 us a sample.
+# its cached code takes 0.3-0.4 s (0.5-0.7 s before the lean load, _lean_cache_loads), the numpy
+# model loop 7-30 us a sample.
 BATCH_MIN_SAMPLES = 30_000
 ENV_OFF = "DIAGD_NO_JIT"
 
@@ -220,6 +222,39 @@ def _without_scipy_blas():
             del sys.modules[name]
 
 
+@contextlib.contextmanager
+def _lean_cache_loads():
+    """While the kernels load: numba's cache, before it loads code, refreshes the target
+    context, which imports and installs every registry numba has (its np.random, typed
+    containers, jitclass, linalg ...: 0.15-0.3 s, half of a warm load). Code from the cache
+    needs none of it, only numba's runtime (NRT); a compile (cache miss) refreshes the context
+    itself (``numba.core.compiler``). Anything unexpected in numba: its own way."""
+    try:
+        from numba.core import caching
+        from numba.core.runtime import rtsys
+
+        cls = caching.Cache
+        orig = cls.__dict__["load_overload"]
+        load_one, guard = cls._load_overload, cls._guard_against_spurious_io_errors
+    except (ImportError, AttributeError, KeyError):
+        yield
+        return
+
+    def load_overload(self, sig, target_context):
+        try:
+            rtsys.initialize(target_context)
+            with guard(self):
+                return load_one(self, sig, target_context)
+        except Exception:  # let numba load it its own way (or say why it cannot)
+            return orig(self, sig, target_context)
+
+    cls.load_overload = load_overload
+    try:
+        yield
+    finally:
+        cls.load_overload = orig
+
+
 def load() -> types.SimpleNamespace | None:
     """Import numba and compile (or load) the kernels; None (one warning) when that fails."""
     global _kernels, _failed
@@ -237,7 +272,7 @@ def load() -> types.SimpleNamespace | None:
             if where is not None:  # numba may have been imported before NUMBA_CACHE_DIR was set
                 setattr(numba.config, "CACHE_DIR", str(where))  # noqa: B010
             ns = _compile(numba)
-            with _without_scipy_blas():
+            with _without_scipy_blas(), _lean_cache_loads():
                 _smoke(ns)
         except Exception as exc:  # ImportError, a numba/numpy mismatch, a compile error
             _failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
@@ -260,7 +295,8 @@ def step_kernel():
                 from diagd.diagnosis import stepkernel
 
                 try:
-                    ns.step = stepkernel.compile_step(ns.jit)
+                    with _without_scipy_blas(), _lean_cache_loads():
+                        ns.step = stepkernel.compile_step(ns.jit)
                 except Exception as exc:
                     _failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
                     log.warning("diagd: compiled step unavailable (%s): using numpy", _failed)
