@@ -67,11 +67,13 @@ class Sample:
 
 @dataclass(frozen=True, slots=True)
 class AmbientSample(Sample):
-    """A Sample with the vehicle's ambient (barometric) pressure, kPa: what a signal map's
-    ``ambient_kpa`` role reads (a model trained with the ambient refers the manifold pressure
-    to its training ambient by it)."""
+    """A Sample with the vehicle's ambient (barometric) pressure, kPa, and ambient temperature,
+    degC: what a signal map's ``ambient_kpa`` and ``ambient_degc`` roles read (NaN: not read; a
+    model trained with the ambient refers the manifold pressure and temperature to its
+    training ambient by them)."""
 
     ambient_kpa: float = math.nan
+    ambient_degc: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,6 +7,7 @@ samples it returns (one element per sample).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -26,6 +27,11 @@ SAMPLE_DTYPES: dict[str, Any] = {
     "counter_jump": np.bool_,
     "frame_index": np.int64,
 }
+AMBIENT_FIELDS = ("ambient_kpa", "ambient_degc")  # optional float64 columns (NaN: not read)
+
+
+def _or_nan(values: np.ndarray | None, n: int) -> np.ndarray:
+    return np.full(n, np.nan) if values is None else values
 
 
 @dataclass(slots=True)
@@ -40,7 +46,8 @@ class SampleArrays:
       were lost just before it);
     - ``frame_index`` int64: index of the sample's last frame in the frame sequence fed (for
       read_samples: counted over all frames of all logs, from 0);
-    - ``ambient_kpa`` float64 kPa or None: the ambient pressure, when the signal map reads it.
+    - ``ambient_kpa`` float64 kPa or None: the ambient pressure, when the signal map reads it;
+    - ``ambient_degc`` float64 degC or None: the ambient temperature, when the map reads it.
     """
 
     time_s: np.ndarray
@@ -53,6 +60,7 @@ class SampleArrays:
     counter_jump: np.ndarray
     frame_index: np.ndarray
     ambient_kpa: np.ndarray | None = None  # float64 kPa, when the signal map reads it
+    ambient_degc: np.ndarray | None = None  # float64 degC, when the signal map reads it
 
     def __len__(self) -> int:
         return int(self.time_s.shape[0])
@@ -69,9 +77,13 @@ class SampleArrays:
             float(self.throttle_deg[i]),
             float(self.fuel_gps[i]),
         )
-        if self.ambient_kpa is None:
+        if self.ambient_kpa is None and self.ambient_degc is None:
             return Sample(*values)
-        return AmbientSample(*values, float(self.ambient_kpa[i]))
+        return AmbientSample(
+            *values,
+            math.nan if self.ambient_kpa is None else float(self.ambient_kpa[i]),
+            math.nan if self.ambient_degc is None else float(self.ambient_degc[i]),
+        )
 
     def to_samples(self) -> list[Sample]:
         return [self.sample(i) for i in range(len(self))]
@@ -91,10 +103,11 @@ class SampleArrays:
             name: np.concatenate([getattr(p, name) for p in parts]).astype(dt, copy=False)
             for name, dt in SAMPLE_DTYPES.items()
         }
-        if any(p.ambient_kpa is not None for p in parts):  # NaN where a part has none
-            out["ambient_kpa"] = np.concatenate(
-                [np.full(len(p), np.nan) if p.ambient_kpa is None else p.ambient_kpa for p in parts]
-            ).astype(np.float64, copy=False)
+        for name in AMBIENT_FIELDS:  # NaN where a part has none
+            if any(getattr(p, name) is not None for p in parts):
+                out[name] = np.concatenate(
+                    [_or_nan(getattr(p, name), len(p)) for p in parts]
+                ).astype(np.float64, copy=False)
         return cls(**out)
 
     @classmethod
@@ -110,9 +123,8 @@ class SampleArrays:
             else:
                 out[name] = np.array([getattr(s, name) for s in samples], dtype=dt)
         if samples and all(isinstance(s, AmbientSample) for s in samples):
-            out["ambient_kpa"] = np.array(
-                [s.ambient_kpa for s in samples if isinstance(s, AmbientSample)], dtype=np.float64
-            )
+            for name in AMBIENT_FIELDS:
+                out[name] = np.array([getattr(s, name) for s in samples], dtype=np.float64)
         return cls(**out)
 
 

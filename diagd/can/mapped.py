@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from diagd.can.arrays import SAMPLE_DTYPES, SampleArrays
+from diagd.can.arrays import AMBIENT_FIELDS, SAMPLE_DTYPES, SampleArrays
 from diagd.can.checks import (
     COUNTER_JUMP,
     FLAG_ERROR,
@@ -50,11 +50,11 @@ from diagd.schema import AmbientSample, Sample
 
 logger = logging.getLogger(__name__)
 
-# Roles in Sample order, then the ambient roles: ambient_kpa goes into an AmbientSample,
-# ambient_degc is read (and checked) but not yet part of a sample.
+# Roles in Sample order, then the ambient roles, which go into an AmbientSample.
 SAMPLE_ROLES: tuple[str, ...] = ("map_kpa", "mat_degc", "speed_rpm", "throttle_deg", "fuel_gps")
 ALL_ROLES: tuple[str, ...] = (*SAMPLE_ROLES, "ambient_kpa", "ambient_degc")
 _AMBIENT = ALL_ROLES.index("ambient_kpa")
+_AMBIENT_DEGC = ALL_ROLES.index("ambient_degc")
 PERIOD_INTERVALS = 16  # refresh intervals measured before a role's period is fixed
 PROVISIONAL_MAX_AGE_S = 1.0  # before a role's period is known
 MAX_EMIT_PER_FRAME = 100_000
@@ -142,7 +142,9 @@ class MappedDecoder:
             self.plans[(plan.frame_id, plan.extended)] = plan
         self.mapped = tuple(r for r in ALL_ROLES if r in signal_map.roles)
         self.has_fuel = "fuel_gps" in signal_map.roles
-        self.has_ambient = "ambient_kpa" in signal_map.roles
+        self.has_ambient = "ambient_kpa" in signal_map.roles or "ambient_degc" in signal_map.roles
+        # which ambient values a sample carries (NaN: the map does not read it)
+        self._ambient_read = tuple(r in signal_map.roles for r in ("ambient_kpa", "ambient_degc"))
         self.role_max_age: list[float | None] = [None] * len(ALL_ROLES)
         for plan in self.plans.values():
             for rd in plan.reads:
@@ -420,7 +422,9 @@ class MappedDecoder:
             fuel = v[4] if self.has_fuel else 0.0
             sample: Sample
             if self.has_ambient:
-                sample = AmbientSample(tk, k & 0x0F, v[0], v[1], v[2], v[3], fuel, v[_AMBIENT])
+                pa = v[_AMBIENT] if self._ambient_read[0] else math.nan
+                ta = v[_AMBIENT_DEGC] if self._ambient_read[1] else math.nan
+                sample = AmbientSample(tk, k & 0x0F, v[0], v[1], v[2], v[3], fuel, pa, ta)
             else:
                 sample = Sample(tk, k & 0x0F, v[0], v[1], v[2], v[3], fuel)
             self._ready.append((sample, index))
@@ -504,8 +508,9 @@ def _arrays(samples: list[tuple[Sample, int]]) -> SampleArrays:
         cols["frame_index"][j] = idx
     cols["counter_jump"][:] = False
     if samples and isinstance(samples[0][0], AmbientSample):
-        amb = [s.ambient_kpa if isinstance(s, AmbientSample) else np.nan for s, _ in samples]
-        cols["ambient_kpa"] = np.array(amb, dtype=np.float64)
+        for name in AMBIENT_FIELDS:
+            amb = [getattr(s, name) if isinstance(s, AmbientSample) else np.nan for s, _ in samples]
+            cols[name] = np.array(amb, dtype=np.float64)
     return SampleArrays(**cols)
 
 

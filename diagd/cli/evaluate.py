@@ -210,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     except (ModelFileError, LogError, DbcError, SignalMapError, TruthError) as exc:
         print(f"diagd: error: {exc}", file=sys.stderr)
         return 2
-    note = use_ambient(diag, args.ambient_kpa)
+    note = use_ambient(diag, args.ambient_kpa, args.ambient_degc)
     if note:
         print(f"diagd: note: {note}", file=sys.stderr)
     verdicts = diag.run(arrays, restarts=gap_restarts(arrays.time_s))

@@ -193,7 +193,9 @@ def build_components(
         raise SystemExit(_err(str(exc))) from None
     for warning in diagnoser.meta.get("warnings") or ():  # e.g. trained with --force
         print(f"diagd: warning: the model file says: {warning}", file=sys.stderr)
-    note = use_ambient(diagnoser, getattr(args, "ambient_kpa", None))
+    note = use_ambient(
+        diagnoser, getattr(args, "ambient_kpa", None), getattr(args, "ambient_degc", None)
+    )
     if note and not getattr(args, "quiet", False):
         print(f"diagd: note: {note}", file=sys.stderr)
     try:
@@ -481,7 +483,10 @@ class LiveService:
         try:
             calibration = _load_config(new)
             diagnoser = Diagnoser.from_file(new.model, dbc_path=args.dbc)
-            use_ambient(diagnoser, getattr(args, "ambient_kpa", None))  # a change needs a restart
+            # a change needs a restart
+            use_ambient(
+                diagnoser, getattr(args, "ambient_kpa", None), getattr(args, "ambient_degc", None)
+            )
             version, model_hash = model_identity(new.model, diagnoser)
         except (DiagdError, OSError) as exc:
             events.emit("reload_refused", time.time(), error=str(exc))

@@ -135,24 +135,34 @@ def speed(text: str) -> float | None:
 
 # kept here, not imported from diagd.diagnosis.ambient, so that --help imports no numerics
 _AMBIENT_KPA = (50.0, 110.0)
+_AMBIENT_DEGC = (-50.0, 60.0)
 
 
-def _ambient_kpa(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a pressure in kPa: {text!r}") from None
-    lo, hi = _AMBIENT_KPA
-    if not lo <= v <= hi:
-        raise argparse.ArgumentTypeError(
-            f"an ambient pressure is {lo:g} to {hi:g} kPa (sea level 101.3, 1,500 m about 84.5), "
-            f"not {text!r}"
-        )
-    return v
+def _ranged(what: str, unit: str, bounds: tuple[float, float], hint: str = ""):
+    """An argparse type: a number of ``unit`` within ``bounds``, else a message naming both."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a {what} in {unit}: {text!r}") from None
+        lo, hi = bounds
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(
+                f"an ambient {what} is {lo:g} to {hi:g} {unit}{hint}, not {text!r}"
+            )
+        return v
+
+    return parse
+
+
+_ambient_kpa = _ranged("pressure", "kPa", _AMBIENT_KPA, " (sea level 101.3, 1,500 m about 84.5)")
+_ambient_degc = _ranged("temperature", "degC", _AMBIENT_DEGC)
 
 
 def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> None:
-    """``--ambient-kpa KPA``: the ambient (barometric) pressure the log(s) were driven at."""
+    """``--ambient-kpa KPA`` and ``--ambient-degc DEGC``: the ambient (barometric) pressure and
+    the ambient temperature the log(s) were driven at."""
     if training:
         what = (
             "ambient (barometric) pressure the healthy logs were driven at, kPa: the model is "
@@ -163,32 +173,61 @@ def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> N
             "healthy logs' median) if it reads one, else not known: the model holds for the "
             "training altitude only"
         )
+        what_t = (
+            "ambient temperature the healthy logs were driven at, degC: as --ambient-kpa, for "
+            "other ambient temperatures (the manifold temperature, and the pressure's share of "
+            "it, referred to this one; docs/method.md, ambient temperature); default: the "
+            "signal map's ambient_degc (the healthy logs' median) if it reads one, else not "
+            "known: the model holds for the training temperature only"
+        )
     else:
         what = (
             "ambient (barometric) pressure during the run, kPa, for a model trained with "
             "--ambient-kpa (its manifold pressure is referred to the training ambient); "
             "default: the training ambient (sea level 101.3, 1,500 m about 84.5)"
         )
+        what_t = (
+            "ambient temperature during the run, degC, for a model trained with "
+            "--ambient-degc (its manifold temperature and pressure are referred to the "
+            "training ambient); default: the training ambient temperature"
+        )
     parser.add_argument(
         "--ambient-kpa", type=_ambient_kpa, metavar="KPA", dest="ambient_kpa", help=what
     )
+    parser.add_argument(
+        "--ambient-degc", type=_ambient_degc, metavar="DEGC", dest="ambient_degc", help=what_t
+    )
 
 
-def use_ambient(diag, ambient_kpa: float | None) -> str | None:
-    """Give ``diag`` the run's ambient pressure (kPa, or None); returns a note for stderr when
-    the pairing of model and option deserves one, else None."""
+def use_ambient(diag, ambient_kpa: float | None, ambient_degc: float | None = None) -> str | None:
+    """Give ``diag`` the run's ambient pressure (kPa) and temperature (degC; each None: not
+    known); returns a note for stderr when the pairing of model and options deserves one,
+    else None."""
     comp = diag.ambient
+    given = [f"--ambient-kpa {ambient_kpa:g}"] if ambient_kpa is not None else []
+    given += [f"--ambient-degc {ambient_degc:g}"] if ambient_degc is not None else []
     if comp is None:
-        if ambient_kpa is None:
+        if not given:
             return None
         return (
-            f"--ambient-kpa {ambient_kpa:g} ignored: the model was not trained for other "
-            "altitudes (diagd train --ambient-kpa) and holds at its training altitude only"
+            f"{' and '.join(given)} ignored: the model was not trained for another ambient "
+            "(diagd train --ambient-kpa / --ambient-degc) and holds at its training ambient only"
         )
-    diag.set_ambient(ambient_kpa)
-    if ambient_kpa is None:
-        return (
+    diag.set_ambient(ambient_kpa, ambient_degc)
+    notes = []
+    if comp.ref_kpa is None and ambient_kpa is not None:
+        notes.append(f"--ambient-kpa {ambient_kpa:g} ignored: the model was trained without it")
+    if comp.ref_degc is None and ambient_degc is not None:
+        notes.append(f"--ambient-degc {ambient_degc:g} ignored: the model was trained without it")
+    if comp.ref_kpa is not None and ambient_kpa is None:
+        notes.append(
             f"the model refers the manifold pressure to the ambient; none given "
             f"(--ambient-kpa): the run is taken at the training ambient, {comp.ref_kpa:.1f} kPa"
         )
-    return None
+    if comp.ref_degc is not None and ambient_degc is None:
+        notes.append(
+            f"the model refers the manifold temperature to the ambient; none given "
+            f"(--ambient-degc): the run is taken at the training ambient, "
+            f"{comp.ref_degc:.1f} degC"
+        )
+    return "; ".join(notes) or None

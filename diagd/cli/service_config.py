@@ -52,6 +52,7 @@ EXAMPLES: dict[str, Any] = {
     "duration": 3600.0,
     "metrics_port": 9108,
     "ambient_kpa": 84.5,
+    "ambient_degc": -5.0,
 }
 # UDS IDs default to the model's signal map, else these (diagd.can.signalmap.DEFAULT_UDS)
 _UDS_EXAMPLES = {"uds_rx": 0x7E1, "uds_tx": 0x7E9, "uds_functional": 0x7DF}

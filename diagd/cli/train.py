@@ -30,7 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "                                     a vehicle's own DBC (docs/vehicles.md)\n"
         "  diagd train --healthy drive1.log drive2.log --ambient-kpa 101.3 --out alt\n"
         "                                     a model that holds at other altitudes; then\n"
-        "                                     diagd replay mountain.log --model alt.npz --ambient-kpa 84.5\n\n"
+        "                                     diagd replay mountain.log --model alt.npz --ambient-kpa 84.5\n"
+        "  diagd train --healthy drive1.log --ambient-kpa 101.3 --ambient-degc 24 --out amb\n"
+        "                                     and other ambient temperatures; then\n"
+        "                                     diagd replay winter.log --model amb.npz --ambient-degc -5\n\n"
         "Healthy logs: dealt into two folds, each judging the structures fitted on the other;\n"
         "the thresholds come from the chosen model's free-running residuals over all of them.\n"
         "Too little healthy driving for the threshold fit, or fault runs in an operating range\n"
@@ -157,9 +160,11 @@ def run(args: argparse.Namespace) -> int:
             )
             if not args.force:
                 raise TruthError(coverage_warning + " (or --force)")
-        ambient_kpa = args.ambient_kpa
+        ambient_kpa, ambient_degc = args.ambient_kpa, args.ambient_degc
         if ambient_kpa is None and "ambient_kpa" in smap.roles:
-            ambient_kpa = logged_ambient_kpa(healthy)  # the map reads it: the logs' own
+            ambient_kpa = logged_ambient(healthy, "ambient_kpa")  # the map reads it: the logs'
+        if ambient_degc is None and "ambient_degc" in smap.roles:
+            ambient_degc = logged_ambient(healthy, "ambient_degc")
         bar.update(label=f"training ({args.preset} preset, {args.budget} structures)")
         diag, rep = train_diagnoser(
             healthy,
@@ -171,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
             force=args.force,
             sample_time_s=smap.sample_time_s,
             ambient_kpa=ambient_kpa,
+            ambient_degc=ambient_degc,
         )
         if args.signals:  # without: engine.dbc's map (null), so the shipped model rebuilds as is
             diag.signals = smap.to_dict()
@@ -199,7 +205,8 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in rep.notes:
         print(f"note: {note}")
-    print(f"note: {ambient_note(diag.ambient)}")
+    for note in ambient_notes(diag.ambient):
+        print(f"note: {note}")
     if rep.selection is not None:
         sel = rep.selection
         print(
@@ -236,35 +243,54 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def ambient_note(ambient=None) -> str:
-    """What the model knows of the ambient: a drive at another altitude moves the manifold
+def ambient_notes(ambient=None) -> list[str]:
+    """What the model knows of the ambient, a line each for pressure and temperature: a drive at another altitude moves the manifold
     pressure like a sensor fault (measured: a climb from 101.3 to 84.5 kPa over 20 minutes set a
-    false P2279 at about 97 kPa, 400 m, with the model of `diagd train`)."""
-    if ambient is not None:
-        return (
+    false P2279 at about 97 kPa, 400 m, with the model of `diagd train`), a day 10 K warmer the
+    manifold temperature (bench/ambient.py --temperature)."""
+    notes = []
+    if ambient is not None and ambient.ref_kpa is not None:
+        notes.append(
             f"trained for other altitudes: the manifold pressure is referred to "
             f"{ambient.ref_kpa:.1f} kPa; the run's ambient comes from the signal map's "
             "ambient_kpa, else from --ambient-kpa; a healthy drive at 1,500 m still raises "
             "some false alarms (docs/method.md, ambient pressure)"
         )
-    return (
-        "ambient pressure not known (no [inputs] ambient_kpa in the signal map, no "
-        "--ambient-kpa): the model holds for the altitude it was "
-        "trained at; about 400 m higher or lower moves the manifold pressure like a fault "
-        "(train with --ambient-kpa for other altitudes; docs/method.md, ambient pressure)"
-    )
+    else:
+        notes.append(
+            "ambient pressure not known (no [inputs] ambient_kpa in the signal map, no "
+            "--ambient-kpa): the model holds for the altitude it was "
+            "trained at; about 400 m higher or lower moves the manifold pressure like a fault "
+            "(train with --ambient-kpa for other altitudes; docs/method.md, ambient pressure)"
+        )
+    if ambient is not None and ambient.ref_degc is not None:
+        notes.append(
+            f"trained for other ambient temperatures: the manifold temperature is referred to "
+            f"{ambient.ref_degc:.1f} degC; the run's comes from the signal map's ambient_degc, "
+            "else from --ambient-degc (docs/method.md, ambient temperature)"
+        )
+    else:
+        notes.append(
+            "ambient temperature not known (no [inputs] ambient_degc in the signal map, no "
+            "--ambient-degc): the model holds for the ambient temperature it was trained at; "
+            "a day 10 K warmer or colder moves the manifold temperature like a fault (train "
+            "with --ambient-degc; docs/method.md, ambient temperature)"
+        )
+    return notes
 
 
-def logged_ambient_kpa(healthy) -> float:
-    """The healthy logs' median ambient pressure, kPa (their ``ambient_kpa`` samples)."""
+def logged_ambient(healthy, name: str) -> float:
+    """The healthy logs' median ambient pressure (kPa) or temperature (degC): their ``name``
+    (``ambient_kpa``, ``ambient_degc``) samples."""
     import numpy as np
 
     from diagd.cli.evaluate import TruthError
 
-    amb = np.concatenate([a.ambient_kpa for a in healthy if a.ambient_kpa is not None])
+    parts = [getattr(a, name) for a in healthy if getattr(a, name, None) is not None]
+    amb = np.concatenate(parts) if parts else np.empty(0)
     amb = amb[np.isfinite(amb)]
     if not len(amb):
-        raise TruthError("the signal map reads ambient_kpa, but no healthy log has a value")
+        raise TruthError(f"the signal map reads {name}, but no healthy log has a value")
     return float(np.median(amb))
 
 

@@ -14,6 +14,16 @@ altitude (fuel, absolute pressure, speed) stay where they were at sea level, onl
 throttle. A model whose speed channel reads fuel and its own speed only
 (``diagd.diagnosis.train.AMBIENT_MODEL``) therefore holds at altitude; one that reads the
 throttle does not (docs/method.md, "Ambient pressure").
+
+Ambient temperature (``ref_degc``, optional): the adiabatic manifold's temperature is
+proportional to the ambient's, T_i = T_a x (a function of the flows), so the measured manifold
+temperature is referred as T' = T x T_ref / T_a (kelvin). The throttle's air flow goes as
+p_a / sqrt(T_a) and the manifold pressure's gain from it as T_a, so at a fixed throttle and
+speed the pressure goes as p_a sqrt(T_a) where the throttle is choked, and less where the flow
+falls with the pressure ratio: the pressure's referral uses the effective ambient
+p_a (T_a / T_ref) ** x, x = MAP_TEMPERATURE_EXPONENT. The speed is not referred: its relation to the fuel shifts a little
+with the temperature (the same fuel at another manifold pressure), which is what remains
+(docs/method.md, "Ambient temperature").
 """
 
 from __future__ import annotations
@@ -26,6 +36,15 @@ import numpy as np
 # A barometric pressure outside this band (kPa) is not an ambient on a road: sea level is
 # 101.3, 5,000 m about 54, the deepest depression about 87 and the highest surface 108.
 AMBIENT_KPA_RANGE = (50.0, 110.0)
+# An ambient temperature outside this band (degC) is not one an engine is driven in.
+AMBIENT_DEGC_RANGE = (-50.0, 60.0)
+KELVIN = 273.15
+# (T_ref / T_a) ** x in the pressure's referral: 0.5 where the throttle is choked; less at the
+# larger openings, where the flow falls with the pressure ratio. The x that nulls the mean
+# pressure residual of 20-minute healthy drives at 0 / 35 degC (bench/temperature_exponent.py):
+# set_a 0.39 / 0.38 and large_3l0 0.38 / 0.35, where it was chosen; coarse_map_1l6 0.40 /
+# 0.38, slow_mat_2l0 0.39 / 0.39 and small_1l2 0.43 / 0.50, where it was checked.
+MAP_TEMPERATURE_EXPONENT = 0.4
 
 
 class AmbientError(ValueError):
@@ -34,24 +53,37 @@ class AmbientError(ValueError):
 
 @dataclass(frozen=True)
 class AmbientCompensation:
-    """How the manifold pressure is referred to the training ambient (module docstring).
+    """How the manifold pressure and temperature are referred to the training ambient (module
+    docstring).
 
-    ref_kpa: the healthy training drive's ambient pressure, kPa.
+    ref_kpa: the healthy training drive's ambient pressure, kPa; None: not known (a run's
+        ambient pressure is then not used).
     map_zero_kpa: manifold pressure at which the port air flow extrapolates to zero, kPa.
     range_hold_s: away from the training ambient (:func:`off_reference`), the verdicts are
         held (not detected, flagged ``warming_up``) while an input (throttle, fuel) was outside
         its trained range within the last range_hold_s seconds, s; 0: never. At altitude the
         low-throttle driving needs less fuel than any at sea level, and the networks
         extrapolate there (:func:`out_of_range`, :func:`input_guard`).
+    ref_degc: the healthy training drive's ambient temperature, degC; None: not known (a
+        run's ambient temperature is then not used).
+    map_temperature_exponent: the pressure's referral goes as (T_ref / T_a) to this power
+        (module docstring: 0.5 at a fixed throttle and speed with the throttle choked, less
+        where it is not; MAP_TEMPERATURE_EXPONENT by default).
     """
 
-    ref_kpa: float
+    ref_kpa: float | None
     map_zero_kpa: float
     range_hold_s: float = 2.0
+    ref_degc: float | None = None
+    map_temperature_exponent: float = MAP_TEMPERATURE_EXPONENT
 
     def __post_init__(self):
         lo, hi = AMBIENT_KPA_RANGE
-        if not (isinstance(self.ref_kpa, float | int) and lo <= self.ref_kpa <= hi):
+        if self.ref_kpa is None and self.ref_degc is None:
+            raise ValueError("an ambient compensation needs ref_kpa, ref_degc or both")
+        if self.ref_kpa is not None and not (
+            isinstance(self.ref_kpa, float | int) and lo <= self.ref_kpa <= hi
+        ):
             raise ValueError(f"ambient ref_kpa must be in {lo:g}..{hi:g} kPa, got {self.ref_kpa!r}")
         if not (isinstance(self.map_zero_kpa, float | int) and 0.0 <= self.map_zero_kpa < lo):
             raise ValueError(
@@ -59,51 +91,129 @@ class AmbientCompensation:
             )
         if not (isinstance(self.range_hold_s, float | int) and 0.0 <= self.range_hold_s <= 60.0):
             raise ValueError(f"ambient range_hold_s must be in 0..60 s, got {self.range_hold_s!r}")
+        x = self.map_temperature_exponent
+        if not (isinstance(x, float | int) and 0.0 <= x <= 1.0):
+            raise ValueError(f"ambient map_temperature_exponent must be in 0..1, got {x!r}")
+        tlo, thi = AMBIENT_DEGC_RANGE
+        if self.ref_degc is not None and not (
+            isinstance(self.ref_degc, float | int) and tlo <= self.ref_degc <= thi
+        ):
+            raise ValueError(
+                f"ambient ref_degc must be in {tlo:g}..{thi:g} degC, got {self.ref_degc!r}"
+            )
 
-    def map_kpa(self, map_kpa, ambient_kpa):
-        """The manifold pressure (kPa, scalar or array) at ``ambient_kpa`` (kPa, scalar or
-        array), referred to ``ref_kpa``; a non-finite ambient leaves it as it is."""
-        amb = np.asarray(ambient_kpa, dtype=float)
-        k = np.where(np.isfinite(amb), self.ref_kpa / np.where(np.isfinite(amb), amb, 1.0), 1.0)
+    def _gains(self, ambient_kpa, ambient_degc):
+        """(pressure gain, temperature ratio T_ref / T_a) per sample, numpy; 1.0 where the
+        run's ambient, or the training one, is not known."""
+        one = np.ones(np.broadcast(np.asarray(ambient_kpa), np.asarray(ambient_degc)).shape)
+        kp = one
+        if self.ref_kpa is not None:
+            a = np.asarray(ambient_kpa, dtype=float)
+            ok = np.isfinite(a) & (a > 0.0)
+            kp = one * np.where(ok, self.ref_kpa / np.where(ok, a, 1.0), 1.0)
+        kt = one
+        if self.ref_degc is not None:
+            tk = np.asarray(ambient_degc, dtype=float) + KELVIN
+            ok = np.isfinite(tk) & (tk > 0.0)
+            kt = one * np.where(ok, (self.ref_degc + KELVIN) / np.where(ok, tk, 1.0), 1.0)
+        return kp * kt**self.map_temperature_exponent, kt
+
+    def map_kpa(self, map_kpa, ambient_kpa, ambient_degc=math.nan):
+        """The manifold pressure (kPa, scalar or array) at ``ambient_kpa`` (kPa) and
+        ``ambient_degc`` (degC; scalars or arrays), referred to the training ambient; an
+        ambient that is not a finite number leaves its part as it is."""
+        k, _ = self._gains(ambient_kpa, ambient_degc)
         out = self.map_zero_kpa + (np.asarray(map_kpa, dtype=float) - self.map_zero_kpa) * k
         return float(out) if out.ndim == 0 else out
 
-    def refer(self, map_kpa: float, ambient_kpa: float) -> float:
+    def mat_degc(self, mat_degc, ambient_degc):
+        """The manifold temperature (degC, scalar or array) at ``ambient_degc`` (degC, scalar
+        or array), referred to ``ref_degc`` (in kelvin: T' = T T_ref / T_a); unchanged where
+        either is not known."""
+        _, kt = self._gains(math.nan, ambient_degc)
+        out = (np.asarray(mat_degc, dtype=float) + KELVIN) * kt - KELVIN
+        return float(out) if out.ndim == 0 else out
+
+    def refer(self, map_kpa: float, ambient_kpa, ambient_degc=None) -> float:
         """``map_kpa`` for one sample (the per-sample path: no numpy), as :meth:`map_kpa`."""
         p0 = self.map_zero_kpa
-        return p0 + (map_kpa - p0) * self.gain(ambient_kpa)
+        return p0 + (map_kpa - p0) * self.gain(ambient_kpa, ambient_degc)
 
-    def gain(self, ambient_kpa: float) -> float:
-        """ref_kpa / ambient_kpa for one ambient (1.0 when it is not a finite number)."""
-        a = float(ambient_kpa)
-        return self.ref_kpa / a if math.isfinite(a) and a > 0.0 else 1.0
+    def refer_mat(self, mat_degc: float, ambient_degc) -> float:
+        """``mat_degc`` for one sample (no numpy), as :meth:`mat_degc`."""
+        return (mat_degc + KELVIN) * self.temperature_ratio(ambient_degc) - KELVIN
+
+    def gain(self, ambient_kpa, ambient_degc=None) -> float:
+        """The pressure's referral factor for one sample: ref_kpa / ambient_kpa times
+        sqrt(T_ref / T_a), each part 1.0 when not known (None or not a finite number)."""
+        g = 1.0
+        if self.ref_kpa is not None and ambient_kpa is not None:
+            a = float(ambient_kpa)
+            if math.isfinite(a) and a > 0.0:
+                g = self.ref_kpa / a
+        kt = self.temperature_ratio(ambient_degc)
+        return g if kt == 1.0 else g * kt**self.map_temperature_exponent
+
+    def temperature_ratio(self, ambient_degc) -> float:
+        """T_ref / T_a (kelvin) for one sample; 1.0 when either is not known."""
+        if self.ref_degc is None or ambient_degc is None:
+            return 1.0
+        tk = float(ambient_degc) + KELVIN
+        return (self.ref_degc + KELVIN) / tk if math.isfinite(tk) and tk > 0.0 else 1.0
 
     def to_dict(self) -> dict:
-        return {
-            "ref_kpa": float(self.ref_kpa),
-            "map_zero_kpa": float(self.map_zero_kpa),
-            "range_hold_s": float(self.range_hold_s),
-        }
+        d: dict = {}
+        if self.ref_kpa is not None:  # files without a temperature stay as they were
+            d["ref_kpa"] = float(self.ref_kpa)
+        d["map_zero_kpa"] = float(self.map_zero_kpa)
+        d["range_hold_s"] = float(self.range_hold_s)
+        if self.ref_degc is not None:
+            d["ref_degc"] = float(self.ref_degc)
+            d["map_temperature_exponent"] = float(self.map_temperature_exponent)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> AmbientCompensation:
-        return cls(float(d["ref_kpa"]), float(d["map_zero_kpa"]), float(d["range_hold_s"]))
+        ref_kpa, ref_degc = d.get("ref_kpa"), d.get("ref_degc")
+        return cls(
+            None if ref_kpa is None else float(ref_kpa),
+            float(d["map_zero_kpa"]),
+            float(d["range_hold_s"]),
+            None if ref_degc is None else float(ref_degc),
+            float(d.get("map_temperature_exponent", MAP_TEMPERATURE_EXPONENT)),
+        )
+
+    def describe(self) -> str:
+        """The training ambient in words, e.g. "101.3 kPa, 23.9 degC"."""
+        parts = [] if self.ref_kpa is None else [f"{self.ref_kpa:.1f} kPa"]
+        if self.ref_degc is not None:
+            parts.append(f"{self.ref_degc:.1f} degC")
+        return ", ".join(parts)
 
 
-# The range hold acts only this far from the training ambient (kPa; about 170 m): there the
-# model is in its trained conditions, and an input below its range is as likely an air leak
-# (less air, less feed-forward fuel) as driving the healthy data missed.
+# The range hold acts only this far from the training ambient (kPa; about 170 m, and kelvin):
+# there the model is in its trained conditions, and an input below its range is as likely an
+# air leak (less air, less feed-forward fuel) as driving the healthy data missed.
 HOLD_OFF_REFERENCE_KPA = 2.0
+HOLD_OFF_REFERENCE_K = 5.0
 
 
-def off_reference(comp: AmbientCompensation | None, ambient_kpa) -> np.ndarray | bool:
-    """Whether ``ambient_kpa`` (kPa, scalar or array; None or NaN: not known) is more than
-    HOLD_OFF_REFERENCE_KPA from the training ambient of ``comp``."""
-    if comp is None or ambient_kpa is None:
+def off_reference(
+    comp: AmbientCompensation | None, ambient_kpa, ambient_degc=None
+) -> np.ndarray | bool:
+    """Whether ``ambient_kpa`` (kPa) is more than HOLD_OFF_REFERENCE_KPA, or ``ambient_degc``
+    (degC) more than HOLD_OFF_REFERENCE_K, from the training ambient of ``comp`` (scalars or
+    arrays; None or NaN: not known)."""
+    if comp is None:
         return False
-    a = np.asarray(ambient_kpa, dtype=float)
+    out = np.asarray(False)
     with np.errstate(invalid="ignore"):
-        out = np.abs(a - comp.ref_kpa) > HOLD_OFF_REFERENCE_KPA
+        if comp.ref_kpa is not None and ambient_kpa is not None:
+            a = np.asarray(ambient_kpa, dtype=float)
+            out = out | (np.abs(a - comp.ref_kpa) > HOLD_OFF_REFERENCE_KPA)
+        if comp.ref_degc is not None and ambient_degc is not None:
+            a = np.asarray(ambient_degc, dtype=float)
+            out = out | (np.abs(a - comp.ref_degc) > HOLD_OFF_REFERENCE_K)
     return bool(out) if out.ndim == 0 else out
 
 
@@ -130,31 +240,54 @@ def input_guard(out: np.ndarray, hold: int, left: int = 0) -> tuple[np.ndarray, 
     return held, max(after, 0)
 
 
-def referred_map_kpa(
-    comp: AmbientCompensation, arrays, map_kpa: np.ndarray, ambient_kpa: float | None = None
-) -> np.ndarray:
-    """``map_kpa`` (kPa, one per sample of ``arrays``) referred to ``comp.ref_kpa``: by the
-    run's own ``ambient_kpa`` field (one per sample, or one for all) where it is a positive
-    number, else by ``ambient_kpa`` (the run's fixed ambient, kPa), else left as it is."""
-    return comp.map_kpa(map_kpa, ambient_per_sample(arrays, len(map_kpa), ambient_kpa))
+def refer_outputs(
+    comp: AmbientCompensation, y: np.ndarray, ambient_kpa: np.ndarray, ambient_degc: np.ndarray
+) -> None:
+    """Refer, in place, the manifold pressure (kPa) and temperature (degC) columns 1 and 2 of
+    ``y`` (N, 3) by the ambient at each sample (kPa, degC; NaN: not known)."""
+    y[:, 1] = comp.map_kpa(y[:, 1], ambient_kpa, ambient_degc)
+    if comp.ref_degc is not None:
+        y[:, 2] = comp.mat_degc(y[:, 2], ambient_degc)
+
+
+def ambients(
+    arrays, n: int, ambient_kpa: float | None = None, ambient_degc: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ambient pressure (kPa) and temperature (degC) at each of the ``n`` samples of
+    ``arrays``: as :func:`ambient_per_sample` and :func:`ambient_degc_per_sample`."""
+    return (
+        ambient_per_sample(arrays, n, ambient_kpa),
+        ambient_degc_per_sample(arrays, n, ambient_degc),
+    )
 
 
 def ambient_per_sample(arrays, n: int, ambient_kpa: float | None = None) -> np.ndarray:
     """The ambient (kPa) at each of the ``n`` samples of ``arrays``: its own ``ambient_kpa``
     field (one per sample, or one for all) where a positive number, else ``ambient_kpa``,
     else NaN."""
+    return _per_sample(arrays, n, "ambient_kpa", ambient_kpa, 0.0)
+
+
+def ambient_degc_per_sample(arrays, n: int, ambient_degc: float | None = None) -> np.ndarray:
+    """The ambient temperature (degC) at each of the ``n`` samples of ``arrays``: its own
+    ``ambient_degc`` field where a finite number above absolute zero, else ``ambient_degc``,
+    else NaN."""
+    return _per_sample(arrays, n, "ambient_degc", ambient_degc, -KELVIN)
+
+
+def _per_sample(arrays, n: int, name: str, fixed: float | None, above: float) -> np.ndarray:
     if isinstance(arrays, dict):
-        own = arrays.get("ambient_kpa")
+        own = arrays.get(name)
     else:
-        own = getattr(arrays, "ambient_kpa", None)
+        own = getattr(arrays, name, None)
     amb = np.full(n, np.nan)
     if own is not None:
         try:
             amb[:] = np.broadcast_to(np.asarray(own, dtype=float), amb.shape)
         except ValueError:
-            raise ValueError(f"ambient_kpa: {np.size(own)} values for {n} samples") from None
+            raise ValueError(f"{name}: {np.size(own)} values for {n} samples") from None
     with np.errstate(invalid="ignore"):
-        amb[~(np.isfinite(amb) & (amb > 0.0))] = np.nan if ambient_kpa is None else ambient_kpa
+        amb[~(np.isfinite(amb) & (amb > above))] = np.nan if fixed is None else fixed
     return amb
 
 

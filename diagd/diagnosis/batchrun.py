@@ -21,11 +21,11 @@ import numpy as np
 from diagd.diagnosis import kernels
 from diagd.diagnosis.ambient import (
     AmbientCompensation,
-    ambient_per_sample,
+    ambients,
     input_guard,
     off_reference,
     out_of_range,
-    referred_map_kpa,
+    refer_outputs,
 )
 from diagd.diagnosis.classify import isolate
 from diagd.diagnosis.detect import alarms, combined_residual, eq8_filter
@@ -59,17 +59,20 @@ def _field(arrays, name: str) -> np.ndarray:
 
 
 def io_arrays(
-    arrays, ambient: AmbientCompensation | None = None, ambient_kpa: float | None = None
+    arrays,
+    ambient: AmbientCompensation | None = None,
+    ambient_kpa: float | None = None,
+    ambient_degc: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(time_s (N,), u (N, 2): throttle_deg, fuel_gps, y (N, 3): speed_rpm, map_kpa, mat_degc).
 
-    With ``ambient``, map_kpa is referred to its training ambient by the run's own ambient,
-    else by ``ambient_kpa`` (``diagd.diagnosis.ambient.ambient_per_sample``)."""
+    With ``ambient``, map_kpa and mat_degc are referred to its training ambient by the run's
+    own ambient, else by ``ambient_kpa`` / ``ambient_degc`` (``diagd.diagnosis.ambient``)."""
     t = _field(arrays, "time_s")
     u = np.column_stack([_field(arrays, "throttle_deg"), _field(arrays, "fuel_gps")])
     y = np.column_stack([_field(arrays, n) for n in ("speed_rpm", "map_kpa", "mat_degc")])
     if ambient is not None:
-        y[:, 1] = referred_map_kpa(ambient, arrays, y[:, 1], ambient_kpa)
+        refer_outputs(ambient, y, *ambients(arrays, len(t), ambient_kpa, ambient_degc))
     return t, u, y
 
 
@@ -78,9 +81,10 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     online state after the last sample)."""
     t, u, y = io_arrays(arrays)
     n = len(t)
-    amb = None if d.ambient is None else ambient_per_sample(arrays, n, d.ambient_kpa)
+    amb = amb_t = None
     if d.ambient is not None:
-        y[:, 1] = d.ambient.map_kpa(y[:, 1], amb)
+        amb, amb_t = ambients(arrays, n, d.ambient_kpa, d.ambient_degc)
+        refer_outputs(d.ambient, y, amb, amb_t)
     cnt = _counter_array(arrays, len(t))
     sc = d.model.scaling_
     us, ys = sc.u(u), sc.y(y)
@@ -132,7 +136,7 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     if hold:
         # an input outside its trained range holds the verdicts (``Diagnoser.step``); a
         # restart given (the daemon's reset) clears the hold, one for a gap does not
-        out = out_of_range(us) & valid & off_reference(d.ambient, amb)
+        out = out_of_range(us) & valid & off_reference(d.ambient, amb, amb_t)
         left = st_in.guard_left
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             rows = a + np.flatnonzero(valid[a:b])

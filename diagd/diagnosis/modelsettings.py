@@ -11,7 +11,7 @@ import math
 import re
 from typing import Any
 
-from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE
+from diagd.diagnosis.ambient import AMBIENT_DEGC_RANGE, AMBIENT_KPA_RANGE
 from diagd.diagnosis.calibration import RANGES
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.model import INPUTS, ModelConfig
@@ -247,8 +247,20 @@ def _check_meta(meta: dict) -> None:
     _check_model(meta)
     _check_classifier(meta)
     if meta.get("ambient") is not None:
-        a = _section(meta, "ambient", {"ref_kpa", "map_zero_kpa", "range_hold_s"}, set())
-        _number(a, "ref_kpa", "ambient.", *AMBIENT_KPA_RANGE)
+        a = _section(
+            meta,
+            "ambient",
+            {"map_zero_kpa", "range_hold_s"},
+            {"ref_kpa", "ref_degc", "map_temperature_exponent"},
+        )
+        if "ref_kpa" not in a and "ref_degc" not in a:
+            raise _Bad("ambient", "needs ref_kpa, ref_degc or both")
+        if "ref_kpa" in a:
+            _number(a, "ref_kpa", "ambient.", *AMBIENT_KPA_RANGE)
+        if "ref_degc" in a:
+            _number(a, "ref_degc", "ambient.", *AMBIENT_DEGC_RANGE)
+        if "map_temperature_exponent" in a:
+            _number(a, "map_temperature_exponent", "ambient.", 0.0, 1.0)
         _number(a, "map_zero_kpa", "ambient.", 0.0, AMBIENT_KPA_RANGE[0] - 1e-9)
         _number(a, "range_hold_s", "ambient.", 0.0, 60.0)
     info = meta.get("info")

@@ -40,7 +40,13 @@ from pathlib import Path
 import numpy as np
 
 from diagd.diagnosis import batchrun, kernels, modelfile, stepkernel
-from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE, AmbientCompensation, off_reference
+from diagd.diagnosis.ambient import (
+    AMBIENT_DEGC_RANGE,
+    AMBIENT_KPA_RANGE,
+    KELVIN,
+    AmbientCompensation,
+    off_reference,
+)
 from diagd.diagnosis.batchrun import io_arrays  # noqa: F401  (its old home: train, tests)
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import (
@@ -106,10 +112,11 @@ class Diagnoser:
     warmup_samples : samples after a (re)start flagged ``warming_up``.
     preset, meta, signals : recorded in model files (signals: the signal map, plain data).
     sample_time_s : the model's step, s (``meta["sample_time_s"]`` if given, else 0.02 s).
-    ambient : ``AmbientCompensation`` of a model trained to hold at other altitudes, or None
-        (the model holds at its training altitude only). ``set_ambient`` gives it the
-        run's ambient pressure; a run's own ``ambient_kpa`` array (``run``) or a sample's
-        ``ambient_kpa`` attribute (``step``) comes first where it is a positive number.
+    ambient : ``AmbientCompensation`` of a model trained to hold at other altitudes and
+        ambient temperatures, or None (the model holds at its training ambient only).
+        ``set_ambient`` gives it the run's ambient pressure and temperature; a run's own
+        ``ambient_kpa`` / ``ambient_degc`` arrays (``run``) or a sample's attributes
+        (``step``) come first where they are numbers.
     max_gap_samples : up to this many missing samples are bridged; more restart the model.
     gap_step_tol, gap_hold_base, gap_hold_per : after a bridged gap of m samples across which an
         input moved by more than gap_step_tol (scaled), the filters hold for the next
@@ -158,7 +165,8 @@ class Diagnoser:
         hold_s = 0.0 if ambient is None else ambient.range_hold_s
         self.range_hold_samples = round(hold_s / self.sample_time_s)
         self._guard_left = 0
-        self.ambient_kpa: float | None = None  # the run's ambient (set_ambient)
+        self.ambient_kpa: float | None = None  # the run's ambient (set_ambient), kPa
+        self.ambient_degc: float | None = None  # and degC
         self.max_gap_samples = int(max_gap_samples)
         self.gap_step_tol = float(gap_step_tol)
         self.gap_hold_base = int(gap_hold_base)
@@ -208,36 +216,48 @@ class Diagnoser:
         return self._cstep is not None
 
     # -- ambient --------------------------------------------------------------------------------
-    def set_ambient(self, ambient_kpa: float | None) -> None:
-        """The run's ambient pressure, kPa (a fixed value per run; None: not known).
+    def set_ambient(self, ambient_kpa: float | None, ambient_degc: float | None = None) -> None:
+        """The run's ambient pressure, kPa, and temperature, degC (fixed values per run; None:
+        not known).
 
         Used only by a model with ``ambient`` compensation; a sample's own ambient comes first.
-        Raises ValueError outside ``diagd.diagnosis.ambient.AMBIENT_KPA_RANGE``."""
-        if ambient_kpa is None:
-            self.ambient_kpa = None
-            return
-        lo, hi = AMBIENT_KPA_RANGE
-        a = float(ambient_kpa)
-        if not lo <= a <= hi:
-            raise ValueError(f"ambient pressure must be {lo:g} to {hi:g} kPa, got {ambient_kpa!r}")
-        self.ambient_kpa = a
+        Raises ValueError outside ``diagd.diagnosis.ambient.AMBIENT_KPA_RANGE`` /
+        ``AMBIENT_DEGC_RANGE``."""
+        for value, (lo, hi), what, unit in (
+            (ambient_kpa, AMBIENT_KPA_RANGE, "pressure", "kPa"),
+            (ambient_degc, AMBIENT_DEGC_RANGE, "temperature", "degC"),
+        ):
+            if value is not None and not lo <= float(value) <= hi:
+                raise ValueError(f"ambient {what} must be {lo:g} to {hi:g} {unit}, got {value!r}")
+        self.ambient_kpa = None if ambient_kpa is None else float(ambient_kpa)
+        self.ambient_degc = None if ambient_degc is None else float(ambient_degc)
 
-    def _ambient_of(self, sample) -> float | None:
-        """The ambient at ``sample``, kPa: its own where a positive number, else the run's (or
-        None), as ``diagd.diagnosis.ambient.ambient_per_sample``."""
+    def _ambient_of(self, sample) -> tuple[float | None, float | None]:
+        """The ambient at ``sample`` (kPa, degC): its own where a number (pressure positive,
+        temperature above absolute zero), else the run's (or None), as
+        ``diagd.diagnosis.ambient.ambients``."""
         a = getattr(sample, "ambient_kpa", None)
-        return a if a is not None and math.isfinite(a) and a > 0.0 else self.ambient_kpa
+        tc = getattr(sample, "ambient_degc", None)
+        return (
+            a if a is not None and math.isfinite(a) and a > 0.0 else self.ambient_kpa,
+            tc if tc is not None and math.isfinite(tc) and tc > -KELVIN else self.ambient_degc,
+        )
 
-    def _map(self, sample) -> float:
-        """The sample's manifold pressure, kPa, referred to the training ambient if known."""
-        comp, a = self.ambient, self._ambient_of(sample)
-        return sample.map_kpa if comp is None or a is None else comp.refer(sample.map_kpa, a)
+    def _referred(self, sample) -> tuple[float, float]:
+        """The sample's manifold pressure (kPa) and temperature (degC), referred to the
+        training ambient where known (a model with ``ambient`` compensation only)."""
+        comp = self.ambient
+        if comp is None:
+            return sample.map_kpa, sample.mat_degc
+        a, tc = self._ambient_of(sample)
+        m = comp.refer(sample.map_kpa, a, tc)
+        return m, sample.mat_degc if comp.ref_degc is None else comp.refer_mat(sample.mat_degc, tc)
 
     def _held(self, u0: float, u1: float, sample) -> bool:
         """The range hold at a diagnosed sample with scaled inputs (u0, u1), counted down
         (``diagd.diagnosis.ambient.input_guard``)."""
         if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0) and off_reference(
-            self.ambient, self._ambient_of(sample)
+            self.ambient, *self._ambient_of(sample)
         ):  # as ambient.out_of_range
             self._guard_left = self.range_hold_samples
         if self._guard_left > 0:
@@ -275,11 +295,8 @@ class Diagnoser:
     def _scaled(self, s: Sample):
         ul, ui, yl, yi = self._u_lo, self._u_inv, self._y_lo, self._y_inv
         us = ((s.throttle_deg - ul[0]) * ui[0], (s.fuel_gps - ul[1]) * ui[1])
-        ys = (
-            (s.speed_rpm - yl[0]) * yi[0],
-            ((s.map_kpa if self.ambient is None else self._map(s)) - yl[1]) * yi[1],
-            (s.mat_degc - yl[2]) * yi[2],
-        )
+        m, tc = (s.map_kpa, s.mat_degc) if self.ambient is None else self._referred(s)
+        ys = ((s.speed_rpm - yl[0]) * yi[0], (m - yl[1]) * yi[1], (tc - yl[2]) * yi[2])
         return us, ys
 
     def _missing(self, t: float, counter: int | None = None) -> int:
@@ -421,15 +438,15 @@ class Diagnoser:
         assert cs is not None
         s = sample
         try:
-            m = s.map_kpa if self.ambient is None else self._map(s)
+            m, tc = (s.map_kpa, s.mat_degc) if self.ambient is None else self._referred(s)
             r = cs.fn(cs.fb, cs.ib, s.time_s, c, s.throttle_deg, s.fuel_gps, s.speed_rpm,
-                      m, s.mat_degc)  # fmt: skip
+                      m, tc)  # fmt: skip
         except TypeError:  # not plain numbers: as the numpy path's arithmetic takes them
             try:
                 t = float(s.time_s)
                 p = [float(v - 0.0) for v in (s.throttle_deg, s.fuel_gps, s.speed_rpm)]
-                m = s.map_kpa if self.ambient is None else self._map(s)
-                p += [float(m - 0.0), float(s.mat_degc - 0.0)]
+                m, tc = (s.map_kpa, s.mat_degc) if self.ambient is None else self._referred(s)
+                p += [float(m - 0.0), float(tc - 0.0)]
             except (TypeError, ValueError):
                 return self._skipped(k, getattr(s, "time_s", math.nan))
             r = cs.fn(cs.fb, cs.ib, t, c, *p)

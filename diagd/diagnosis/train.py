@@ -153,6 +153,7 @@ def train_diagnoser(
     force: bool = False,
     sample_time_s: float = SAMPLE_TIME_S,
     ambient_kpa: float | None = None,
+    ambient_degc: float | None = None,
 ) -> tuple[Diagnoser, TrainReport]:
     """Train a Diagnoser.
 
@@ -174,6 +175,9 @@ def train_diagnoser(
     other altitudes (``AMBIENT_MODEL`` as the structure unless ``model_config`` is given, the
     manifold pressure referred to this ambient, ``diagd.diagnosis.ambient``); None: the model
     holds at the training altitude only. Not for the paper preset.
+    ambient_degc: the healthy driving's ambient temperature, degC, when known (a run's own
+    ``ambient_degc`` array comes first): as ``ambient_kpa``, for other ambient temperatures
+    (the manifold temperature referred to it too); either or both.
 
     :raises CalibrationError: too little healthy data for the calibration, unless ``force``.
     """
@@ -185,15 +189,16 @@ def train_diagnoser(
         raise ValueError("need at least one healthy run")
     notes = []
     ambient = None
-    if ambient_kpa is not None:
+    if ambient_kpa is not None or ambient_degc is not None:
         if preset == "paper":
             raise ValueError("the paper preset has no ambient compensation")
-        ambient = ambient_compensation(healthy, ambient_kpa)
+        ambient = ambient_compensation(healthy, ambient_kpa, ambient_degc)
+        referred = "pressure" if ambient_degc is None else "pressure and temperature"
         notes.append(
-            f"ambient: manifold pressure referred to {ambient.ref_kpa:.1f} kPa "
+            f"ambient: manifold {referred} referred to {ambient.describe()} "
             f"(zero-flow pressure {ambient.map_zero_kpa:.1f} kPa); speed reads the fuel only"
         )
-    io = partial(io_arrays, ambient=ambient, ambient_kpa=ambient_kpa)
+    io = partial(io_arrays, ambient=ambient, ambient_kpa=ambient_kpa, ambient_degc=ambient_degc)
     h = [io(a) for a in healthy]
     v = [io(a) for a in validation]
     if not v:
@@ -331,16 +336,20 @@ def train_diagnoser(
     return diag, rep
 
 
-def ambient_compensation(healthy, ambient_kpa: float) -> AmbientCompensation:
-    """The compensation for healthy runs driven at ``ambient_kpa`` (kPa): the zero-flow
-    pressure from all of them (absolute pressures, so their own ambient does not matter).
+def ambient_compensation(
+    healthy, ambient_kpa: float | None, ambient_degc: float | None = None
+) -> AmbientCompensation:
+    """The compensation for healthy runs driven at ``ambient_kpa`` (kPa) and ``ambient_degc``
+    (degC; either may be None: not known): the zero-flow pressure from all of them (absolute
+    pressures, so their own ambient does not matter).
 
     Raises AmbientError when it cannot be estimated (docs/method.md, "Ambient pressure")."""
-    ref = float(ambient_kpa)
-    AmbientCompensation(ref, 0.0)  # checks the range
+    ref = None if ambient_kpa is None else float(ambient_kpa)
+    ref_t = None if ambient_degc is None else float(ambient_degc)
+    AmbientCompensation(ref, 0.0, ref_degc=ref_t)  # checks the ranges
     t, u, y = (np.concatenate(c) for c in zip(*(io_arrays(a) for a in healthy), strict=True))
     p0 = zero_flow_pressure(y[:, 1], y[:, 2], y[:, 0], u[:, 1])
-    return AmbientCompensation(ref, p0)
+    return AmbientCompensation(ref, p0, ref_degc=ref_t)
 
 
 def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[np.ndarray]:

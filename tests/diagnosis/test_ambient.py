@@ -1,8 +1,10 @@
-"""Ambient pressure: a model trained with the ambient known holds at another altitude.
+"""Ambient pressure and temperature: a model trained with the ambient known holds at another
+altitude and on a hotter day.
 
 The manifold pressure is referred to the training ambient (p0 + (p - p0) ref / p_a, p0 the
-zero-flow pressure of the speed-density port flow) and the speed channel reads the fuel and its
-own past only; see diagd.diagnosis.ambient.
+zero-flow pressure of the speed-density port flow, times (T_ref / T_a) ** x), the manifold
+temperature in kelvin by T_ref / T_a, and the speed channel reads the fuel and its own past
+only; see diagd.diagnosis.ambient.
 """
 
 from __future__ import annotations
@@ -20,14 +22,14 @@ import pytest
 from diagd.diagnosis.ambient import (
     AmbientCompensation,
     AmbientError,
-    referred_map_kpa,
+    ambient_per_sample,
     zero_flow_pressure,
 )
 from diagd.diagnosis.model import ModelConfig, regressor_layout
 from diagd.diagnosis.modelfile import ModelFileError
 from diagd.diagnosis.pipeline import Diagnoser
 from diagd.diagnosis.train import AMBIENT_MODEL, DEFAULT_MODEL, train_diagnoser
-from diagd.schema import Sample
+from diagd.schema import AmbientSample, Sample
 from virtual_ecu.mvem import SET_A
 from virtual_ecu.record import record
 from virtual_ecu.scenario import load_scenario
@@ -54,6 +56,10 @@ def test_the_commands_range_is_the_librarys():
     from diagd.diagnosis.ambient import AMBIENT_KPA_RANGE
 
     assert options._AMBIENT_KPA == AMBIENT_KPA_RANGE  # kept apart so --help imports no numpy
+
+
+def referred_map_kpa(c, arrays, p, ambient_kpa=None):
+    return c.map_kpa(p, ambient_per_sample(arrays, len(p), ambient_kpa))
 
 
 def test_a_runs_own_ambient_comes_first_then_the_fixed_one():
@@ -95,13 +101,20 @@ def test_which_inputs_and_outputs_a_channel_reads():
         regressor_layout(dataclasses.replace(DEFAULT_MODEL, u_inputs=((2,), (0,), (0,))))
 
 
+REF_DEGC = SET_A.t_a_k - 273.15  # Set A's ambient, 23.85 degC
+
+
 @pytest.fixture(scope="module")
 def compensated():
-    """Trained on sea-level driving only, with its ambient (101.3 kPa) given."""
+    """Trained on sea-level driving at Set A's ambient temperature only, with its ambient
+    (101.3 kPa, 23.85 degC) given."""
     healthy = [simulate(HEALTHY.with_seed(s)) for s in (61, 62, 63)]
-    diag, rep = train_diagnoser(healthy, ambient_kpa=101.3)
+    diag, rep = train_diagnoser(healthy, ambient_kpa=101.3, ambient_degc=REF_DEGC)
     assert diag.model.config.u_inputs == AMBIENT_MODEL.u_inputs
-    assert any(n.startswith("ambient: manifold pressure referred to 101.3 kPa") for n in rep.notes)
+    assert any(
+        n.startswith("ambient: manifold pressure and temperature referred to 101.3 kPa, 23.9 degC")
+        for n in rep.notes
+    )
     return diag
 
 
@@ -111,12 +124,18 @@ def high():
     return simulate(dataclasses.replace(HEALTHY.with_seed(64), ambient_kpa=(84.5, 84.5)))
 
 
-def test_at_1500_m_the_residuals_stay_near_zero_only_when_the_ambient_is_known(compensated, high):
-    known = compensated.run(high)
-    unknown = compensated.run(dataclasses.replace(high, ambient_kpa=None))
+def _known_and_not(diag, run, **unknown):
+    """Verdicts with the run's ambient and with ``unknown`` fields set to None, and the mean
+    residuals of each over the samples not warming up in the first."""
+    known = diag.run(run)
+    not_known = diag.run(dataclasses.replace(run, **unknown))
     ok = ~known.warming_up
-    e_known = np.mean(known.residuals[ok], axis=0)
-    e_unknown = np.mean(unknown.residuals[ok], axis=0)
+    means = (np.mean(v.residuals[ok], axis=0) for v in (known, not_known))
+    return known, not_known, *means
+
+
+def test_at_1500_m_the_residuals_stay_near_zero_only_when_the_ambient_is_known(compensated, high):
+    known, unknown, e_known, e_unknown = _known_and_not(compensated, high, ambient_kpa=None)
     # the pressure reads 17 % low without the ambient: far beyond its threshold
     assert e_unknown[1] < -compensated.detector.lo[1]
     assert abs(e_known[1]) < 0.2 * abs(e_unknown[1])
@@ -264,11 +283,13 @@ def test_a_vehicle_map_carries_the_ambient_from_training_to_diagnosis(tmp_path):
     text = (veh / "vehicle.signals.toml").read_text()
     text = text.replace(
         "[messages.EngineStatus]",
-        'ambient_kpa = { message = "Ambient", signal = "BaroPress" }\n\n[messages.EngineStatus]',
+        'ambient_kpa = { message = "Ambient", signal = "BaroPress" }\n'
+        'ambient_degc = { message = "Ambient", signal = "AmbientTemp" }\n\n'
+        "[messages.EngineStatus]",
     )
     smap_path = tmp_path / "veh.toml"
     smap_path.write_text(text)
-    assert "ambient_kpa" in load_signal_map(smap_path).roles
+    assert {"ambient_kpa", "ambient_degc"} <= set(load_signal_map(smap_path).roles)
     enc = VehicleEncoder(*load_vehicle(smap_path, dbc))
     logs = []
     for s in (71, 72, 73):
@@ -278,6 +299,8 @@ def test_a_vehicle_map_carries_the_ambient_from_training_to_diagnosis(tmp_path):
                "--out", tmp_path / "m", "--budget", 0, "--force")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "trained for other altitudes: the manifold pressure is referred to 101.3" in r.stdout
+    # AmbientTemp is whole degrees: the logs' median of 23.85 degC
+    assert "the manifold temperature is referred to 24.0 degC" in r.stdout
     high = dataclasses.replace(HEALTHY.with_seed(74), ambient_kpa=(84.5, 84.5))
     record(high, tmp_path / "high.log", vehicle=enc)
     diag = Diagnoser.from_file(tmp_path / "m.npz", dbc_path=dbc)
@@ -294,6 +317,17 @@ def test_a_vehicle_map_carries_the_ambient_from_training_to_diagnosis(tmp_path):
     shift = diag.ambient.map_kpa(arrays.map_kpa, arrays.ambient_kpa) - arrays.map_kpa
     gained = (known.residuals - unknown.residuals)[half, 1] * diag.model.scaling_.y_span[1]
     assert gained.mean() == pytest.approx(shift[half].mean(), rel=0.02)
+    # and a hot day's manifold temperature by the temperature it logs
+    hot = dataclasses.replace(HEALTHY.with_seed(75), ambient_degc=(35.0, 35.0))
+    record(hot, tmp_path / "hot.log", vehicle=enc)
+    arrays, _ = load_log([tmp_path / "hot.log"], dbc, diag.signals)
+    assert np.nanmedian(arrays.ambient_degc) == 35.0
+    known = diag.run(arrays)
+    unknown = diag.run(dataclasses.replace(arrays, ambient_degc=None))
+    cooled = diag.ambient.mat_degc(arrays.mat_degc, arrays.ambient_degc) - arrays.mat_degc
+    gained = (known.residuals - unknown.residuals)[half, 2] * diag.model.scaling_.y_span[2]
+    assert cooled[half].mean() < -10.0  # 11 K warmer ambient, referred
+    assert gained.mean() == pytest.approx(cooled[half].mean(), rel=0.02)
     assert shift.mean() > 8.0  # kPa: 17 % of a ~50 kPa manifold pressure
     # sample by sample (the daemon, a vehicle log's replay) as in the batch
     diag.reset()
@@ -385,3 +419,146 @@ def test_a_healthy_climb_to_1500_m_confirms_no_dtc_when_the_ambient_is_known():
 
     assert confirmed(climb) == []
     assert "P2279" in confirmed(dataclasses.replace(climb, ambient_kpa=None))
+
+
+# -- ambient temperature ---------------------------------------------------------------------
+
+
+def test_the_temperature_is_referred_in_kelvin_and_shares_in_the_pressure():
+    c = AmbientCompensation(None, 10.0, ref_degc=20.0)  # temperature only
+    ratio = (20.0 + 273.15) / (0.0 + 273.15)
+    assert c.mat_degc(30.0, 0.0) == pytest.approx((30.0 + 273.15) * ratio - 273.15)
+    x = c.map_temperature_exponent
+    assert 0.3 <= x <= 0.5  # between the throttle's choked 0.5 and below (ambient.py)
+    assert c.map_kpa(55.0, math.nan, 0.0) == pytest.approx(10.0 + 45.0 * ratio**x)
+    assert c.map_kpa(55.0, 80.0, math.nan) == 55.0  # trained without the pressure: not used
+    assert c.refer(55.0, 80.0, 0.0) == pytest.approx(c.map_kpa(55.0, 80.0, 0.0), rel=1e-15)
+    assert c.refer_mat(30.0, 0.0) == pytest.approx(c.mat_degc(30.0, 0.0), rel=1e-15)
+    out = c.mat_degc(np.array([30.0, 30.0]), np.array([0.0, np.nan]))
+    assert out[1] == 30.0 and c.refer_mat(30.0, None) == 30.0  # not known: as it is
+    both = AmbientCompensation(100.0, 10.0, ref_degc=20.0, map_temperature_exponent=1.0)
+    assert both.gain(80.0, 0.0) == pytest.approx(1.25 * ratio)
+    # a model trained without the temperature is as it was: the pressure part only
+    p_only = AmbientCompensation(100.0, 10.0)
+    assert p_only.gain(80.0, 0.0) == 1.25 and p_only.mat_degc(30.0, 0.0) == 30.0
+    assert list(p_only.to_dict()) == ["ref_kpa", "map_zero_kpa", "range_hold_s"]  # files as before
+    assert AmbientCompensation.from_dict(c.to_dict()) == c
+    assert AmbientCompensation.from_dict(both.to_dict()) == both
+    for kw in (
+        {"ref_kpa": None},
+        {"ref_degc": 80.0},
+        {"ref_degc": 20.0, "map_temperature_exponent": 2.0},
+    ):
+        with pytest.raises(ValueError, match="ambient"):
+            AmbientCompensation(**{"ref_kpa": 100.0, "map_zero_kpa": 10.0, **kw})
+
+
+def test_the_range_hold_counts_a_temperature_away_from_the_training_one():
+    from diagd.diagnosis.ambient import off_reference
+
+    c = AmbientCompensation(101.3, 8.0, ref_degc=20.0)
+    assert off_reference(c, 101.3, 26.0) and not off_reference(c, 101.3, 24.0)
+    assert off_reference(c, 90.0, 20.0) and not off_reference(c, None, None)
+    assert off_reference(c, np.array([101.3, 101.3]), np.array([10.0, np.nan])).tolist() == [
+        True,
+        False,
+    ]
+    assert not off_reference(AmbientCompensation(101.3, 8.0), 101.3, 0.0)  # trained without it
+
+
+@pytest.fixture(scope="module")
+def hot():
+    """Healthy driving at sea level on a 35 degC day (Set A's own is 23.85)."""
+    return simulate(dataclasses.replace(HEALTHY.with_seed(67), ambient_degc=(35.0, 35.0)))
+
+
+def test_on_a_hot_day_the_temperature_residual_stays_near_zero_when_known(compensated, hot):
+    known, unknown, e_known, e_unknown = _known_and_not(compensated, hot, ambient_degc=None)
+    # 11 K warmer air reads as a manifold temperature far beyond its threshold
+    assert e_unknown[2] > 2 * compensated.detector.hi[2]
+    assert abs(e_known[2]) < 0.05 * e_unknown[2]
+    assert abs(e_known[1]) < 0.5 * compensated.detector.lo[1]
+    assert known.detected.mean() < 0.05 < 0.9 < unknown.detected.mean()
+
+
+def test_step_refers_the_temperature_as_run_does(compensated, hot):
+    n = 400
+    fields = ("time_s", "map_kpa", "mat_degc", "speed_rpm", "throttle_deg", "fuel_gps")
+    part = {f: getattr(hot, f)[:n] for f in fields}
+    amb = {"ambient_kpa": np.full(n, 90.0), "ambient_degc": np.full(n, 35.0)}
+    batch = compensated.run({**part, **amb})
+    for fixed in (True, False):
+        compensated.reset()
+        compensated.set_ambient(*((90.0, 35.0) if fixed else (None, None)))
+        res = []
+        for k in range(n):
+            s = Sample(part["time_s"][k], k % 16, *(part[f][k] for f in fields[1:]))
+            if not fixed:  # the sample's own ambient instead
+                s = AmbientSample(*(getattr(s, f) for f in s.__slots__), 90.0, 35.0)
+            res.append(compensated.step(s).residuals)
+        assert np.abs(np.asarray(res) - batch.residuals).max() < 1e-12
+    compensated.set_ambient(None)
+    with pytest.raises(ValueError, match="ambient temperature must be -50 to 60 degC"):
+        compensated.set_ambient(None, 75.0)
+
+
+def test_the_model_file_keeps_the_temperature(compensated, hot, tmp_path):
+    path = compensated.save(tmp_path / "m.npz")
+    back = Diagnoser.from_file(path)
+    assert back.ambient == compensated.ambient and back.ambient.ref_degc == REF_DEGC
+    assert np.array_equal(back.run(hot).residuals, compensated.run(hot).residuals)
+    from diagd.diagnosis.modelfile import json_sha256
+
+    js = tmp_path / "m.json"
+    good = json.loads(js.read_text())["ambient"]
+    for change, where in (
+        ({"ref_degc": 99.0}, "ambient.ref_degc"),
+        ({"map_temperature_exponent": 3.0}, "ambient.map_temperature_exponent"),
+        ({"ref_kpa": None, "ref_degc": None}, "ambient: needs ref_kpa, ref_degc or both"),
+    ):
+        meta = json.loads(js.read_text())
+        meta["ambient"] = {k: v for k, v in {**good, **change}.items() if v is not None}
+        meta.pop("json_sha256")
+        meta["json_sha256"] = json_sha256(meta)
+        js.write_text(json.dumps(meta))
+        with pytest.raises(ModelFileError, match=where):
+            Diagnoser.from_file(path)
+
+
+def test_sample_arrays_keep_the_ambient_temperature():
+    from diagd.can.arrays import SampleArrays
+
+    s = Sample(0.0, 0, 50.0, 20.0, 3000.0, 30.0, 1.0)
+    vals = [getattr(s, f) for f in s.__slots__]
+    a = SampleArrays.from_samples([AmbientSample(*vals, ambient_degc=35.0)])
+    assert np.isnan(a.ambient_kpa[0]) and a.ambient_degc.tolist() == [35.0]
+    both = SampleArrays.concatenate([SampleArrays.from_samples([s]), a])
+    assert np.isnan(both.ambient_degc[0]) and both.sample(1).ambient_degc == 35.0
+    assert math.isnan(both.sample(1).ambient_kpa)
+
+
+def test_the_commands_name_a_bad_ambient_temperature():
+    r = _diagd("evaluate", "x.log", "--ambient-degc", 75)
+    assert r.returncode == 2 and "an ambient temperature is -50 to 60 degC" in r.stderr, r.stderr
+    from diagd.cli import options
+    from diagd.diagnosis.ambient import AMBIENT_DEGC_RANGE
+
+    assert options._AMBIENT_DEGC == AMBIENT_DEGC_RANGE  # kept apart so --help imports no numpy
+
+
+def test_use_ambient_says_what_it_ignores_and_assumes():
+    from diagd.cli.options import use_ambient
+
+    shipped = Diagnoser.from_file()
+    assert "--ambient-degc 35 ignored" in use_ambient(shipped, None, 35.0)
+    p_only = Diagnoser.from_file()
+    p_only.ambient = AmbientCompensation(101.3, 8.0)
+    note = use_ambient(p_only, 101.3, 35.0)
+    assert note == "--ambient-degc 35 ignored: the model was trained without it"
+    t_only = Diagnoser.from_file()
+    t_only.ambient = AmbientCompensation(None, 8.0, ref_degc=20.0)
+    note = use_ambient(t_only, None, None)
+    assert "none given (--ambient-degc): the run is taken at the training ambient, 20.0 degC" in (
+        note
+    )
+    assert "--ambient-kpa" not in note
