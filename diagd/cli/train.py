@@ -281,16 +281,20 @@ def ambient_notes(ambient=None) -> list[str]:
 
 def logged_ambient(healthy, name: str) -> float:
     """The healthy logs' median ambient pressure (kPa) or temperature (degC): their ``name``
-    (``ambient_kpa``, ``ambient_degc``) samples."""
+    (``ambient_kpa``, ``ambient_degc``) samples within the plausible range."""
     import numpy as np
 
     from diagd.cli.evaluate import TruthError
+    from diagd.diagnosis.ambient import AMBIENT_DEGC_RANGE, AMBIENT_KPA_RANGE
 
+    lo, hi = AMBIENT_KPA_RANGE if name == "ambient_kpa" else AMBIENT_DEGC_RANGE
     parts = [getattr(a, name) for a in healthy if getattr(a, name, None) is not None]
     amb = np.concatenate(parts) if parts else np.empty(0)
-    amb = amb[np.isfinite(amb)]
+    amb = amb[(amb >= lo) & (amb <= hi)]
     if not len(amb):
-        raise TruthError(f"the signal map reads {name}, but no healthy log has a value")
+        raise TruthError(
+            f"the signal map reads {name}, but no healthy log has a value in {lo:g}..{hi:g}"
+        )
     return float(np.median(amb))
 
 

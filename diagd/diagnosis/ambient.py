@@ -261,21 +261,32 @@ def ambients(
     )
 
 
+def plausible(value, bounds: tuple[float, float]) -> bool:
+    """Whether one sample's ambient (None, or anything float() takes) is a number within
+    ``bounds`` (AMBIENT_KPA_RANGE, AMBIENT_DEGC_RANGE): a decoded 0, a "not available" raw
+    value or a wrong scaling is no ambient, and must not refer the measurements."""
+    if value is None:
+        return False
+    v = float(value)
+    return bounds[0] <= v <= bounds[1]  # False for NaN
+
+
 def ambient_per_sample(arrays, n: int, ambient_kpa: float | None = None) -> np.ndarray:
     """The ambient (kPa) at each of the ``n`` samples of ``arrays``: its own ``ambient_kpa``
-    field (one per sample, or one for all) where a positive number, else ``ambient_kpa``,
-    else NaN."""
-    return _per_sample(arrays, n, "ambient_kpa", ambient_kpa, 0.0)
+    field (one per sample, or one for all) where within AMBIENT_KPA_RANGE, else
+    ``ambient_kpa``, else NaN."""
+    return _per_sample(arrays, n, "ambient_kpa", ambient_kpa, AMBIENT_KPA_RANGE)
 
 
 def ambient_degc_per_sample(arrays, n: int, ambient_degc: float | None = None) -> np.ndarray:
     """The ambient temperature (degC) at each of the ``n`` samples of ``arrays``: its own
-    ``ambient_degc`` field where a finite number above absolute zero, else ``ambient_degc``,
-    else NaN."""
-    return _per_sample(arrays, n, "ambient_degc", ambient_degc, -KELVIN)
+    ``ambient_degc`` field where within AMBIENT_DEGC_RANGE, else ``ambient_degc``, else NaN."""
+    return _per_sample(arrays, n, "ambient_degc", ambient_degc, AMBIENT_DEGC_RANGE)
 
 
-def _per_sample(arrays, n: int, name: str, fixed: float | None, above: float) -> np.ndarray:
+def _per_sample(
+    arrays, n: int, name: str, fixed: float | None, bounds: tuple[float, float]
+) -> np.ndarray:
     if isinstance(arrays, dict):
         own = arrays.get(name)
     else:
@@ -287,7 +298,7 @@ def _per_sample(arrays, n: int, name: str, fixed: float | None, above: float) ->
         except ValueError:
             raise ValueError(f"{name}: {np.size(own)} values for {n} samples") from None
     with np.errstate(invalid="ignore"):
-        amb[~(np.isfinite(amb) & (amb > above))] = np.nan if fixed is None else fixed
+        amb[~((amb >= bounds[0]) & (amb <= bounds[1]))] = np.nan if fixed is None else fixed
     return amb
 
 

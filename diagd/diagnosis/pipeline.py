@@ -43,9 +43,9 @@ from diagd.diagnosis import batchrun, kernels, modelfile, stepkernel
 from diagd.diagnosis.ambient import (
     AMBIENT_DEGC_RANGE,
     AMBIENT_KPA_RANGE,
-    KELVIN,
     AmbientCompensation,
     off_reference,
+    plausible,
 )
 from diagd.diagnosis.batchrun import io_arrays  # noqa: F401  (its old home: train, tests)
 from diagd.diagnosis.classify import FaultClassifier
@@ -116,7 +116,7 @@ class Diagnoser:
         ambient temperatures, or None (the model holds at its training ambient only).
         ``set_ambient`` gives it the run's ambient pressure and temperature; a run's own
         ``ambient_kpa`` / ``ambient_degc`` arrays (``run``) or a sample's attributes
-        (``step``) come first where they are numbers.
+        (``step``) come first where plausible (``diagd.diagnosis.ambient.plausible``).
     max_gap_samples : up to this many missing samples are bridged; more restart the model.
     gap_step_tol, gap_hold_base, gap_hold_per : after a bridged gap of m samples across which an
         input moved by more than gap_step_tol (scaled), the filters hold for the next
@@ -233,14 +233,14 @@ class Diagnoser:
         self.ambient_degc = None if ambient_degc is None else float(ambient_degc)
 
     def _ambient_of(self, sample) -> tuple[float | None, float | None]:
-        """The ambient at ``sample`` (kPa, degC): its own where a number (pressure positive,
-        temperature above absolute zero), else the run's (or None), as
+        """The ambient at ``sample`` (kPa, degC): its own where plausible
+        (``diagd.diagnosis.ambient.plausible``), else the run's (or None), as
         ``diagd.diagnosis.ambient.ambients``."""
         a = getattr(sample, "ambient_kpa", None)
         tc = getattr(sample, "ambient_degc", None)
         return (
-            a if a is not None and math.isfinite(a) and a > 0.0 else self.ambient_kpa,
-            tc if tc is not None and math.isfinite(tc) and tc > -KELVIN else self.ambient_degc,
+            a if plausible(a, AMBIENT_KPA_RANGE) else self.ambient_kpa,
+            tc if plausible(tc, AMBIENT_DEGC_RANGE) else self.ambient_degc,
         )
 
     def _referred(self, sample) -> tuple[float, float]:

@@ -171,7 +171,7 @@ def train_diagnoser(
     reach as far back in time (:func:`stretched_lags`). The paper preset stays per sample.
 
     ambient_kpa: the healthy driving's ambient pressure, kPa, when known (a run's own
-    ``ambient_kpa`` array, where a positive number, comes first): the model is then trained to hold at
+    ``ambient_kpa`` array, where plausible, comes first): the model is then trained to hold at
     other altitudes (``AMBIENT_MODEL`` as the structure unless ``model_config`` is given, the
     manifold pressure referred to this ambient, ``diagd.diagnosis.ambient``); None: the model
     holds at the training altitude only. Not for the paper preset.

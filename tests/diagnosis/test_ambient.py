@@ -70,8 +70,14 @@ def test_a_runs_own_ambient_comes_first_then_the_fixed_one():
     assert referred_map_kpa(c, own, p, 50.0).tolist() == [62.5, 100.0, 50.0]
     assert referred_map_kpa(c, {}, p, 80.0).tolist() == [62.5] * 3
     assert referred_map_kpa(c, {"ambient_kpa": 80.0}, p).tolist() == [62.5] * 3
-    # a decoded 0 or a negative value is no ambient: the run's fixed one, in step as in run
+    # a decoded 0, a negative value or one no road has (a raw 0xFFFF x 0.01 = 655 kPa) is no
+    # ambient: the run's fixed one, in step as in run
     bad = {"ambient_kpa": np.array([0.0, -5.0, np.inf])}
+    assert referred_map_kpa(c, {"ambient_kpa": np.array([655.35, 30.0, 80.0])}, p).tolist() == [
+        50.0,
+        50.0,
+        62.5,
+    ]
     assert referred_map_kpa(c, bad, p, 80.0).tolist() == [62.5] * 3
     assert referred_map_kpa(c, bad, p).tolist() == [50.0] * 3
     with pytest.raises(ValueError, match="ambient_kpa: 2 values for 3 samples"):
@@ -497,6 +503,14 @@ def test_step_refers_the_temperature_as_run_does(compensated, hot):
                 s = AmbientSample(*(getattr(s, f) for f in s.__slots__), 90.0, 35.0)
             res.append(compensated.step(s).residuals)
         assert np.abs(np.asarray(res) - batch.residuals).max() < 1e-12
+    # an implausible temperature of its own (a raw 0xFF of AmbientTemp: 215 degC) is no
+    # ambient: step and run both take the run's fixed one instead, or none
+    compensated.set_ambient(90.0, 35.0)
+    junk = compensated.run({**part, **amb, "ambient_degc": np.full(n, 215.0)})
+    assert np.array_equal(junk.residuals, compensated.run({**part, **amb}).residuals)
+    compensated.reset()
+    s = dataclasses.replace(s, ambient_kpa=90.0, ambient_degc=215.0)
+    assert compensated._ambient_of(s) == (90.0, 35.0)
     compensated.set_ambient(None)
     with pytest.raises(ValueError, match="ambient temperature must be -50 to 60 degC"):
         compensated.set_ambient(None, 75.0)
@@ -562,3 +576,18 @@ def test_use_ambient_says_what_it_ignores_and_assumes():
         note
     )
     assert "--ambient-kpa" not in note
+
+
+def test_train_takes_the_logs_median_of_plausible_ambients_only():
+    from types import SimpleNamespace
+
+    from diagd.cli.evaluate import TruthError
+    from diagd.cli.train import logged_ambient
+
+    logs = [SimpleNamespace(ambient_degc=np.array([24.0, 215.0, 23.0, np.nan, 24.0])),
+            SimpleNamespace(ambient_degc=None)]  # fmt: skip
+    assert logged_ambient(logs, "ambient_degc") == 24.0  # 215 is a raw "not available"
+    with pytest.raises(
+        TruthError, match=r"reads ambient_kpa, but no healthy log has a value in 50"
+    ):
+        logged_ambient([SimpleNamespace(ambient_kpa=np.array([0.0, 655.35]))], "ambient_kpa")
