@@ -7,7 +7,9 @@ Aims: diagd replay at least 5x faster than `cantools decode` (issue 4; issue 14:
 Each tool is timed as a whole command (process start included) and, for the two Python ones,
 also in-process, so start-up cost is visible separately. diagd replay runs three ways: warm
 (the compiled kernels from numba's cache, the usual case), cold (an empty cache: the first run
-after install compiles them) and DIAGD_NO_JIT=1 (the numpy path). Times are medians of R runs.
+after install compiles them) and DIAGD_NO_JIT=1 (the numpy path). Times are medians of R runs;
+cantools and diagd (warm) run in turn, round by round, so that the machine's load weighs on
+both alike, and the ratio of each round is printed too.
 """
 
 from __future__ import annotations
@@ -31,12 +33,19 @@ BIN = Path(sys.executable).parent
 
 def best_of(fn, repeat: int) -> float:
     """The median wall time of ``repeat`` runs (the name is older than the median)."""
-    out = []
+    return statistics.median(round_robin([fn], repeat)[0])
+
+
+def round_robin(fns, repeat: int) -> list[list[float]]:
+    """Wall times of ``repeat`` rounds, each running every one of ``fns`` once, in turn: on a
+    shared machine a change of load then slows all of them alike, so their ratio holds."""
+    out: list[list[float]] = [[] for _ in fns]
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
+        for times, fn in zip(out, fns, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return out
 
 
 def main() -> int:
@@ -105,11 +114,19 @@ def main() -> int:
     DIAG = Diagnoser.from_file()
 
     rows = []
-    t_ct = best_of(lambda: cantools_decode(log), args.repeat)
-    t_ct0 = best_of(lambda: cantools_decode(tiny), args.repeat)
     diagd_replay(log, base_env)  # fills the cache if it is empty (not timed)
-    t_dr = best_of(lambda: diagd_replay(log, base_env), args.repeat)
-    t_dr0 = best_of(lambda: diagd_replay(tiny, base_env), args.repeat)
+    # the two commands in turn (see round_robin), and their start-up (a 2-frame log) likewise
+    ct_runs, dr_runs = round_robin(
+        [lambda: cantools_decode(log), lambda: diagd_replay(log, base_env)], args.repeat
+    )
+    t_ct, t_dr = statistics.median(ct_runs), statistics.median(dr_runs)
+    t_ct0, t_dr0 = (
+        statistics.median(ts)
+        for ts in round_robin(
+            [lambda: cantools_decode(tiny), lambda: diagd_replay(tiny, base_env)], args.repeat
+        )
+    )
+    per_round = sorted(c / d for c, d in zip(ct_runs, dr_runs, strict=True))
     t_cold = best_of(diagd_cold, args.repeat)
     t_np = best_of(lambda: diagd_replay(log, numpy_env), args.repeat)
     t_lr = best_of(logreader, args.repeat)
@@ -129,6 +146,11 @@ def main() -> int:
         f"\ndiagd replay vs cantools decode: {t_ct / t_dr:.2f}x as commands, "
         f"{(t_ct - t_ct0) / (t_dr - t_dr0):.2f}x excluding start-up "
         f"(start-up: cantools {t_ct0:.2f} s, diagd {t_dr0:.2f} s)"
+    )
+    print(
+        f"  per round (the two commands one after the other): median "
+        f"{statistics.median(per_round):.2f}x, {per_round[0]:.2f}-{per_round[-1]:.2f}x "
+        f"over {len(per_round)} rounds (load {os.getloadavg()[0]:.1f})"
     )
     print(
         f"  cold (first run after install): {t_ct / t_cold:.2f}x; numpy path (DIAGD_NO_JIT=1): "
