@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import sys
 
 import numpy as np
@@ -315,7 +316,10 @@ def test_a_broken_kernel_falls_back_with_one_warning(fresh_kernels, monkeypatch,
 
 
 def test_cache_folder_falls_back_to_the_user_cache_when_read_only(tmp_path, monkeypatch):
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    # cache_dir sets NUMBA_CACHE_DIR itself: recorded first, so that the undo puts back the
+    # environment as it was before the test, not the folder this test made
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "set-by-this-test")
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     pkg = tmp_path / "site-packages" / "diagd" / "diagnosis"
     pkg.mkdir(parents=True)
@@ -326,6 +330,10 @@ def test_cache_folder_falls_back_to_the_user_cache_when_read_only(tmp_path, monk
     assert kernels.os.environ["NUMBA_CACHE_DIR"] == str(want)
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
     assert kernels.cache_dir(pkg) == tmp_path / "mine"  # the user's choice wins
+
+
+def test_the_read_only_test_leaves_the_environment_as_it_was():
+    assert "xdg" not in os.environ.get("NUMBA_CACHE_DIR", "")  # runs after the one above
 
 
 def test_a_read_only_file_system_is_not_writable(tmp_path):
