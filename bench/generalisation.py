@@ -156,12 +156,10 @@ def evaluate(diag: Diagnoser, seeds=SCENARIO_SEEDS, far_seed: int = FAR_SEED, en
 
 
 def detection_episodes(detected: np.ndarray) -> int:
-    """Detection episodes in a boolean per-sample series: detections closer than the
-    calibration's EPISODE_GAP samples are one (diagd.diagnosis.calibrate)."""
-    from diagd.diagnosis.calibrate import EPISODE_GAP
+    """Detection episodes in a boolean per-sample series (diagd.diagnosis.metrics)."""
+    from diagd.diagnosis.metrics import detection_episodes as episodes
 
-    idx = np.flatnonzero(detected)
-    return 0 if len(idx) == 0 else 1 + int((np.diff(idx) >= EPISODE_GAP).sum())
+    return episodes(detected)
 
 
 def format_table(res: dict) -> str:

@@ -236,6 +236,13 @@ def run(args: argparse.Namespace) -> int:
                 f"  {f.side:<15} {f.threshold:.4f} ({f.low:.4f}..{f.high:.4f}), "
                 f"{f.peaks} episodes above {f.base:.4f}"
             )
+        # the interval is the tail fit's; what other driving brings is not in it (measured:
+        # 5-15x the asked rate on three of five engines, docs/method.md)
+        print(
+            f"note: the rate is extrapolated from {cal.hours * 60:.1f} min to "
+            f"{1.0 / cal.rate_per_hour:g} h of driving and driving unlike these logs can "
+            "exceed it several times: check it on hours of healthy logs (diagd evaluate)"
+        )
     for line in detectability_lines(diag.meta.get("detectability"), where=""):
         print(line)
     for w in rep.warnings + ([] if not coverage_warning else [coverage_warning]):

@@ -22,16 +22,19 @@ import numpy as np
 from scipy import stats
 
 from diagd.diagnosis.detect import DetectorConfig, combined_residual
+from diagd.diagnosis.metrics import EPISODE_GAP  # exceedances closer than this: one episode
 from diagd.errors import DiagdError
 
 MIN_PEAKS = 20  # episodes above the base level a GPD fit needs
 # base level u: the highest of these quantiles of the side's excursions that leaves MIN_PEAKS
 # episodes above it (filtered residuals move slowly: their excursions come in long episodes)
 BASE_QUANTILES = (0.98, 0.95, 0.9)
-EPISODE_GAP = 25  # samples (0.5 s at 20 ms): exceedances closer than this are one episode
 N_BOOT = 500
-MAX_SHAPE = 0.0  # GPD shape cap: exponential at most (see gpd_pwm)
-MIN_SHAPE = -0.2  # GPD shape floor: about one standard error of xi from 25-60 peaks below 0
+# The GPD shape is held within these (bounded_tail): exponential, neither heavier nor lighter,
+# chosen on set_a and slow_mat_2l0 and checked on coarse_map_1l6, large_3l0 and small_1l2
+# (docs/method.md, "False-alarm calibration"); the floor was -0.2 before.
+MAX_SHAPE = 0.0
+MIN_SHAPE = 0.0
 SIDES = ("speed hi", "speed lo", "pressure hi", "pressure lo", "temperature hi",
          "temperature lo", "combined")  # fmt: skip
 
@@ -90,11 +93,11 @@ def fit_side(
     peak_rate = len(peaks) / hours  # episodes above u per hour
     p = rate_per_hour / peak_rate
     excess = peaks - u
-    xi, sigma = gpd_pwm(excess)
+    xi, sigma = bounded_tail(excess)
     t = _level_for_rate(xi, sigma, u, p) if p < 1.0 else u
     boot = []
     for _ in range(N_BOOT):
-        bxi, bsig = gpd_pwm(rng.choice(excess, size=len(excess), replace=True))
+        bxi, bsig = bounded_tail(rng.choice(excess, size=len(excess), replace=True))
         boot.append(_level_for_rate(bxi, bsig, u, p) if p < 1.0 else u)
     lo, hi = np.percentile(boot, [5, 95])
     return SideFit(
@@ -114,16 +117,25 @@ def gpd_pwm(excess: np.ndarray) -> tuple[float, float]:
     if not d > 0 or not a0 > 0:
         return 0.0, max(a0, 1e-12)  # degenerate sample: exponential tail
     k = a0 / d - 2.0  # Hosking's k = -xi
-    xi, sigma = float(-k), float(2.0 * a0 * a1 / d)
+    return float(-k), float(2.0 * a0 * a1 / d)
+
+
+def bounded_tail(excess: np.ndarray) -> tuple[float, float]:
+    """:func:`gpd_pwm` with the shape held within MIN_SHAPE..MAX_SHAPE (the scale refitted by
+    the first moment, sigma = mean (1 - xi)).
+
+    A heavy tail estimated from a few dozen peaks is the sample's noise: the filtered residual
+    of a model over a bounded operating range has a light or bounded tail. A bounded one is
+    noise too, and a dangerous one: it puts the threshold near the largest peak seen, and
+    driving the 10 minutes did not show goes past it. Measured (``bench/false_alarms.py``, 2 h
+    of unseen healthy driving per engine, thresholds for 0.1 episodes/h): with the floor at
+    -0.2, 3.5-6.0 episodes/h in all on three engines of five, most on the sides held at it
+    (set_a temperature lo 2.5/h, slow_mat_2l0 speed lo 4.0/h); held at 0, 0.5-1.5/h.
+    """
+    xi, sigma = gpd_pwm(excess)
     if xi > MAX_SHAPE or xi < MIN_SHAPE:
-        # A heavy tail estimated from a few dozen peaks is the sample's noise: the filtered
-        # residual of a model over a bounded operating range has a light or bounded tail. A
-        # strongly bounded one is noise too, and a dangerous one: it puts the threshold at the
-        # largest peak seen (measured: xi = -0.74 from 26 peaks of 10 minutes, threshold 0.0142,
-        # then 0.0167 reached in a 20-minute healthy run). Refit the scale with the shape held
-        # at the bound (the first moment: sigma = mean (1 - xi)).
         xi = MAX_SHAPE if xi > MAX_SHAPE else MIN_SHAPE
-        sigma = a0 * (1.0 - xi)
+        sigma = float(np.mean(excess)) * (1.0 - xi)
     return xi, sigma
 
 

@@ -38,6 +38,16 @@ def fault_events(labels) -> list[tuple[str, int, int]]:
     return out
 
 
+EPISODE_GAP = 25  # samples (0.5 s at 20 ms): detections closer than this are one episode
+
+
+def detection_episodes(detected: np.ndarray, gap: int = EPISODE_GAP) -> int:
+    """Detection episodes in a boolean per-sample series: detections less than ``gap``
+    samples apart are one (a false alarm is one episode, however many samples it lasts)."""
+    idx = np.flatnonzero(detected)
+    return 0 if len(idx) == 0 else 1 + int((np.diff(idx) >= gap).sum())
+
+
 def score(verdicts, labels, magnitudes=None, settle_samples: int = 150) -> dict:
     """All scores of VerdictArrays ``verdicts`` against per-sample ``labels``; JSON-ready dict."""
     labels = np.asarray(labels, dtype=object)
@@ -90,6 +100,9 @@ def score(verdicts, labels, magnitudes=None, settle_samples: int = 150) -> dict:
         }
         events.append(ev)
 
+    # false-alarm episodes on the settled fault-free samples, per hour of them
+    episodes = detection_episodes(np.where(settled, det, False))
+    hours = float(settled.sum()) * dt / 3600.0
     res = np.abs(np.asarray(verdicts.raw_residuals))
     mae = res[clean].mean(0) if clean.any() else np.full(3, np.nan)
     return {
@@ -101,6 +114,8 @@ def score(verdicts, labels, magnitudes=None, settle_samples: int = 150) -> dict:
         "far_settled": far_settled,
         "settle_samples": settle_samples,
         "false_alarms": int((det & clean).sum()),
+        "false_alarm_episodes": episodes,
+        "false_alarm_episodes_per_hour": episodes / hours if hours > 0 else None,
         "isolation_accuracy": iso,
         "mae": {c: float(m) for c, m in zip(CHANNELS, mae, strict=True)},
         "events": events,
@@ -125,6 +140,8 @@ def format_report(s: dict) -> str:
         f"false alarm rate (per sample):    {f(s['far'], '{:.5f}')}  ({s['false_alarms']} of "
         f"{s['fault_free_samples']} fault-free samples); excluding {s['settle_samples']} samples "
         f"after each fault: {f(s['far_settled'], '{:.5f}')}",
+        f"false alarm episodes (settled fault-free samples): {s['false_alarm_episodes']}, "
+        f"{f(s['false_alarm_episodes_per_hour'], '{:.2f}')} per hour",
         f"isolation accuracy (detected faulty samples): {f(s['isolation_accuracy'])}",
         "fault events:",
     ]

@@ -108,3 +108,35 @@ def test_default_model_detects_and_isolates_the_paper_faults(diag, paper_run):
     out = np.flatnonzero(v.detected & (f == NO_FAULT))
     since_end = [min((k - e for e in ends if k >= e), default=None) for k in out]
     assert all(d is not None and d < 150 for d in since_end), since_end
+
+
+def test_score_counts_false_alarm_episodes_per_hour_of_fault_free_driving():
+    from types import SimpleNamespace
+
+    from diagd.diagnosis.metrics import detection_episodes, score
+
+    n = 18000  # 6 minutes of 20 ms samples, a 200-sample fault in the middle
+    det = np.zeros(n, dtype=bool)
+    det[[100, 110, 140]] = True  # 100 and 110 one episode, 140 (30 samples on) another
+    det[5000:5200] = True  # the fault: a detection, not a false alarm
+    det[5210] = True  # within the settle time after it: not counted either
+    det[9000:9400] = True  # one long episode
+    labels = np.array(["none"] * n, dtype=object)
+    labels[5000:5200] = "sensor_speed"
+
+    class V(SimpleNamespace):  # the VerdictArrays fields score reads
+        def __len__(self):
+            return n
+
+    v = V(
+        warming_up=np.zeros(n, dtype=bool),
+        detected=det,
+        fault=np.where(det, "sensor_speed", "none").astype(object),
+        time_s=np.arange(n) * 0.02,
+        raw_residuals=np.zeros((n, 3)),
+    )
+    s = score(v, labels)
+    assert detection_episodes(det[:200]) == 2
+    assert s["false_alarm_episodes"] == 3
+    settled_h = (n - 200 - 150) * 0.02 / 3600
+    assert s["false_alarm_episodes_per_hour"] == pytest.approx(3 / settled_h)
