@@ -13,7 +13,6 @@ driving and in the unseen, and the largest unseen excursion. A false alarm is on
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 from pathlib import Path
@@ -22,7 +21,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from generalisation import TRAIN_SEEDS, detection_episodes, train_on_engine  # noqa: E402
+from generalisation import (  # noqa: E402
+    TRAIN_SEEDS,
+    detection_episodes,
+    per_engine,
+    train_on_engine,
+)
 
 
 def _sides(diag, runs) -> list[list[np.ndarray]]:
@@ -83,16 +87,8 @@ def engine_rows(name: str, hours: float) -> list[str]:
 
 
 def main(argv=None) -> int:
-    from virtual_ecu.engine import shipped_engines
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("engines", nargs="*", help="engine names or files (default: all shipped)")
-    ap.add_argument("--hours", type=float, default=2.0, help="unseen healthy driving, h")
-    args = ap.parse_args(argv)
-    for name in args.engines or ["set_a", *shipped_engines()]:
-        for row in engine_rows(name, args.hours):
-            print(row, flush=True)
-    return 0
+    hours = ("--hours", {"type": float, "default": 2.0, "help": "unseen healthy driving, h"})
+    return per_engine(argv, __doc__, lambda name, a: engine_rows(name, a.hours), [hours])
 
 
 if __name__ == "__main__":

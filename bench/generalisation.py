@@ -300,6 +300,23 @@ def _row(r: dict) -> str:
     )
 
 
+def per_engine(argv, doc: str, rows, options=()) -> int:
+    """A bench's main that prints ``rows(name, args)`` (lines) for each engine named on the
+    command line (default: Set A and the shipped family); ``options``: (flag, argparse
+    keywords) pairs it takes besides."""
+    from virtual_ecu.engine import shipped_engines
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("engines", nargs="*", help="engine names or files (default: all shipped)")
+    for flag, kw in options:
+        ap.add_argument(flag, **kw)
+    args = ap.parse_args(argv)
+    for name in args.engines or ["set_a", *shipped_engines()]:
+        for row in rows(name, args):
+            print(row, flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="generalisation of a diagd model on unseen scenarios")
     ap.add_argument("--model", help="model file (default: the shipped model)")

@@ -11,7 +11,6 @@ the x at which it crosses zero (linear in between), and the mean speed residual.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 from pathlib import Path
@@ -20,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from generalisation import TRAIN_SEEDS  # noqa: E402
+from generalisation import TRAIN_SEEDS, per_engine  # noqa: E402
 
 
 def engine_row(name: str) -> list[str]:
@@ -59,15 +58,7 @@ def engine_row(name: str) -> list[str]:
 
 
 def main(argv=None) -> int:
-    from virtual_ecu.engine import shipped_engines
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("engines", nargs="*", help="engine names or files (default: all shipped)")
-    args = ap.parse_args(argv)
-    for name in args.engines or ["set_a", *shipped_engines()]:
-        for row in engine_row(name):
-            print(row, flush=True)
-    return 0
+    return per_engine(argv, __doc__, lambda name, _args: engine_row(name))
 
 
 if __name__ == "__main__":
