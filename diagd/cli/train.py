@@ -237,11 +237,11 @@ def run(args: argparse.Namespace) -> int:
                 f"{f.peaks} episodes above {f.base:.4f}"
             )
         # the interval is the tail fit's; what other driving brings is not in it (measured:
-        # 5-15x the asked rate on three of five engines, docs/method.md)
+        # 35-60x the asked rate on three of five engines, docs/method.md)
         print(
             f"note: the rate is extrapolated from {cal.hours * 60:.1f} min to "
-            f"{1.0 / cal.rate_per_hour:g} h of driving and driving unlike these logs can "
-            "exceed it several times: check it on hours of healthy logs (diagd evaluate)"
+            f"{1.0 / cal.rate_per_hour:g} h of driving, and driving unlike these logs can "
+            "exceed it many times over: check it on hours of healthy logs (diagd evaluate)"
         )
     for line in detectability_lines(diag.meta.get("detectability"), where=""):
         print(line)

@@ -30,11 +30,11 @@ MIN_PEAKS = 20  # episodes above the base level a GPD fit needs
 # episodes above it (filtered residuals move slowly: their excursions come in long episodes)
 BASE_QUANTILES = (0.98, 0.95, 0.9)
 N_BOOT = 500
-# The GPD shape is held within these (bounded_tail): exponential, neither heavier nor lighter,
-# chosen on set_a and slow_mat_2l0 and checked on coarse_map_1l6, large_3l0 and small_1l2
-# (docs/method.md, "False-alarm calibration"); the floor was -0.2 before.
+# The GPD shape is held within these (bounded_tail): exponential at most; at least -0.2, about
+# one standard error of xi from 25-60 peaks below 0. A floor of 0 (docs/method.md, "False-alarm
+# calibration") cut the episodes of unseen driving 3-12x and cost too much detection.
 MAX_SHAPE = 0.0
-MIN_SHAPE = 0.0
+MIN_SHAPE = -0.2
 SIDES = ("speed hi", "speed lo", "pressure hi", "pressure lo", "temperature hi",
          "temperature lo", "combined")  # fmt: skip
 
@@ -127,10 +127,13 @@ def bounded_tail(excess: np.ndarray) -> tuple[float, float]:
     A heavy tail estimated from a few dozen peaks is the sample's noise: the filtered residual
     of a model over a bounded operating range has a light or bounded tail. A bounded one is
     noise too, and a dangerous one: it puts the threshold near the largest peak seen, and
-    driving the 10 minutes did not show goes past it. Measured (``bench/false_alarms.py``, 2 h
-    of unseen healthy driving per engine, thresholds for 0.1 episodes/h): with the floor at
-    -0.2, 3.5-6.0 episodes/h in all on three engines of five, most on the sides held at it
-    (set_a temperature lo 2.5/h, slow_mat_2l0 speed lo 4.0/h); held at 0, 0.5-1.5/h.
+    driving the 10 minutes did not show goes past it (measured: xi = -0.74 from 26 peaks of 10
+    minutes, threshold 0.0142, then 0.0167 reached in a 20-minute healthy run). Measured with
+    ``bench/false_alarms.py`` (2 h of unseen healthy driving per engine, thresholds for 0.1
+    episodes/h): 3.5-6.0 episodes/h in all on three engines of five, most on the sides held at
+    the floor (set_a temperature lo 2.5/h, slow_mat_2l0 speed lo 4.0/h); a floor of 0 gave
+    0.5-1.5/h but up to 0.07 less detection on the family and 0.12 less on the 10 ms vehicle
+    (docs/method.md), so it was not kept.
     """
     xi, sigma = gpd_pwm(excess)
     if xi > MAX_SHAPE or xi < MIN_SHAPE:
