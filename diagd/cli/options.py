@@ -222,12 +222,13 @@ def use_ambient(diag, ambient_kpa: float | None, ambient_degc: float | None = No
     if comp.ref_kpa is not None and ambient_kpa is None:
         notes.append(
             f"the model refers the manifold pressure to the ambient; none given "
-            f"(--ambient-kpa): the run is taken at the training ambient, {comp.ref_kpa:.1f} kPa"
+            f"(--ambient-kpa): samples without one of their own are taken at the training "
+            f"ambient, {comp.ref_kpa:.1f} kPa"
         )
     if comp.ref_degc is not None and ambient_degc is None:
         notes.append(
             f"the model refers the manifold temperature to the ambient; none given "
-            f"(--ambient-degc): the run is taken at the training ambient, "
-            f"{comp.ref_degc:.1f} degC"
+            f"(--ambient-degc): samples without one of their own are taken at the training "
+            f"ambient, {comp.ref_degc:.1f} degC"
         )
     return "; ".join(notes) or None

@@ -572,9 +572,8 @@ def test_use_ambient_says_what_it_ignores_and_assumes():
     t_only = Diagnoser.from_file()
     t_only.ambient = AmbientCompensation(None, 8.0, ref_degc=20.0)
     note = use_ambient(t_only, None, None)
-    assert "none given (--ambient-degc): the run is taken at the training ambient, 20.0 degC" in (
-        note
-    )
+    assert "none given (--ambient-degc): samples without one of their own are taken at the " in note
+    assert "training ambient, 20.0 degC" in note
     assert "--ambient-kpa" not in note
 
 
