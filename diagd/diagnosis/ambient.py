@@ -265,9 +265,10 @@ def plausible(value, bounds: tuple[float, float]) -> bool:
     """Whether one sample's ambient (None, or anything float() takes) is a number within
     ``bounds`` (AMBIENT_KPA_RANGE, AMBIENT_DEGC_RANGE): a decoded 0, a "not available" raw
     value or a wrong scaling is no ambient, and must not refer the measurements."""
-    if value is None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):  # None, or not a number at all
         return False
-    v = float(value)
     return bounds[0] <= v <= bounds[1]  # False for NaN
 
 

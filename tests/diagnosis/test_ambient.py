@@ -511,6 +511,10 @@ def test_step_refers_the_temperature_as_run_does(compensated, hot):
     compensated.reset()
     s = dataclasses.replace(s, ambient_kpa=90.0, ambient_degc=215.0)
     assert compensated._ambient_of(s) == (90.0, 35.0)
+    from diagd.diagnosis.ambient import AMBIENT_DEGC_RANGE, plausible
+
+    assert not any(plausible(v, AMBIENT_DEGC_RANGE) for v in (None, "warm", math.nan, 215.0))
+    assert plausible(-5.0, AMBIENT_DEGC_RANGE)
     compensated.set_ambient(None)
     with pytest.raises(ValueError, match="ambient temperature must be -50 to 60 degC"):
         compensated.set_ambient(None, 75.0)
