@@ -315,7 +315,7 @@ def zero_flow_pressure(
     pressure, or a line that does not cross zero between 0 and 50 kPa).
     """
     p = np.asarray(map_kpa, dtype=float)
-    t = np.asarray(mat_degc, dtype=float) + 273.15
+    t = np.asarray(mat_degc, dtype=float) + KELVIN
     n = np.asarray(speed_rpm, dtype=float)
     f = np.asarray(fuel_gps, dtype=float)
     ok = np.isfinite(p) & np.isfinite(t) & np.isfinite(n) & np.isfinite(f) & (n > 500.0) & (f > 0)
