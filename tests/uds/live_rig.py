@@ -29,6 +29,12 @@ from diagd.uds.server import UdsServer
 from diagd.uds.tester import UdsTester
 
 SECRET = b"diagd-live-rig-secret"
+# The tests' testers check what the server answers, not how fast: they wait up to 1 s for an
+# answer instead of taking the server's P2 (150 ms) from a session change, so that a scheduling
+# stall of the suite's process (a full-suite CI run missed one answer by it) fails no answer
+# test. The timing itself is a test's that asks for it (test_uds.py's 0x78 test) and
+# bench/bench_uds.py's.
+TOLERANT_TIMING = {"use_server_timing": False, "p2_timeout": 1.0}
 _channels = itertools.count()
 _PARTS: dict = {}
 _SIMS: dict = {}
@@ -107,7 +113,9 @@ class LiveRig:
         ).start()
         self.frames_seen = FrameCounter()
         self.notifier_t = can.Notifier(self.bus_t, [self.frames_seen], timeout=0.05)
-        self.tester = UdsTester(self.bus_t, self.notifier_t, config=self.config, secret=SECRET)
+        self.tester = UdsTester(
+            self.bus_t, self.notifier_t, config=self.config, secret=SECRET, **TOLERANT_TIMING
+        )
         self.tester.open()
         self._frames = scenario_frames(scenario)
         self._next = 0

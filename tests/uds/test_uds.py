@@ -32,6 +32,7 @@ from diagd.uds.handler import UdsHandler
 from diagd.uds.security import SecurityConfig, compute_key
 from diagd.uds.server import UdsServer
 from diagd.uds.tester import UdsTester
+from tests.uds.live_rig import TOLERANT_TIMING
 
 SECRET = b"diagd-test-secret-0123"
 _channels = itertools.count()
@@ -91,7 +92,15 @@ def paper_like_memory(dtc: DtcManager) -> None:
 class Rig:
     """Server (own bus object and notifier, as in the daemon) and tester on a virtual bus."""
 
-    def __init__(self, tmp_path, *, config: UdsConfig | None = None, live=None, **kwargs):
+    def __init__(
+        self,
+        tmp_path,
+        *,
+        config: UdsConfig | None = None,
+        live=None,
+        server_timing: bool = False,
+        **kwargs,
+    ):
         self.channel = f"uds-test-{next(_channels)}-{time.monotonic_ns()}"
         self.store = DtcStore(tmp_path / "dtc.sqlite3", synchronous="NORMAL")
         self.dtc = DtcManager(self.store)
@@ -105,7 +114,10 @@ class Rig:
         self.server = UdsServer(
             self.bus_s, self.notifier_s, self.dtc, config=self.config, live_data=live_data, **kwargs
         )
-        self.tester = UdsTester(self.bus_t, self.notifier_t, config=self.config, secret=SECRET)
+        timing = {} if server_timing else TOLERANT_TIMING  # the server's P2 only if asked
+        self.tester = UdsTester(
+            self.bus_t, self.notifier_t, config=self.config, secret=SECRET, **timing
+        )
 
     def __enter__(self) -> Rig:
         self.server.start()
@@ -378,7 +390,7 @@ def test_slow_answer_sends_response_pending_first(tmp_path):
         return {"samples": 42}
 
     cfg = UdsConfig(p2_ms=50, pending_after_ms=20, security=SecurityConfig(secret=SECRET))
-    with Rig(tmp_path, live_data=slow_live, config=cfg) as r:
+    with Rig(tmp_path, live_data=slow_live, config=cfg, server_timing=True) as r:
         r.client.change_session(0x01)  # the client now uses our P2 = 50 ms
         assert r.client.get_session_timing().p2_server_max == pytest.approx(0.050)
         t0 = time.perf_counter()

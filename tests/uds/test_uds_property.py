@@ -30,6 +30,7 @@ from diagd.uds.handler import UdsHandler
 from diagd.uds.security import SecurityConfig
 from diagd.uds.server import UdsServer
 from diagd.uds.tester import UdsTester
+from tests.uds.live_rig import TOLERANT_TIMING
 from tests.uds.test_uds import SECRET, drive, paper_like_memory, verdict
 
 KNOWN_SIDS = [0x01, 0x03, 0x04, 0x07, 0x10, 0x11, 0x14, 0x19, 0x22, 0x27, 0x28, 0x2E, 0x31]
@@ -145,7 +146,7 @@ def live_rig():
     paper_like_memory(dtc)
     cfg = UdsConfig(security=SecurityConfig(secret=SECRET, delay_s=0.2))
     server = UdsServer(bus_s, ns, dtc, config=cfg, live_data=lambda: {"detected": False})
-    tester = UdsTester(bus_t, nt, config=cfg, secret=SECRET)
+    tester = UdsTester(bus_t, nt, config=cfg, secret=SECRET, **TOLERANT_TIMING)
     stop = threading.Event()
     feed = {"n": 0, "max_gap_s": 0.0, "error": None}
 
