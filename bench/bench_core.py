@@ -6,8 +6,9 @@
 * Diagnoser.step per sample (the daemon's 50 Hz hot path), against a peer measured in the same
   run: one bare numpy matrix-vector product of the same size (the floor of any numpy step);
 * Diagnoser.run throughput on a 60000-sample run (replay's batch path);
-* each of step and run on the numpy path (the reference) and compiled (numba kernels), and the
-  kernels' load time cold (first compile, an empty cache) and warm (from the cache).
+* each of step and run on the numpy path (the reference) and compiled (run: the llvmlite batch
+  kernels; step: numba), and each one's load time cold (first compile, an empty cache) and warm
+  (from the cache), in a fresh process.
 Aims (issue 3): training < 10 s, step < 50 us, replay >= 75k samples/s; (issue 14) compiled:
 step <= 5 us, batch >= 500k samples/s. Timings: the median of R runs (--repeat, default 3).
 """
@@ -49,25 +50,28 @@ def best_of(fn, repeat=None):
 
 
 LOAD = """
-import time
+import sys, time
+import numpy
 t0 = time.perf_counter()
 from diagd.diagnosis import kernels
-assert kernels.load() is not None and kernels.step_kernel() is not None, kernels.failure()
+ok = kernels.load() if sys.argv[1] == "batch" else kernels.step_kernel()
+assert ok is not None, kernels.failure() or kernels.step_failure()
 print(time.perf_counter() - t0)
 """
 
 
-def kernel_load_times(repeat: int) -> tuple[float, float]:
-    """(cold, warm) seconds to import numba and get the kernels, in fresh processes: cold with
-    an empty compile cache (what the first run after install pays), warm from it."""
+def kernel_load_times(repeat: int, which: str) -> tuple[float, float]:
+    """(cold, warm) seconds to get the ``which`` ("batch" or "step") kernels after numpy, in
+    fresh processes: cold with empty compile caches (what the first run after install pays),
+    warm from them."""
     cold, warm = [], []
     for _ in range(repeat):
-        with tempfile.TemporaryDirectory(prefix="bench-numba-") as cache:
-            env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        with tempfile.TemporaryDirectory(prefix="bench-kernels-") as cache:
+            env = dict(os.environ, NUMBA_CACHE_DIR=cache, DIAGD_KERNEL_CACHE_DIR=cache)
             env.pop("DIAGD_NO_JIT", None)
             for out in (cold, warm):
-                r = subprocess.run([sys.executable, "-c", LOAD], env=env, capture_output=True,
-                                   text=True, check=True)  # fmt: skip
+                r = subprocess.run([sys.executable, "-c", LOAD, which], env=env,
+                                   capture_output=True, text=True, check=True)  # fmt: skip
                 out.append(float(r.stdout.split()[-1]))
     return statistics.median(cold), statistics.median(warm)
 
@@ -129,11 +133,12 @@ def main() -> int:
         for _ in range(n_peer):
             M @ w
 
-    cold, warm = kernel_load_times(REPEAT)
-    print(
-        f"compiled kernels (numba): cold {cold:.2f} s (first compile, empty cache), "
-        f"warm {warm:.2f} s (import numba + load from the cache), in a fresh process"
-    )
+    for which, how in (("batch", "llvmlite"), ("step", "numba")):
+        cold, warm = kernel_load_times(REPEAT, which)
+        print(
+            f"compiled {which} kernels ({how}): cold {cold:.2f} s (first compile, empty cache), "
+            f"warm {warm:.2f} s (import {how} + load from the cache), in a fresh process"
+        )
     res = {}
     for mode in (False, True):
         on = diag.use_compiled(mode)

@@ -6,7 +6,7 @@
 Aims: diagd replay at least 5x faster than `cantools decode` (issue 4; issue 14: goal 10x).
 Each tool is timed as a whole command (process start included) and, for the two Python ones,
 also in-process, so start-up cost is visible separately. diagd replay runs three ways: warm
-(the compiled kernels from numba's cache, the usual case), cold (an empty cache: the first run
+(the compiled kernels from their cache, the usual case), cold (an empty cache: the first run
 after install compiles them) and DIAGD_NO_JIT=1 (the numpy path). Times are medians of R runs;
 cantools and diagd (warm) run in turn, round by round, so that the machine's load weighs on
 both alike, and the ratio of each round is printed too.
@@ -87,8 +87,8 @@ def main() -> int:
     numpy_env = dict(base_env, DIAGD_NO_JIT="1")
 
     def diagd_cold() -> None:  # a fresh, empty compile cache each time
-        with tempfile.TemporaryDirectory(prefix="bench-numba-") as cache:
-            diagd_replay(log, dict(base_env, NUMBA_CACHE_DIR=cache))
+        with tempfile.TemporaryDirectory(prefix="bench-kernels-") as cache:
+            diagd_replay(log, dict(base_env, NUMBA_CACHE_DIR=cache, DIAGD_KERNEL_CACHE_DIR=cache))
 
     def logreader() -> None:
         for _ in can.LogReader(str(log)):

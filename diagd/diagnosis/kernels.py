@@ -1,45 +1,48 @@
-"""Compiled per-sample recursions (numba): the free-running model, eq. 8, the online step.
+"""Compiled per-sample recursions: the free-running model and eq. 8 for batches (LLVM IR through
+llvmlite, ``llvmkernels``), the online step (numba, ``stepkernel``).
 
 The numpy code in ``model.py``, ``detect.py``, ``classify.py`` and ``pipeline.py`` is the
 reference; these kernels compute the same recursions in compiled loops (equal to within
 round-off, ~1e-15; eq. 8 bit for bit) and are used only where they pay: ``Diagnoser.run`` on
-``BATCH_MIN_SAMPLES`` samples or more (below that, importing numba costs more than it saves)
-or once the kernels are loaded anyway, and ``Diagnoser.step`` after ``use_compiled()``.
-Training never uses them, so a model file rebuilds byte for byte with or without numba.
+``BATCH_MIN_SAMPLES`` samples or more (below that, loading them costs more than it saves) or
+once the kernels are loaded anyway, and ``Diagnoser.step`` after ``use_compiled()``.
+Training never uses them, so a model file rebuilds byte for byte with or without them.
 
-Loading (:func:`load`) imports numba, compiles (first run: seconds) or loads the compiled code
-from numba's cache (``cache=True``: next to this file, or, where the package folder is
-read-only, ``$NUMBA_CACHE_DIR`` or ``$XDG_CACHE_HOME/diagd/numba``; from the cache without
-numba's registries, which only compiling needs), and runs every kernel on a tiny input.
-``DIAGD_NO_JIT=1`` forces the numpy path; a missing or broken numba gives the numpy path with
-one warning line.
+:func:`load` imports llvmlite and compiles the batch kernels (first run: about 0.2 s) or reads
+their object code from ``llvmkernels``' cache, and runs each on a tiny input. :func:`step_kernel`
+imports numba and compiles the step (first run: seconds) or loads it from numba's cache
+(``cache=True``: next to this file, or, where the package folder is read-only,
+``$NUMBA_CACHE_DIR`` or ``$XDG_CACHE_HOME/diagd/numba``; from the cache without numba's
+registries, which only compiling needs). ``DIAGD_NO_JIT=1`` forces the numpy path; a missing or
+broken llvmlite or numba gives the numpy path with one warning line.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import os
 import sys
 import tempfile
 import threading
 import types
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 log = logging.getLogger(__name__)
 
-# Diagnoser.run loads the kernels for batches at least this long: importing numba and loading
-# its cached code takes 0.3-0.4 s (0.5-0.7 s before the lean load, _lean_cache_loads), the numpy
-# model loop 7-30 us a sample.
-BATCH_MIN_SAMPLES = 30_000
+# Diagnoser.run loads the kernels for batches at least this long: importing llvmlite and loading
+# the cached object code takes about 0.05 s, the numpy model loop 7-30 us a sample.
+BATCH_MIN_SAMPLES = 10_000
 ENV_OFF = "DIAGD_NO_JIT"
 
 _lock = threading.Lock()
 _kernels: types.SimpleNamespace | None = None
-_failed: str | None = None  # why the kernels are unavailable (warned once)
+_failed: str | None = None  # why the batch kernels are unavailable (warned once)
+_step: Any = None  # the compiled step (numba)
+_step_failed: str | None = None  # why it is unavailable (warned once)
 
 
 def disabled() -> bool:
@@ -53,8 +56,13 @@ def loaded() -> types.SimpleNamespace | None:
 
 
 def failure() -> str | None:
-    """Why loading failed (None: not tried, disabled, or loaded)."""
+    """Why loading the batch kernels failed (None: not tried, disabled, or loaded)."""
     return _failed
+
+
+def step_failure() -> str | None:
+    """Why loading the compiled step failed (None: not tried, disabled, or loaded)."""
+    return _step_failed
 
 
 def for_batch(n: int) -> types.SimpleNamespace | None:
@@ -100,61 +108,6 @@ def cache_dir(package_dir: Path | None = None) -> Path | None:
     return d
 
 
-# -- the kernels, as plain Python (compiled by load()) ---------------------------------------
-def _free_run(Qu, MyT, Gt, gy, src, k_rbf, incr, lo, hi, out, k0):
-    """FreeRunner.run_scaled's loop: out[k] for k >= k0 (rows before: the start); src holds
-    [y(k-1) (3), zy(k-1)] and is updated in place. MyT: the fed-back terms' columns of M,
-    transposed, so that q = My [zy*zy, zy] is summed column by column (the same order as a
-    row-by-row dot product, and vectorised across rows)."""
-    n = Qu.shape[0]
-    nq = MyT.shape[1]
-    ny = gy.shape[0]
-    zy = np.empty(ny)
-    q = np.empty(nq)
-    ex = np.empty(k_rbf)
-    for k in range(k0, n):
-        for i in range(ny):
-            zy[i] = src[gy[i]]
-        for r in range(nq):
-            q[r] = 0.0
-        for i in range(ny):
-            w = zy[i] * zy[i]
-            for r in range(nq):
-                q[r] += MyT[i, r] * w
-        for i in range(ny):
-            w = zy[i]
-            for r in range(nq):
-                q[r] += MyT[ny + i, r] * w
-        for r in range(nq):
-            q[r] += Qu[k, r]
-        for i in range(k_rbf):
-            ex[i] = math.exp(q[i])
-        for c in range(3):
-            acc = 0.0
-            for i in range(k_rbf):
-                acc += Gt[c, i] * ex[i]
-            y = acc + q[k_rbf + c]
-            if incr:
-                y += src[c]
-            y = min(max(y, lo), hi)
-            out[k, c] = y
-        for c in range(3):
-            src[c] = out[k, c]
-        for i in range(ny):
-            src[3 + i] = zy[i]
-
-
-def _eq8(a, fx, e0, out):
-    """eq. 8 down each column of a (n, c) from e0 (c,): e = (1 - X) r + X e, as
-    detect._eq8_loop."""
-    yf = 1.0 - fx
-    for c in range(a.shape[1]):
-        e = e0[c]
-        for i in range(a.shape[0]):
-            e = yf * a[i, c] + fx * e
-            out[i, c] = e
-
-
 # -- loading ---------------------------------------------------------------------------------
 def _jit(numba):
     """numba.njit with the cache (without it when no cache folder works: one warning)."""
@@ -173,14 +126,16 @@ def _jit(numba):
     return jit
 
 
-def _compile(numba) -> types.SimpleNamespace:
-    jit = _jit(numba)
+def _batch_kernels() -> types.SimpleNamespace:
+    """The batch kernels (``diagd.diagnosis.llvmkernels``), compiled or read from its cache."""
+    from diagd.diagnosis.llvmkernels import LlvmKernels
+
+    llvm = LlvmKernels()
     ns = types.SimpleNamespace()
-    ns.jit = jit
-    ns.free_run_loop = jit(_free_run)
-    ns.eq8_loop = jit(_eq8)
-    ns.numba_version = numba.__version__
-    ns.step = None  # step_kernel() compiles it on demand
+    ns.free_run_loop = llvm.free_run_loop
+    ns.eq8_loop = llvm.eq8_loop
+    ns.version = llvm.version
+    ns.compiled = llvm.compiled  # this load compiled them (the cache was empty or stale)
 
     def eq8(x, filter_x, e0=None):
         a = np.asarray(x, dtype=float)
@@ -195,15 +150,16 @@ def _compile(numba) -> types.SimpleNamespace:
 
 
 def _smoke(ns: types.SimpleNamespace) -> None:
-    """Run every kernel once on a tiny input (compiles them, or loads them from the cache)."""
+    """Run every batch kernel once on a tiny input: wrong code fails here, not mid-replay."""
     a = np.arange(6.0).reshape(3, 2)
     out = ns.eq8(a, 0.5)
     if not np.allclose(out[:, 0], [0.0, 1.0, 2.5]):
         raise RuntimeError(f"eq8 kernel gives {out[:, 0]}")
-    q = np.zeros((3, 4))
     res = np.zeros((3, 3))
-    ns.free_run_loop(q, np.zeros((2, 4)), np.zeros((3, 1)), np.zeros(1, np.int64),
-                     np.zeros(4), 1, True, -1.0, 2.0, res, 1)  # fmt: skip
+    ns.free_run_loop(np.zeros((3, 4)), np.zeros((2, 4)), np.ones((3, 1)),
+                     np.zeros(1, np.int64), np.zeros(4), 1, True, -1.0, 2.0, res, 1)  # fmt: skip
+    if not np.array_equal(res[1:], [[1.0] * 3, [2.0] * 3]):  # y += exp(0), clipped at 2
+        raise RuntimeError(f"free-running kernel gives {res[1:].tolist()}")
 
 
 @contextlib.contextmanager
@@ -256,7 +212,8 @@ def _lean_cache_loads():
 
 
 def load() -> types.SimpleNamespace | None:
-    """Import numba and compile (or load) the kernels; None (one warning) when that fails."""
+    """The batch kernels (compiled, or loaded from the cache); None (one warning) when that
+    fails."""
     global _kernels, _failed
     if disabled():
         return None
@@ -266,15 +223,9 @@ def load() -> types.SimpleNamespace | None:
         if _kernels is not None or _failed is not None:
             return _kernels
         try:
-            where = cache_dir()
-            import numba
-
-            if where is not None:  # numba may have been imported before NUMBA_CACHE_DIR was set
-                setattr(numba.config, "CACHE_DIR", str(where))  # noqa: B010
-            ns = _compile(numba)
-            with _without_scipy_blas(), _lean_cache_loads():
-                _smoke(ns)
-        except Exception as exc:  # ImportError, a numba/numpy mismatch, a compile error
+            ns = _batch_kernels()
+            _smoke(ns)
+        except Exception as exc:  # ImportError, an LLVM error, a kernel that computes wrong
             _failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
             log.warning("diagd: compiled kernels unavailable (%s): using the numpy path", _failed)
             return None
@@ -283,29 +234,34 @@ def load() -> types.SimpleNamespace | None:
 
 
 def step_kernel():
-    """The compiled ``Diagnoser.step`` (``diagd.diagnosis.stepkernel``), compiled or loaded
-    from the cache on first use; None (one warning) when the kernels are unavailable."""
-    global _failed
-    ns = load()
-    if ns is None:
+    """The compiled ``Diagnoser.step`` (``diagd.diagnosis.stepkernel``, numba), compiled or
+    loaded from numba's cache on first use; None (one warning) when numba is unavailable."""
+    global _step, _step_failed
+    if disabled():
         return None
-    if ns.step is None:
-        with _lock:
-            if ns.step is None:
-                from diagd.diagnosis import stepkernel
+    if _step is not None or _step_failed is not None:
+        return _step
+    with _lock:
+        if _step is not None or _step_failed is not None:
+            return _step
+        try:
+            where = cache_dir()
+            import numba
 
-                try:
-                    with _without_scipy_blas(), _lean_cache_loads():
-                        ns.step = stepkernel.compile_step(ns.jit)
-                except Exception as exc:
-                    _failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                    log.warning("diagd: compiled step unavailable (%s): using numpy", _failed)
-                    ns.step = False
-    return ns.step or None
+            if where is not None:  # numba may have been imported before NUMBA_CACHE_DIR was set
+                setattr(numba.config, "CACHE_DIR", str(where))  # noqa: B010
+            from diagd.diagnosis import stepkernel
+
+            with _without_scipy_blas(), _lean_cache_loads():
+                _step = stepkernel.compile_step(_jit(numba))
+        except Exception as exc:  # ImportError, a numba/numpy mismatch, a compile error
+            _step_failed = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            log.warning("diagd: compiled step unavailable (%s): using numpy", _step_failed)
+            return None
+        return _step
 
 
 def forget() -> None:
-    """Forget a load or a failure (tests)."""
-    global _kernels, _failed
-    _kernels = None
-    _failed = None
+    """Forget the loads and failures (tests)."""
+    global _kernels, _failed, _step, _step_failed
+    _kernels = _failed = _step = _step_failed = None

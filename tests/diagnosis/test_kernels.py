@@ -1,4 +1,5 @@
-"""The compiled kernels (numba) against the numpy reference: run and step, on both presets.
+"""The compiled kernels (the batch ones through llvmlite, the step through numba) against the
+numpy reference: run and step, on both presets.
 
 Equal within 1e-12 (eq. 8 bit for bit), the same detections, isolations and warm-up flags;
 through gaps, restarts, held filters and skipped samples. The paper preset's free-running
@@ -7,7 +8,7 @@ samples of a start and to 1e-3 within a few hundred; the numpy path's own step a
 disagree as much), so there the comparison restarts the model every ``PAPER_SEGMENT`` samples,
 with a 2-sample warm-up so that detection is exercised; DIAGD_NO_JIT and a missing numba
 give the numpy path (one warning); the compile cache falls back to a user folder; training
-never touches the kernels. The kernels are compiled once (numba's cache) and loaded once per
+never touches the kernels. The kernels are compiled once (their caches) and loaded once per
 test session.
 """
 
@@ -283,36 +284,62 @@ def test_no_jit_variable_forces_the_numpy_path(kern, presets, paper_run, monkeyp
 @pytest.fixture
 def fresh_kernels():
     """Forget the loaded kernels for one test, and get them back after it."""
-    saved = (kernels._kernels, kernels._failed)
+    saved = (kernels._kernels, kernels._failed, kernels._step, kernels._step_failed)
     kernels.forget()
     yield
-    kernels._kernels, kernels._failed = saved
+    kernels._kernels, kernels._failed, kernels._step, kernels._step_failed = saved
 
 
-def test_missing_numba_falls_back_with_one_warning(fresh_kernels, monkeypatch, caplog, presets,
-                                                   paper_run):  # fmt: skip
-    monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
+def test_missing_llvmlite_falls_back_with_one_warning(fresh_kernels, monkeypatch, caplog,
+                                                      presets, paper_run):  # fmt: skip
+    monkeypatch.setitem(sys.modules, "llvmlite.binding", None)  # its import raises ImportError
     d = presets["default"]
     with caplog.at_level(logging.WARNING, logger="diagd.diagnosis.kernels"):
         assert kernels.load() is None
         assert kernels.for_batch(10**9) is None
-        assert d.use_compiled(True) is False
         v = d.run(paper_run)  # the numpy path
-        d.use_compiled(None)
     lines = [r for r in caplog.records if r.name == "diagd.diagnosis.kernels"]
     assert len(lines) == 1 and "numpy path" in lines[0].getMessage()
-    assert "numba" in kernels.failure()
+    assert "llvmlite" in kernels.failure()
     assert len(v) == len(paper_run)
 
 
+def test_missing_numba_leaves_the_step_on_numpy_with_one_warning(fresh_kernels, monkeypatch,
+                                                                 caplog, presets):  # fmt: skip
+    monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
+    d = presets["default"]
+    with caplog.at_level(logging.WARNING, logger="diagd.diagnosis.kernels"):
+        assert d.use_compiled(True) is False
+        assert kernels.step_kernel() is None
+        d.use_compiled(None)
+        assert kernels.load() is not None  # the batch kernels do not need numba
+    lines = [r for r in caplog.records if r.name == "diagd.diagnosis.kernels"]
+    assert len(lines) == 1 and "numpy" in lines[0].getMessage()
+    assert "numba" in kernels.step_failure()
+
+
 def test_a_broken_kernel_falls_back_with_one_warning(fresh_kernels, monkeypatch, caplog):
-    def broken(numba):
+    def broken():
         raise RuntimeError("LLVM ERROR: simulated")
 
-    monkeypatch.setattr(kernels, "_compile", broken)
+    monkeypatch.setattr(kernels, "_batch_kernels", broken)
     with caplog.at_level(logging.WARNING, logger="diagd.diagnosis.kernels"):
         assert kernels.load() is None and kernels.load() is None
     assert len(caplog.records) == 1 and "simulated" in caplog.records[0].getMessage()
+
+
+def test_a_kernel_that_computes_wrong_is_not_used(fresh_kernels, monkeypatch, caplog):
+    real = kernels._batch_kernels
+
+    def wrong():
+        ns = real()
+        ns.eq8 = lambda x, fx, e0=None: np.zeros(np.shape(x))
+        return ns
+
+    monkeypatch.setattr(kernels, "_batch_kernels", wrong)
+    with caplog.at_level(logging.WARNING, logger="diagd.diagnosis.kernels"):
+        assert kernels.load() is None
+    assert "eq8 kernel gives" in kernels.failure()
 
 
 def test_cache_folder_falls_back_to_the_user_cache_when_read_only(tmp_path, monkeypatch):

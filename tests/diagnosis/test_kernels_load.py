@@ -1,4 +1,4 @@
-"""Loading the compiled kernels: from numba's cache without numba's registries (the lean
+"""Loading the compiled step (numba): from numba's cache without numba's registries (the lean
 load, ``kernels._lean_cache_loads``), a cache miss compiled as before, numba's cache class
 left as it was. Each load runs in a fresh interpreter, so that what this test session loaded
 already does not hide what a load imports."""
@@ -21,21 +21,27 @@ REGISTRY_ONLY = ("numba.np.random.generator_methods", "numba.typed.typeddict", "
 
 PROBE = """
 import json, sys
-import numpy as np
-from diagd.diagnosis import kernels
-from diagd.diagnosis.detect import _eq8_loop
+from diagd.diagnosis import kernels, modelfile
+from diagd.diagnosis.pipeline import Diagnoser
+from diagd.schema import Sample
 from numba.core import caching
 
 before = caching.Cache.__dict__["load_overload"]
-ns = kernels.load()
-x = np.random.default_rng(1).normal(size=(500, 3))
-ref = _eq8_loop(x, 0.9, 0)
+fn = kernels.step_kernel()
+samples = [Sample(0.02 * k, k % 16, 60.0 + k % 7, 25.0, 2500.0 + 3 * k, 20.0, 2.0)
+           for k in range(60)]
+out = {}
+for on in (False, True):
+    d = Diagnoser(**modelfile.load_parts())
+    d.use_compiled(on)
+    out[on] = [d.step(s).residuals for s in samples]
 print(json.dumps({
-    "loaded": ns is not None,
-    "failure": kernels.failure(),
-    "same_eq8": bool(ns is not None and np.array_equal(ns.eq8(x, 0.9), ref)),
+    "loaded": fn is not None,
+    "failure": kernels.step_failure(),
+    "same_steps": bool(fn is not None and all(
+        max(abs(x - y) for x, y in zip(a, b)) < 1e-12 for a, b in zip(out[False], out[True]))),
     "restored": caching.Cache.__dict__["load_overload"] is before,
-    "hits": 0 if ns is None else sum(ns.eq8_loop.stats.cache_hits.values()),
+    "hits": 0 if fn is None else sum(fn.stats.cache_hits.values()),
     "modules": sorted(m for m in sys.modules if m.startswith("numba.")),
 }))
 """
@@ -62,7 +68,7 @@ def test_a_cache_miss_compiles_and_the_next_load_skips_numbas_registries(tmp_pat
     assert got["hits"] == 1  # from the cache
     assert not set(REGISTRY_ONLY) & set(got["modules"])
     for run in (first, got):
-        assert run["same_eq8"]  # bit for bit, as the numpy loop
+        assert run["same_steps"]  # as the numpy step, within 1e-12
         assert run["restored"]  # numba's cache class as it was
 
 

@@ -1,0 +1,295 @@
+"""The batch kernels as LLVM IR compiled by llvmlite: the free-running model's loop and eq. 8.
+
+Why not numba for these two: importing numba and loading its cached code takes 0.4-0.5 s a run,
+more than the kernels save on a replay of a few minutes' log. llvmlite (the code generator numba
+is built on, installed from wheels with it) imports in about 0.05 s, and this module's cached
+object code loads in a few milliseconds. The IR is written out here for the two loops; the numpy
+loops (``model.FreeRunner._loop``, ``detect._eq8_loop``) stay the reference, tested equal within
+1e-12 (eq. 8 bit for bit) in tests/diagnosis/test_kernels.py. The online step stays on numba
+(``stepkernel``): the live daemon loads it once and keeps it.
+
+The object code is cached under a key of this file's source, llvmlite's and LLVM's versions, the
+target triple and the CPU's name and features: in ``$DIAGD_KERNEL_CACHE_DIR`` when it is set, else
+in ``__pycache__`` next to this file, or where that is read-only in ``$XDG_CACHE_HOME/diagd/llvm``. A cache file carries the SHA-256 of its code; a
+damaged or foreign one is compiled again and replaced (written atomically, so that a crash never
+leaves half a file). The functions take raw pointers, so the wrappers check every array's dtype,
+layout and shape first: a wrong one raises instead of reading out of bounds.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MAGIC = b"diagd-llvm-kernels-1\n"
+ENV_CACHE = "DIAGD_KERNEL_CACHE_DIR"
+_P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+# eq8(a, n, c, fx, e0, out); free_run(Qu, n, nq, MyT, Gt, ny, gy, src, k_rbf, incr, lo, hi, out,
+# k0, zy, q, ex): every array C-contiguous, float64 but gy (int64).
+_EQ8_ARGS = (_P, _I, _I, _D, _P, _P)
+_FREE_RUN_ARGS = (_P, _I, _I, _P, _P, _I, _P, _P, _I, _I, _D, _D, _P, _I, _P, _P, _P)
+
+
+# -- the IR ----------------------------------------------------------------------------------------
+def build_module() -> Any:
+    """The kernels' ``llvmlite.ir.Module`` (imported here: only a compile needs llvmlite.ir)."""
+    from llvmlite import ir
+
+    dbl, i64 = ir.DoubleType(), ir.IntType(64)
+    pd, pi = dbl.as_pointer(), i64.as_pointer()
+    zero, one, three = ir.Constant(i64, 0), ir.Constant(i64, 1), ir.Constant(i64, 3)
+    mod = ir.Module("diagd_kernels")
+    exp = mod.declare_intrinsic("llvm.exp", [dbl])
+
+    def loop(b, start, stop, body, name):
+        """for i in range(start, stop): body(b, i), with an i64 counter."""
+        pre = b.block
+        cond = b.append_basic_block(name + ".cond")
+        inner = b.append_basic_block(name + ".body")
+        done = b.append_basic_block(name + ".end")
+        b.branch(cond)
+        b.position_at_end(cond)
+        i = b.phi(i64, name + ".i")
+        i.add_incoming(start, pre)
+        b.cbranch(b.icmp_signed("<", i, stop), inner, done)
+        b.position_at_end(inner)
+        body(b, i)
+        i.add_incoming(b.add(i, one), b.block)
+        b.branch(cond)
+        b.position_at_end(done)
+
+    def at(b, ptr, idx):
+        return b.load(b.gep(ptr, [idx]))
+
+    # eq. 8 down each column of a (n, c) from e0: e = (1 - X) r + X e, as detect._eq8_loop
+    f = ir.Function(mod, ir.FunctionType(ir.VoidType(), [pd, i64, i64, dbl, pd, pd]), "eq8")
+    a, n, c, fx, e0, out = f.args
+    b = ir.IRBuilder(f.append_basic_block("entry"))
+    e_slot = b.alloca(dbl)  # in the entry block, so that it becomes a register
+    yf = b.fsub(ir.Constant(dbl, 1.0), fx)
+
+    def column(b, j):
+        b.store(at(b, e0, j), e_slot)
+
+        def row(b, i):
+            k = b.add(b.mul(i, c), j)
+            e = b.fadd(b.fmul(yf, at(b, a, k)), b.fmul(fx, b.load(e_slot)))
+            b.store(e, e_slot)
+            b.store(e, b.gep(out, [k]))
+
+        loop(b, zero, n, row, "row")
+
+    loop(b, zero, c, column, "col")
+    b.ret_void()
+
+    # FreeRunner.run_scaled's loop, as kernels._free_run (see there).
+    f = ir.Function(mod, ir.FunctionType(ir.VoidType(), [pd, i64, i64, pd, pd, i64, pi, pd,
+                                                         i64, i64, dbl, dbl, pd, i64, pd, pd,
+                                                         pd]), "free_run")  # fmt: skip
+    Qu, n, nq, MyT, Gt, ny, gy, src, krbf, incr, lo, hi, out, k0, zy, q, ex = f.args
+    b = ir.IRBuilder(f.append_basic_block("entry"))
+    acc = b.alloca(dbl)
+    d0 = ir.Constant(dbl, 0.0)
+
+    def add_to(b, p, v):
+        b.store(b.fadd(b.load(p), v), p)
+
+    def sample(b, k):
+        loop(b, zero, ny, lambda b, i: b.store(at(b, src, at(b, gy, i)), b.gep(zy, [i])), "gy")
+        loop(b, zero, nq, lambda b, r: b.store(d0, b.gep(q, [r])), "q0")
+
+        def fed_back(first_row, square):
+            def term(b, i):
+                z = at(b, zy, i)
+                w = b.fmul(z, z) if square else z
+                base = b.mul(b.add(first_row, i), nq)
+                loop(b, zero, nq,
+                     lambda b, r: add_to(b, b.gep(q, [r]), b.fmul(at(b, MyT, b.add(base, r)), w)),
+                     "term")  # fmt: skip
+
+            return term
+
+        loop(b, zero, ny, fed_back(zero, True), "sq")
+        loop(b, zero, ny, fed_back(ny, False), "lin")
+        row_q = b.mul(k, nq)
+        loop(b, zero, nq, lambda b, r: add_to(b, b.gep(q, [r]), at(b, Qu, b.add(row_q, r))), "qu")
+        loop(b, zero, krbf, lambda b, i: b.store(b.call(exp, [at(b, q, i)]), b.gep(ex, [i])),
+             "exp")  # fmt: skip
+        row_o = b.mul(k, three)
+
+        def channel(b, ch):
+            b.store(d0, acc)
+            row_g = b.mul(ch, krbf)
+            loop(b, zero, krbf,
+                 lambda b, i: add_to(b, acc, b.fmul(at(b, Gt, b.add(row_g, i)), at(b, ex, i))),
+                 "dot")  # fmt: skip
+            y = b.fadd(b.load(acc), at(b, q, b.add(krbf, ch)))
+            y = b.select(b.icmp_signed("!=", incr, zero), b.fadd(y, at(b, src, ch)), y)
+            # min(max(y, lo), hi) as Python (and numba) evaluate it: a NaN stays NaN
+            y = b.select(b.fcmp_ordered(">", lo, y), lo, y)
+            y = b.select(b.fcmp_ordered("<", hi, y), hi, y)
+            b.store(y, b.gep(out, [b.add(row_o, ch)]))
+
+        loop(b, zero, three, channel, "ch")
+        loop(b, zero, three, lambda b, ch: b.store(at(b, out, b.add(row_o, ch)), b.gep(src, [ch])),
+             "y")  # fmt: skip
+        loop(b, zero, ny, lambda b, i: b.store(at(b, zy, i), b.gep(src, [b.add(three, i)])), "zy")
+
+    loop(b, k0, n, sample, "k")
+    b.ret_void()
+    return mod
+
+
+# -- the cache -------------------------------------------------------------------------------------
+def cache_dir(package_dir: Path | None = None) -> Path:
+    """``$DIAGD_KERNEL_CACHE_DIR``; else ``__pycache__`` next to this file when it is writable,
+    else ``$XDG_CACHE_HOME/diagd/llvm`` (``~/.cache/diagd/llvm`` without it)."""
+    from diagd.diagnosis.kernels import _writable, user_cache_dir
+
+    if os.environ.get(ENV_CACHE):
+        return Path(os.environ[ENV_CACHE])
+    pkg = package_dir if package_dir is not None else Path(__file__).resolve().parent
+    if _writable(pkg / "__pycache__"):
+        return pkg / "__pycache__"
+    return user_cache_dir().parent / "llvm"
+
+
+def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:
+    """What the object code depends on: this file, llvmlite, LLVM and the target."""
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    for part in (ll.__name__, _llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
+        h.update(repr(part).encode() + b"\0")
+    return h.hexdigest()[:20]
+
+
+def _llvmlite_version() -> str:
+    import llvmlite
+
+    return str(llvmlite.__version__)
+
+
+def read_cached(path: Path) -> bytes | None:
+    """The object code in a cache file, or None if it is missing, foreign or damaged."""
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    head = len(MAGIC) + 32
+    if len(blob) <= head or not blob.startswith(MAGIC):
+        return None
+    code = blob[head:]
+    return code if hashlib.sha256(code).digest() == blob[len(MAGIC) : head] else None
+
+
+def write_cached(path: Path, code: bytes) -> bool:
+    """Store object code atomically (a temporary file renamed); False if the folder refuses."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".diagd-llvm-")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(MAGIC + hashlib.sha256(code).digest() + code)
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except OSError:
+        return False
+    return True
+
+
+# -- the kernels -----------------------------------------------------------------------------------
+def _f64(name: str, a: np.ndarray, shape: tuple[int, ...]) -> None:
+    if not isinstance(a, np.ndarray) or a.dtype != np.float64 or not a.flags.c_contiguous:
+        raise TypeError(f"{name}: a C-contiguous float64 array is needed")
+    if a.shape != shape:
+        raise ValueError(f"{name}: shape {a.shape}, expected {shape}")
+
+
+class LlvmKernels:
+    """The compiled loops, with the numba kernels' signatures (``kernels._free_run``,
+    ``kernels._eq8``). ``compiled`` tells whether this load compiled (True) or read the cache;
+    ``cache_path`` is the cache file (None: not stored)."""
+
+    def __init__(self, cache_folder: Path | None = None) -> None:
+        import llvmlite.binding as ll
+
+        ll.initialize_native_target()
+        ll.initialize_native_asmprinter()
+        triple = ll.get_process_triple()
+        cpu, features = ll.get_host_cpu_name(), ll.get_host_cpu_features().flatten()
+        tm = ll.Target.from_triple(triple).create_target_machine(
+            cpu=cpu, features=features, opt=3, codemodel="jitdefault"
+        )
+        folder = cache_folder if cache_folder is not None else cache_dir()
+        path = folder / f"diagd-kernels-{cache_key(ll, triple, cpu, features)}.o"
+        code = read_cached(path)
+        self.compiled = code is None
+        if code is None:
+            code = self._compile(ll, tm)
+            self.cache_path: Path | None = path if write_cached(path, code) else None
+        else:
+            self.cache_path = path
+        self.engine = ll.create_mcjit_compiler(ll.parse_assembly(""), tm)
+        self.engine.add_object_file(ll.ObjectFileRef.from_data(code))
+        self.engine.finalize_object()
+        self.version = f"llvmlite {_llvmlite_version()}, LLVM {ll.llvm_version_info[0]}"
+        self._eq8 = self._function("eq8", _EQ8_ARGS)
+        self._free_run = self._function("free_run", _FREE_RUN_ARGS)
+
+    @staticmethod
+    def _compile(ll: Any, tm: Any) -> bytes:
+        mod = ll.parse_assembly(str(build_module()))
+        mod.triple = tm.triple
+        mod.verify()
+        pb = ll.create_pass_builder(tm, ll.create_pipeline_tuning_options(speed_level=3))
+        pb.getModulePassManager().run(mod, pb)
+        return bytes(tm.emit_object(mod))
+
+    def _function(self, name: str, args: tuple) -> Any:
+        addr = self.engine.get_function_address(name)
+        if not addr:
+            raise RuntimeError(f"llvm kernels: no function {name!r} in the object code")
+        return ctypes.CFUNCTYPE(None, *args)(addr)  # ctypes lets go of the GIL during the call
+
+    def eq8_loop(self, a: np.ndarray, fx: float, e0: np.ndarray, out: np.ndarray) -> None:
+        """eq. 8 down each column of ``a`` (n, c) from ``e0`` (c,) into ``out`` (n, c)."""
+        if a.ndim != 2:
+            raise ValueError(f"eq8_loop: a has {a.ndim} dimensions, 2 expected")
+        n, c = a.shape
+        _f64("a", a, (n, c))
+        _f64("e0", e0, (c,))
+        _f64("out", out, (n, c))
+        self._eq8(a.ctypes.data, n, c, float(fx), e0.ctypes.data, out.ctypes.data)
+
+    def free_run_loop(self, Qu, MyT, Gt, gy, src, k_rbf, incr, lo, hi, out, k0) -> None:
+        """``FreeRunner.run_scaled``'s loop: out[k] for k >= k0, src updated in place (see
+        ``kernels._free_run``)."""
+        n, nq = Qu.shape
+        ny = len(gy)
+        k_rbf = int(k_rbf)
+        _f64("Qu", Qu, (n, nq))
+        _f64("MyT", MyT, (2 * ny, nq))
+        _f64("Gt", Gt, (3, k_rbf))
+        _f64("src", src, (3 + ny,))
+        _f64("out", out, (n, 3))
+        if not isinstance(gy, np.ndarray) or gy.dtype != np.int64 or not gy.flags.c_contiguous:
+            raise TypeError("gy: a C-contiguous int64 array is needed")
+        if (
+            nq < k_rbf + 3
+            or not 0 <= int(k0) <= n
+            or (ny and not (gy.min() >= 0 and gy.max() < 3 + ny))
+        ):
+            raise ValueError("free_run_loop: inconsistent sizes or gather indices")
+        zy, q, ex = np.empty(ny), np.empty(nq), np.empty(k_rbf)
+        self._free_run(
+            Qu.ctypes.data, n, nq, MyT.ctypes.data, Gt.ctypes.data, ny, gy.ctypes.data,
+            src.ctypes.data, k_rbf, int(bool(incr)), float(lo), float(hi), out.ctypes.data,
+            int(k0), zy.ctypes.data, q.ctypes.data, ex.ctypes.data,
+        )  # fmt: skip
