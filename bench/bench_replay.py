@@ -55,6 +55,9 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=30000, help="samples in the log (2 frames each)")
     ap.add_argument("--repeat", type=int, default=3, help="best of R runs")
     args = ap.parse_args()
+    # What an install runs: modules from their bytecode (pip writes it for site-packages, an
+    # editable install writes diagd's on its first run), not compiled from source each run.
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
     from virtual_ecu.record import record
     from virtual_ecu.scenario import load_scenario

@@ -84,6 +84,9 @@ def main() -> int:
     )
     ap.add_argument("--repeat", type=int, default=7, help="runs of each command (median)")
     args = ap.parse_args()
+    # What an install runs: modules from their bytecode (pip writes it for site-packages, an
+    # editable install writes diagd's on its first run), not compiled from source each run.
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
     tmp = Path(tempfile.mkdtemp(prefix="bench-startup-"))
     cmds = commands(tmp)
     for cmd in cmds.values():  # warm the page cache and numba's cache; not counted
