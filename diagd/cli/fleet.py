@@ -8,12 +8,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from diagd.cli.options import DBC_HELP, HelpFormatter, exit_codes
+from diagd.cli.options import DBC_HELP, HelpFormatter, add_ambient, exit_codes
 
 EPILOG = """\
 examples:
   diagd fleet 'uploads/*/*.log' --out results --vehicle-from '{vehicle}/{date}.log'
   diagd fleet s3://bucket/logs/ --out results --scheduler tcp://head:8786 --models models/
+  diagd fleet 'uploads/*/*.log' --out results --ambients ambients.csv --ambient-degc 20
   diagd fleet-report results --out figures
 
 One task per log, each replayed in bulk on a Dask worker (one log's frames in memory, about 60
@@ -21,6 +22,17 @@ bytes a frame). Results are Parquet datasets in RESULTS/ (logs, dtc_events, resi
 docs/fleet.md). A log that fails is a row with an error and the run goes on (exit 0); running
 the same command again skips every log already done (by content SHA-256), so an interrupted
 run resumes. Needs the fleet extra: pip install 'diagd[fleet]'.
+
+Ambients (for a model trained with diagd train --ambient-kpa/--ambient-degc): --ambients CSV
+gives them per vehicle or per log, header vehicle,log,ambient_kpa,ambient_degc (a row names a
+vehicle or a log: its path or URL as listed, or its file name; an empty cell is not known), e.g.
+  vehicle,log,ambient_kpa,ambient_degc
+  van-07,,84.5,
+  ,uploads/van-07/2026-12-01.log,,-4
+A log takes each value from its own row, else its vehicle's, else --ambient-kpa/--ambient-degc;
+the logs table keeps each log's (ambient_kpa, ambient_degc). A model trained without them
+ignores them. A log already done is skipped whatever its ambient: use another RESULTS to
+replay it with another.
 
 """ + exit_codes()
 
@@ -65,6 +77,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--batch-logs", type=_positive, default=64, metavar="N",
         help="write a part file every N logs (and every 30 s)",
     )  # fmt: skip
+    add_ambient(p, during="of every log (--ambients: per vehicle or log)")
+    p.add_argument(
+        "--ambients", type=Path, metavar="CSV",
+        help="per-vehicle or per-log ambient pressure and temperature (below)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the run and summary as JSON")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress, no summary")
     p.set_defaults(func=run)
@@ -85,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
 
     require()
     from diagd.can.dbc import load_database
-    from diagd.fleet import runner, sources, summary
+    from diagd.fleet import ambients, runner, sources, summary
     from diagd.fleet.diagnose import load_parts
     from diagd.fleet.store import ResultStore
     from diagd.views.progress import Progress
@@ -96,15 +113,25 @@ def run(args: argparse.Namespace) -> int:
     pattern = sources.VehiclePattern(args.vehicle_from) if args.vehicle_from else None
     if args.dbc is not None:
         load_database(args.dbc)  # DbcError: one line, before any cluster starts
-    load_parts(args.model, args.dbc)  # ModelFileError likewise (per-vehicle models: per log)
+    parts = load_parts(args.model, args.dbc)  # ModelFileError likewise (per-vehicle: per log)
     models = sources.ModelChoice(args.model, args.models)
+    fixed = ambients.Ambient(args.ambient_kpa, args.ambient_degc)
+    table = ambients.AmbientTable(args.ambients, default=fixed)
+    if parts.get("ambient") is None and (
+        fixed != ambients.Ambient() or table.by_log or table.by_vehicle
+    ):
+        warn(
+            "the ambients given are ignored for logs of the default model: it was not trained "
+            "for another ambient (diagd train --ambient-kpa / --ambient-degc)"
+        )
     dbc = sources.dbc_blob(args.dbc)
     logs = sources.expand_sources(args.logs, warn=warn)
     with ResultStore(args.out) as store:
         done, by_path = store.done_index()
         items = runner.plan(
-            logs, pattern=pattern, models=models, dbc=dbc, done=done, by_path=by_path
-        )
+            logs, pattern=pattern, models=models, dbc=dbc, done=done, by_path=by_path,
+            ambients=table,
+        )  # fmt: skip
         client, cluster = runner.connect(
             workers=args.workers, scheduler=args.scheduler, timeout_s=args.connect_timeout
         )

@@ -160,9 +160,11 @@ _ambient_kpa = _ranged("pressure", "kPa", _AMBIENT_KPA, " (sea level 101.3, 1,50
 _ambient_degc = _ranged("temperature", "degC", _AMBIENT_DEGC)
 
 
-def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> None:
+def add_ambient(
+    parser: argparse._ActionsContainer, training: bool = False, during: str = "during the run"
+) -> None:
     """``--ambient-kpa KPA`` and ``--ambient-degc DEGC``: the ambient (barometric) pressure and
-    the ambient temperature the log(s) were driven at."""
+    the ambient temperature the log(s) were driven at (``during``: which, in the help)."""
     if training:
         what = (
             "ambient (barometric) pressure the healthy logs were driven at, kPa: the model is "
@@ -182,12 +184,12 @@ def add_ambient(parser: argparse._ActionsContainer, training: bool = False) -> N
         )
     else:
         what = (
-            "ambient (barometric) pressure during the run, kPa, for a model trained with "
+            f"ambient (barometric) pressure {during}, kPa, for a model trained with "
             "--ambient-kpa (its manifold pressure is referred to the training ambient); "
             "default: the training ambient (sea level 101.3, 1,500 m about 84.5)"
         )
         what_t = (
-            "ambient temperature during the run, degC, for a model trained with "
+            f"ambient temperature {during}, degC, for a model trained with "
             "--ambient-degc (its manifold temperature and pressure are referred to the "
             "training ambient); default: the training ambient temperature"
         )

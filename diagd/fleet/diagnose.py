@@ -106,10 +106,15 @@ def diagnose_log(
     dbc: str | Path | None = None,
     name: str | None = None,
     strict: bool = False,
+    ambient_kpa: float | None = None,
+    ambient_degc: float | None = None,
 ) -> LogResult:
     """Replay one log file (a local path) and return what it gave (module docstring).
 
     ``name``: how messages call the log (e.g. its URL, where ``path`` is a local copy).
+    ``ambient_kpa`` / ``ambient_degc``: the run's ambient pressure, kPa, and temperature, degC,
+    as ``diagd replay --ambient-kpa/--ambient-degc`` (used by a model trained for other
+    ambients; None: not known).
 
     :raises DiagdError: the log cannot be diagnosed (module docstring), the model or the DBC
         cannot be loaded."""
@@ -122,6 +127,7 @@ def diagnose_log(
     t_start = time.perf_counter()
     shown = name or os.fspath(path)
     session, dtc, diagnoser = build_session(model, dbc)
+    diagnoser.set_ambient(ambient_kpa, ambient_degc)
     det = diagnoser.detector
     sink = MinuteStats(det.hi, det.lo, det.combined)
     events: list[dict[str, Any]] = []

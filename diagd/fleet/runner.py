@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from diagd.fleet.ambients import Ambient, AmbientTable
 from diagd.fleet.deps import FleetError, require
 from diagd.fleet.sources import Blob, LogSource, ModelChoice, VehiclePattern, vehicle_of
 from diagd.fleet.store import ResultStore, new_run_id
@@ -132,14 +133,18 @@ def plan(
     done: set[str],
     by_path: dict[str, tuple[int | None, str]],
     strict: bool = False,
+    ambients: AmbientTable | None = None,
 ) -> Iterator[LogJob | dict[str, Any]]:
-    """A job per log, or a result straight away (no vehicle name; memory:// content done)."""
+    """A job per log, or a result straight away (no vehicle name; memory:// content done).
+    ``ambients``: each log's ambient (``diagd.fleet.ambients``; None: not known)."""
     import hashlib
 
     for src in sources:
         vehicle = vehicle_of(src, pattern)
         model = models.for_vehicle(vehicle)
-        job = LogJob(src.url, src.protocol, src.fs_path, vehicle or "", model, dbc, strict=strict)
+        amb = ambients.for_log(src.url, vehicle) if ambients is not None else Ambient()
+        job = LogJob(src.url, src.protocol, src.fs_path, vehicle or "", model, dbc, strict=strict,
+                     ambient_kpa=amb.ambient_kpa, ambient_degc=amb.ambient_degc)  # fmt: skip
         if vehicle is None:
             assert pattern is not None
             yield error_result(

@@ -70,6 +70,8 @@ LOGS = pa.schema(
         ("wall_s", pa.float64()),
         ("worker", pa.string()),
         ("finished", TS),
+        ("ambient_kpa", pa.float64()),  # the ambient the log was replayed with (null: not known)
+        ("ambient_degc", pa.float64()),
     ]
 )
 _FF = [f for f in SNAPSHOT_FIELDS if f not in ("time_s", "sample")]

@@ -45,6 +45,8 @@ class LogJob:
     expected_sha256: str | None = None  # a previous run's hash of this path: skip if equal
     data: bytes | None = None  # memory:// logs: the bytes themselves
     strict: bool = False
+    ambient_kpa: float | None = None  # the log's ambient pressure, kPa (None: not known)
+    ambient_degc: float | None = None  # and temperature, degC (diagd.fleet.ambients)
 
 
 def _work_dir() -> Path:
@@ -120,6 +122,8 @@ def base_row(job: LogJob) -> dict[str, Any]:
         "error": None,
         "wall_s": 0.0,
         "worker": f"{socket.gethostname()}:{os.getpid()}",
+        "ambient_kpa": job.ambient_kpa,
+        "ambient_degc": job.ambient_degc,
     }
 
 
@@ -143,7 +147,10 @@ def run_job(job: LogJob) -> dict[str, Any]:
                 out["skipped"] = True
                 return out
             try:
-                res = diagnose_log(local, model=model, dbc=dbc, name=job.url, strict=job.strict)
+                res = diagnose_log(
+                    local, model=model, dbc=dbc, name=job.url, strict=job.strict,
+                    ambient_kpa=job.ambient_kpa, ambient_degc=job.ambient_degc,
+                )  # fmt: skip
             except (LogError, NotDiagnosable) as exc:
                 row["error"] = str(exc).replace(str(local), job.url)
                 return out
