@@ -25,9 +25,10 @@ def _crc8_table(poly: int = 0x2F) -> tuple[int, ...]:
 
 CRC8_TABLE: tuple[int, ...] = _crc8_table()
 CRC8_NP = np.array(CRC8_TABLE, dtype=np.uint8)
-# Two bytes per lookup: index ((crc ^ a) << 8) | b  ->  T[T[crc ^ a] ^ b].
+# Two bytes per lookup: index ((crc ^ a) << 8) | b  ->  T[T[crc ^ a] ^ b]. Built with numpy:
+# every diagd command imports this module, and 65536 lookups in Python cost ~5 ms a start.
 CRC8_TABLE16: tuple[int, ...] = tuple(
-    CRC8_TABLE[CRC8_TABLE[hi] ^ lo] for hi in range(256) for lo in range(256)
+    CRC8_NP[CRC8_NP[:, None] ^ np.arange(256, dtype=np.uint8)].ravel().tolist()
 )
 _WORDS_1_TO_7 = struct.Struct(">x3HB")  # bytes 1-2, 3-4, 5-6 big-endian words, then byte 7
 
