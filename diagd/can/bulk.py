@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,7 +28,9 @@ from diagd.can.logs import (
     python_can_messages,
     sources_of,
 )
-from diagd.can.mapped import MappedDecoder
+
+if TYPE_CHECKING:  # imported where a vehicle's map is decoded: replay of engine.dbc never needs it
+    from diagd.can.mapped import MappedDecoder
 
 _ZERO16 = "0" * 16
 
@@ -194,6 +197,8 @@ def read_samples(
     :class:`ReadStats` (``stats.log``: lines, frames, bad lines; ``stats.decoder``: accepted,
     ignored, rejected by reason, samples). Frames that fail a check never become samples.
     """
+    from diagd.can.mapped import MappedDecoder
+
     dec = decoder if decoder is not None else FrameDecoder(db, limits=limits)
     log_stats = LogStats()
     if isinstance(dec, MappedDecoder):  # frame by frame: CAN FD payloads (> 8 bytes) kept whole

@@ -9,10 +9,9 @@ counter, exactly as before signal maps existed). Any other map is a vehicle's ow
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from diagd.can.decoder import FrameDecoder
-from diagd.can.mapped import MappedDecoder
 from diagd.can.signalmap import (
     DEFAULT_TX,
     DEFAULT_UDS,
@@ -20,6 +19,9 @@ from diagd.can.signalmap import (
     default_signal_map,
     parse_signal_map,
 )
+
+if TYPE_CHECKING:  # imported by decoder_for for a vehicle's map only (replay of engine.dbc: not)
+    from diagd.can.mapped import MappedDecoder
 
 
 def signal_map_of(stored: Mapping[str, Any] | None, source: str = "the model file") -> SignalMap:
@@ -45,6 +47,8 @@ def decoder_for(
     :raises SignalMapError: the map does not fit ``db``."""
     if smap is None or is_paired_layout(smap):
         return FrameDecoder(db, limits=limits)
+    from diagd.can.mapped import MappedDecoder
+
     return MappedDecoder(db, smap, limits=limits)
 
 
