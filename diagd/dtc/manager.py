@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from diagd.dtc.debounce import FAILED, PASSED, PREFAILED, PREPASSED
@@ -147,6 +147,9 @@ class DtcManager:
         self._frames_time: float | None = None
         self._last_verdict: Verdict | None = None
         self._last_signals: Signals = None
+        # (verdict, signals) of the latest sample, made on demand (note_lazy): None when
+        # _last_verdict and _last_signals are the latest
+        self._last_lazy: Callable[[], tuple[Verdict, Signals]] | None = None
         self._last_sample_time: float | None = None
         self._settings: dict[str, Any] = {}
         self._dirty: set[int] = set()
@@ -183,6 +186,7 @@ class DtcManager:
         a mapping or a `diagd.schema.Sample`, for the freeze frame."""
         with self._lock:
             self._last_verdict, self._last_signals = verdict, signals
+            self._last_lazy = None
             t = verdict.time_s
             self._last_sample_time = t
             if self._quiet and (
@@ -234,7 +238,16 @@ class DtcManager:
         does for a quiet sample; batch replay calls it before time-driven work."""
         with self._lock:
             self._last_verdict, self._last_signals = verdict, signals
+            self._last_lazy = None
             self._last_sample_time = verdict.time_s
+
+    def note_lazy(self, time_s: float, latest: Callable[[], tuple[Verdict, Signals]]) -> None:
+        """`note` of a sample at ``time_s`` (s, the verdict's clock) whose verdict and signals
+        ``latest()`` makes only if a freeze frame needs them: batch replay notes the latest
+        sample before each tick, and most ticks change no DTC."""
+        with self._lock:
+            self._last_lazy = latest
+            self._last_sample_time = time_s
 
     @property
     def quiet(self) -> bool:
@@ -359,6 +372,9 @@ class DtcManager:
                 what.append("failed")
                 e.occurrence = min(e.occurrence + 1, 255)
                 if e.snapshot is None:
+                    if self._last_lazy is not None:
+                        self._last_verdict, self._last_signals = self._last_lazy()
+                        self._last_lazy = None
                     e.snapshot = freeze_frame(time_s, self._last_verdict, self._last_signals)
             s |= _TFTOC | _TFSLC
             s &= ~_NOT_COMPLETED

@@ -21,6 +21,7 @@ round), so a U0401 window can differ by that one frame.
 from __future__ import annotations
 
 import dataclasses
+from bisect import bisect_left
 from collections.abc import Callable, Iterable
 from functools import partial
 from pathlib import Path
@@ -377,13 +378,16 @@ def _samples_and_ticks(
     # goes through on_sample or a tick changes ``quiet`` (or the second-sender watch), so a
     # stretch of undetected samples up to the next tick is counted at once, as one by one.
     saved_on_verdict, session.on_verdict = session.on_verdict, None
-    detected_idx = np.flatnonzero(verdicts.detected)  # where a stretch must stop
+    # The searches below run once a sample or a tick: bisect on lists (np.searchsorted costs
+    # some microseconds a call, more than the search itself).
+    detected_idx = np.flatnonzero(verdicts.detected).tolist()  # where a stretch must stop
+    n_detected = len(detected_idx)
     held_before = np.concatenate(([0], np.cumsum(suspect, dtype=np.int64)))
     ts_l = ts.tolist()
     f_l = f.tolist()
     n_ticks = len(ticks)
     next_tick = ticks[0] if n_ticks else n
-    stop_tick = int(np.searchsorted(f, next_tick, side="left"))  # the first sample at a tick
+    stop_tick = bisect_left(f_l, next_tick)  # the first sample at a tick
     last_quiet = -1
     j = 0
     try:
@@ -391,16 +395,19 @@ def _samples_and_ticks(
             fj = f_l[j]
             if fj >= next_tick:
                 if last_quiet >= 0:  # the DTC memory's latest sample, for a freeze frame now
-                    session.dtc.note(verdicts.verdict(last_quiet), samples.sample(last_quiet))
+                    session.dtc.note_lazy(
+                        float(verdicts.time_s[last_quiet]),
+                        partial(_latest, samples, verdicts, last_quiet),
+                    )
                     last_quiet = -1
                 while ti < n_ticks and ticks[ti] <= fj:
                     k = ticks[ti]
                     session.tick(float(t[k]), counts_before(k))
                     ti += 1
                 next_tick = ticks[ti] if ti < n_ticks else n
-                stop_tick = int(np.searchsorted(f, next_tick, side="left"))
-            d = int(np.searchsorted(detected_idx, j))
-            stop = min(stop_tick, int(detected_idx[d]) if d < len(detected_idx) else m)
+                stop_tick = bisect_left(f_l, next_tick)
+            d = bisect_left(detected_idx, j)
+            stop = min(stop_tick, detected_idx[d] if d < n_detected else m)
             if stop > j and session.quiet:  # samples j..stop-1: undetected, no tick between
                 stats = session.stats
                 held = stop - j if session.senders.on else int(held_before[stop] - held_before[j])
@@ -428,7 +435,9 @@ def _samples_and_ticks(
     finally:
         session.on_verdict = saved_on_verdict
     if last_quiet >= 0:
-        session.dtc.note(verdicts.verdict(last_quiet), samples.sample(last_quiet))
+        session.dtc.note_lazy(
+            float(verdicts.time_s[last_quiet]), partial(_latest, samples, verdicts, last_quiet)
+        )
     if m:
         session.last_sample = samples.sample(m - 1)
         session.last_verdict = verdicts.verdict(m - 1)
@@ -438,6 +447,11 @@ def _samples_and_ticks(
         k = ticks[ti]
         session.tick(float(t[k]), counts_before(k))
         ti += 1
+
+
+def _latest(samples, verdicts, k: int):
+    """Sample k's verdict and sample, for DtcManager.note_lazy (a freeze frame)."""
+    return verdicts.verdict(k), samples.sample(k)
 
 
 __all__ = ["CHUNK_FRAMES", "ReplayInterrupted", "replay_batch", "segment_starts"]

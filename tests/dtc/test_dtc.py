@@ -293,6 +293,32 @@ def test_freeze_frame_from_a_sample_object_and_bad_values():
 
 
 # -- U0100, U0401 ------------------------------------------------------------------------------
+def test_note_lazy_makes_the_latest_sample_only_for_a_freeze_frame():
+    """Batch replay's note_lazy: the same freeze frame as note, and nothing made while no DTC
+    fails (the sample and verdict of most ticks are never needed)."""
+    eager, lazy = DtcManager(), DtcManager()
+    made = []
+
+    def latest(i):
+        made.append(i)
+        return verdict(i), signals(i)
+
+    for mgr in (eager, lazy):
+        mgr.start_operation_cycle()
+        Driver(mgr).run(50)
+    eager.note(verdict(60), signals(60))
+    lazy.note_lazy(60 * SAMPLE_TIME_S, lambda: latest(60))
+    assert made == []
+    for mgr in (eager, lazy):
+        assert mgr.communication_check(60 * SAMPLE_TIME_S + 0.45) == []
+    assert made == []  # no DTC changed: never made
+    for mgr in (eager, lazy):
+        assert [c.code for c in mgr.communication_check(60 * SAMPLE_TIME_S + 0.55)] == ["U0100"]
+    assert made == [60]
+    assert lazy.record(U0100).snapshot == eager.record(U0100).snapshot
+    assert lazy.record(U0100).snapshot["sample"] == 60
+
+
 def test_u0100_lost_and_restored_communication():
     mgr = DtcManager()
     mgr.start_operation_cycle()
