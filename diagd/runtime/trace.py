@@ -205,6 +205,14 @@ def _strings(values: Any) -> np.ndarray:
 
 
 _T3 = np.frombuffer("".join(f"{k:03d}" for k in range(1000)).encode(), np.uint8).reshape(1000, 3)
+# The same table as 4-byte words (3 digits and a NUL): gathering one word a value is a 1-D take,
+# about twice as fast as gathering 3-byte rows of _T3.
+_T3W = np.ascontiguousarray(np.pad(_T3, ((0, 0), (0, 1)))).view(np.uint32).ravel()
+
+
+def _three_digits(k: np.ndarray) -> np.ndarray:
+    """The 3 ASCII digits of each of k (integers 0..999), a (len(k), 3) uint8 view."""
+    return _T3W[k].view(np.uint8).reshape(len(k), 4)[:, :3]
 
 
 def _digits(v: np.ndarray, out: np.ndarray) -> None:
@@ -214,7 +222,7 @@ def _digits(v: np.ndarray, out: np.ndarray) -> None:
     end = count
     while end > 0:
         q = v // 1000
-        chunk = _T3[v - q * 1000]
+        chunk = _three_digits(v - q * 1000)
         start = max(end - 3, 0)
         out[:, start:end] = chunk[:, 3 - (end - start) :]
         end = start
@@ -317,13 +325,17 @@ def _general6(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     tid = np.where(sci, 60 + last, (np.clip(e, -4, 5) + 4) * 6 + last)
     src = np.empty((n, 14), np.uint8)
     q = di // 1000
-    src[:, 0:3] = _T3[q]
-    src[:, 3:6] = _T3[di - q * 1000]
+    src[:, 0:3] = _three_digits(q)
+    src[:, 3:6] = _three_digits(di - q * 1000)
     src[:, _S_SIGN] = np.where(np.signbit(x), ord("-"), _NUL)
     src[:, _S_ZERO] = ord("0")
     src[:, _S_DOT] = ord(".")
     src[:, _S_E] = ord("e")
     src[:, _S_ESIGN] = np.where(e < 0, ord("-"), ord("+"))
-    src[:, _S_ED : _S_ED + 2] = _T3[np.clip(np.abs(e), 0, 99)][:, 1:]
+    src[:, _S_ED : _S_ED + 2] = _three_digits(np.clip(np.abs(e), 0, 99))[:, 1:]
     src[:, _S_NUL] = _NUL
-    return np.take_along_axis(src, _G6_TEMPLATES[tid], axis=1), ~fast
+    # row i's template indexes src's row i: one take from src's bytes (faster than
+    # np.take_along_axis, which builds a second index array)
+    idx = _G6_TEMPLATES[tid]
+    idx += np.arange(0, n * src.shape[1], src.shape[1])[:, None]
+    return src.ravel().take(idx), ~fast
