@@ -23,13 +23,14 @@ import contextlib
 import logging
 import os
 import sys
-import tempfile
 import threading
 import types
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from diagd.diagnosis import cachedirs
 
 log = logging.getLogger(__name__)
 
@@ -75,22 +76,9 @@ def for_batch(n: int) -> types.SimpleNamespace | None:
 
 
 # -- the compile cache ---------------------------------------------------------------------------
-def _writable(folder: Path) -> bool:
-    """Can files be created in ``folder`` (created if missing)? Tried, as numba does: as root,
-    permission bits say nothing, only a read-only file system refuses."""
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".diagd-probe-"):
-            pass
-    except OSError:
-        return False
-    return True
-
-
 def user_cache_dir() -> Path:
     """``$XDG_CACHE_HOME/diagd/numba`` (``~/.cache/diagd/numba`` without it)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "diagd" / "numba"
+    return cachedirs.user_cache_root() / "numba"
 
 
 def cache_dir(package_dir: Path | None = None) -> Path | None:
@@ -101,7 +89,7 @@ def cache_dir(package_dir: Path | None = None) -> Path | None:
     if env:
         return Path(env)
     pkg = package_dir if package_dir is not None else Path(__file__).resolve().parent
-    if _writable(pkg / "__pycache__"):
+    if cachedirs.writable(pkg / "__pycache__"):
         return None
     d = user_cache_dir()
     os.environ["NUMBA_CACHE_DIR"] = str(d)

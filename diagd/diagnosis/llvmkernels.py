@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from diagd.diagnosis import cachedirs
+
 MAGIC = b"diagd-llvm-kernels-1\n"
 ENV_CACHE = "DIAGD_KERNEL_CACHE_DIR"
 _P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
@@ -150,14 +152,12 @@ def build_module() -> Any:
 def cache_dir(package_dir: Path | None = None) -> Path:
     """``$DIAGD_KERNEL_CACHE_DIR``; else ``__pycache__`` next to this file when it is writable,
     else ``$XDG_CACHE_HOME/diagd/llvm`` (``~/.cache/diagd/llvm`` without it)."""
-    from diagd.diagnosis.kernels import _writable, user_cache_dir
-
     if os.environ.get(ENV_CACHE):
         return Path(os.environ[ENV_CACHE])
     pkg = package_dir if package_dir is not None else Path(__file__).resolve().parent
-    if _writable(pkg / "__pycache__"):
+    if cachedirs.writable(pkg / "__pycache__"):
         return pkg / "__pycache__"
-    return user_cache_dir().parent / "llvm"
+    return cachedirs.user_cache_root() / "llvm"
 
 
 def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:

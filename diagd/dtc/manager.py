@@ -48,10 +48,11 @@ from diagd.dtc.table import (
     encode_dtc,
     validate_table,
 )
+from diagd.dtc.tails import TAIL_S, FaultTails
 from diagd.schema import NO_FAULT, SAMPLE_TIME_S, Verdict
 
 # DtcChange and DtcRecord are what DtcManager returns.
-__all__ = ["DtcChange", "DtcManager", "DtcRecord"]
+__all__ = ["TAIL_S", "DtcChange", "DtcManager", "DtcRecord"]
 
 # The manager tests and sets bits of plain ints, the stored and reported form: IntFlag arithmetic
 # costs about a microsecond per operation, which made `update` 7x slower. So these are int copies
@@ -67,18 +68,6 @@ _WIR = int(Status.WARNING_INDICATOR_REQUESTED)
 _NOT_COMPLETED = _TNCSLC | _TNCTOC  # both cleared by the first qualified result
 _BUSY = _TF | _NOT_COMPLETED  # a fault DTC with one of these set is not quiet
 _AVAILABLE = int(STATUS_AVAILABILITY_MASK)  # all eight bits
-# After a fault goes away the engine takes seconds to settle (speed recovers through its
-# inertia): a speed-only residual then looks like the injector fault's. Detections isolated as
-# another fault within this long after a fault's last own detection count for that fault.
-# Measured with the shipped model (bench/single_faults.py, 50 runs): without it every
-# air-leak run also confirmed P026C; the tails last up to 3.7 s (evaluate's settling is 3 s).
-TAIL_S = 4.0
-# ... once that fault has been isolated for this long (a fault isolated for a moment at another's
-# onset takes nothing over).
-ESTABLISHED_S = 1.0
-# ... and while the detections go on: after this long without one the engine has settled and
-# the next detection is a fault of its own.
-QUIET_S = 1.0
 
 
 def _indicator(status: int) -> int:
@@ -91,12 +80,10 @@ class DtcManager:
 
     ``store``: a `DtcStore` to load from and save every change to (None: memory only). The
     manager does not close the store. ``table``: the DTC definitions (`DEFAULT_TABLE`).
-    ``tail_s``: a detection isolated as fault B within this many seconds (engine time: verdict
-    sample numbers x ``sample_time_s``, the diagnoser's sample period) of the
-    last detection isolated as fault A != B, once A has been isolated for `ESTABLISHED_S`, is a
-    result for A's DTC, not B's, while no second of `QUIET_S` without a detection came between:
-    the engine still settling after A (see `TAIL_S`; 0: every verdict as it is isolated).
-    Counted in ``tail_results``.
+    ``tail_s``: a fault's tail (`diagd.dtc.tails`; engine time: verdict sample numbers x
+    ``sample_time_s``, the diagnoser's sample period): a detection isolated as fault B within
+    this many seconds of fault A's last is a result for A's DTC while the engine settles (0:
+    every verdict as it is isolated). Counted in ``tail_results``.
 
     Store write failures never stop diagnosis: they are counted in ``persist_errors`` (last
     message in ``last_persist_error``) and the unsaved records are retried on the next change
@@ -111,20 +98,14 @@ class DtcManager:
         sample_time_s: float = SAMPLE_TIME_S,
     ):
         validate_table(table)
-        if not (isinstance(tail_s, int | float) and math.isfinite(tail_s) and tail_s >= 0):
-            raise ValueError(f"tail_s must be a number >= 0 (seconds), got {tail_s!r}")
+        self._tails = FaultTails(tail_s)
         if not (
             isinstance(sample_time_s, int | float)
             and math.isfinite(sample_time_s)
             and sample_time_s > 0
         ):
             raise ValueError(f"sample_time_s must be a number > 0 (seconds), got {sample_time_s!r}")
-        self.tail_s = float(tail_s)
         self.sample_time_s = float(sample_time_s)
-        # (fault, first, last verdict time) of the fault isolated last, while it goes on
-        self._own: tuple[str, float, float] | None = None
-        self._last_detected: float | None = None  # verdict time of the last detection
-        self.tail_results = 0
         self.store = store
         self.table = tuple(table)
         self._lock = threading.RLock()
@@ -200,7 +181,9 @@ class DtcManager:
                     self.unknown_faults += 1
                 # the engine's time, counted in samples: a replay faster than real time
                 # stamps verdicts closer together than the engine ran
-                fault = self._tail_of(fault, verdict.sample * self.sample_time_s, verdict.detected)
+                fault = self._tails.counts_for(
+                    fault, verdict.sample * self.sample_time_s, verdict.detected
+                )
                 conf = finite_or_none(verdict.confidence) or 0.0
                 for kind, e in self._faults:
                     c = self._report(e, PREFAILED if fault == kind else PREPASSED, t, conf)
@@ -214,24 +197,14 @@ class DtcManager:
             self._quiet = self._compute_quiet()
             return changes
 
-    def _tail_of(self, fault: str, t: float, detected: bool) -> str:
-        """The fault whose DTC a verdict isolated as ``fault`` at time t counts for."""
-        if not detected:
-            return fault
-        going_on = self._last_detected is not None and 0.0 <= t - self._last_detected <= QUIET_S
-        self._last_detected = t
-        if fault == NO_FAULT:
-            return fault
-        own = self._own
-        if own is not None and 0.0 <= t - own[2] <= self.tail_s:
-            if fault == own[0]:
-                self._own = (fault, own[1], t)
-                return fault
-            if going_on and own[2] - own[1] >= ESTABLISHED_S:
-                self.tail_results += 1
-                return own[0]
-        self._own = (fault, t, t)
-        return fault
+    @property
+    def tail_s(self) -> float:
+        return self._tails.tail_s
+
+    @property
+    def tail_results(self) -> int:
+        """Detections counted for another fault's DTC than the one they were isolated as."""
+        return self._tails.results
 
     def note(self, verdict: Verdict, signals: Signals = None) -> None:
         """Record the latest sample (for freeze frames) without a test result: what `update`
@@ -417,8 +390,7 @@ class DtcManager:
         Call once when the daemon starts (one daemon run or one drive = one cycle)."""
         with self._lock:
             self._quiet = False
-            self._own = None
-            self._last_detected = None
+            self._tails.restart()
             what: dict[int, list[str]] = {dtc: [] for dtc in self._entries}
             old = {dtc: e.status for dtc, e in self._entries.items()}
             if self.cycle_open:
@@ -505,10 +477,9 @@ class DtcManager:
             else:
                 raise ValueError(f"DTC group {group & 0xFFFFFFFF:#08x} is not supported")
             changes = []
-            if self._own is not None and any(
-                k == self._own[0] for k, e in self._faults if e in targets
-            ):
-                self._own = None  # a cleared fault's tail takes nothing over
+            own = self._tails.own
+            if own is not None and any(k == own[0] for k, e in self._faults if e in targets):
+                self._tails.own = None  # a cleared fault's tail takes nothing over
             for e in targets:
                 if e.is_fresh():
                     continue

@@ -19,11 +19,12 @@ import logging
 import math
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from diagd.diagnosis import kernels
+from diagd.diagnosis import cachedirs, kernels
 from diagd.diagnosis.detect import _eq8_loop
 from diagd.diagnosis.pipeline import Diagnoser
 from diagd.schema import FAULTS, Sample
@@ -351,7 +352,7 @@ def test_cache_folder_falls_back_to_the_user_cache_when_read_only(tmp_path, monk
     pkg = tmp_path / "site-packages" / "diagd" / "diagnosis"
     pkg.mkdir(parents=True)
     assert kernels.cache_dir(pkg) is None  # writable: numba's own __pycache__ next to it
-    monkeypatch.setattr(kernels, "_writable", lambda folder: folder != pkg / "__pycache__")
+    monkeypatch.setattr(cachedirs, "writable", lambda folder: folder != pkg / "__pycache__")
     want = tmp_path / "xdg" / "diagd" / "numba"
     assert kernels.cache_dir(pkg) == want
     assert kernels.os.environ["NUMBA_CACHE_DIR"] == str(want)
@@ -364,9 +365,9 @@ def test_the_read_only_test_leaves_the_environment_as_it_was():
 
 
 def test_a_read_only_file_system_is_not_writable(tmp_path):
-    assert kernels._writable(tmp_path / "new")
+    assert cachedirs.writable(tmp_path / "new")
     if sys.platform.startswith("linux"):
-        assert not kernels._writable(kernels.Path("/proc/diagd-probe"))
+        assert not cachedirs.writable(Path("/proc/diagd-probe"))
 
 
 def test_training_never_uses_the_kernels(monkeypatch, paper_run):

@@ -68,9 +68,9 @@ def test_the_cache_folder(tmp_path, monkeypatch):
     pkg = tmp_path / "site-packages" / "diagd" / "diagnosis"
     pkg.mkdir(parents=True)
     assert llvmkernels.cache_dir(pkg) == pkg / "__pycache__"
-    from diagd.diagnosis import kernels
+    from diagd.diagnosis import cachedirs
 
-    monkeypatch.setattr(kernels, "_writable", lambda folder: folder != pkg / "__pycache__")
+    monkeypatch.setattr(cachedirs, "writable", lambda folder: folder != pkg / "__pycache__")
     assert llvmkernels.cache_dir(pkg) == tmp_path / "xdg" / "diagd" / "llvm"
     monkeypatch.setenv(llvmkernels.ENV_CACHE, str(tmp_path / "mine"))
     assert llvmkernels.cache_dir(pkg) == tmp_path / "mine"  # the user's choice wins
