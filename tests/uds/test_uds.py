@@ -104,7 +104,9 @@ class Rig:
         self.channel = f"uds-test-{next(_channels)}-{time.monotonic_ns()}"
         self.store = DtcStore(tmp_path / "dtc.sqlite3", synchronous="NORMAL")
         self.dtc = DtcManager(self.store)
-        self.config = config or UdsConfig(security=SecurityConfig(secret=SECRET, delay_s=0.3))
+        # a lock-out long enough that a stall of the suite's process cannot outlast it between
+        # two requests (test_wrong_keys_lock_out_until_the_delay_expires waits it out)
+        self.config = config or UdsConfig(security=SecurityConfig(secret=SECRET, delay_s=1.0))
         self.live = live if live is not None else {}
         self.bus_s = can.Bus(interface="virtual", channel=self.channel)
         self.bus_t = can.Bus(interface="virtual", channel=self.channel)
