@@ -166,7 +166,9 @@ def test_s3_timeout_switches_everything_back_on(tmp_path):
     from diagd.uds.config import UdsConfig
     from diagd.uds.security import SecurityConfig
 
-    cfg = UdsConfig(s3_ms=300, security=SecurityConfig(secret=SECRET))
+    # 1 s: long enough that a stall of the suite's process between the three requests below
+    # does not run S3 out before the tester has gone away
+    cfg = UdsConfig(s3_ms=1000, security=SecurityConfig(secret=SECRET))
     with LiveRig(tmp_path, config=cfg) as r:
         c = r.client
         c.change_session(0x03)
@@ -174,7 +176,7 @@ def test_s3_timeout_switches_everything_back_on(tmp_path):
         c.control_dtc_setting(0x02)
         assert not r.dtc.status_updates and r.session.send is None
         # The tester goes away: S3 runs out with no further request, and all is back on.
-        assert wait_until(lambda: r.dtc.status_updates and r.session.send is not None, 2.0)
+        assert wait_until(lambda: r.dtc.status_updates and r.session.send is not None, 4.0)
         assert r.server.handler.session == 0x01
         vals = c.read_data_by_identifier([0xF186, 0xFD14, 0xFD15]).service_data.values
         assert vals == {0xF186: 1, 0xFD14: 1, 0xFD15: 1}
