@@ -7,7 +7,6 @@ SHA-256 of its bytes) need these, so they live below both.
 from __future__ import annotations
 
 import hashlib
-from importlib import resources
 from pathlib import Path
 
 from diagd.errors import DbcError
@@ -23,6 +22,8 @@ def default_dbc_path() -> Path:
     checkout = _PKG.parent / "dbc" / DBC_NAME
     if checkout.is_file():
         return checkout
+    from importlib import resources  # only an install without the checkout needs it
+
     try:
         installed = resources.files("diagd.dbc_files") / DBC_NAME
         with resources.as_file(installed) as p:
@@ -40,6 +41,8 @@ def default_model_path() -> Path:
     here = _PKG / "models" / "default.npz"
     if here.is_file():
         return here
+    from importlib import resources
+
     try:
         p = resources.files("diagd.models") / "default.npz"
         with resources.as_file(p) as f:

@@ -29,11 +29,6 @@ from diagd.diagnosis.calibration import KEYS as CALIBRATION_KEYS
 from diagd.diagnosis.calibration import SettingError, check
 from diagd.errors import DiagdError
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 GIVEN = "_given_options"  # namespace attribute: dests given on the command line
 NOT_IN_FILE = {"help", "version", "config"}  # options that are no config keys
 # Example values for `diagd config example` where an option has no default (checked against
@@ -121,6 +116,10 @@ def _tracked(cls: type) -> type:
 # -- reading and checking -------------------------------------------------------------------------
 def read(path: str | Path, table: Mapping[str, argparse.Action]) -> Config:
     """Read and check ``path``; `ConfigError` (one line, naming the file and the key) if not."""
+    if sys.version_info >= (3, 11):  # imported here: every command builds the daemon's options
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
