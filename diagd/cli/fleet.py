@@ -117,9 +117,7 @@ def run(args: argparse.Namespace) -> int:
     models = sources.ModelChoice(args.model, args.models)
     fixed = ambients.Ambient(args.ambient_kpa, args.ambient_degc)
     table = ambients.AmbientTable(args.ambients, default=fixed)
-    if parts.get("ambient") is None and (
-        fixed != ambients.Ambient() or table.by_log or table.by_vehicle
-    ):
+    if parts.get("ambient") is None and table.gives_any:
         warn(
             "the ambients given are ignored for logs of the default model: it was not trained "
             "for another ambient (diagd train --ambient-kpa / --ambient-degc)"

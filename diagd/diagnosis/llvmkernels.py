@@ -90,7 +90,9 @@ def build_module() -> Any:
     loop(b, zero, c, column, "col")
     b.ret_void()
 
-    # FreeRunner.run_scaled's loop, as kernels._free_run (see there).
+    # FreeRunner.run_scaled's loop (model.FreeRunner._loop, the numpy reference): out[k] for
+    # k >= k0; src holds [y(k-1) (3), zy(k-1)] and is updated in place; MyT is the fed-back
+    # terms' columns of M, transposed, summed column by column as a row's dot product would be.
     f = ir.Function(mod, ir.FunctionType(ir.VoidType(), [pd, i64, i64, pd, pd, i64, pi, pd,
                                                          i64, i64, dbl, dbl, pd, i64, pd, pd,
                                                          pd]), "free_run")  # fmt: skip
@@ -163,7 +165,7 @@ def cache_dir(package_dir: Path | None = None) -> Path:
 def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:
     """What the object code depends on: this file, llvmlite, LLVM and the target."""
     h = hashlib.sha256(Path(__file__).read_bytes())
-    for part in (ll.__name__, _llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
+    for part in (_llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
         h.update(repr(part).encode() + b"\0")
     return h.hexdigest()[:20]
 
@@ -213,8 +215,8 @@ def _f64(name: str, a: np.ndarray, shape: tuple[int, ...]) -> None:
 
 
 class LlvmKernels:
-    """The compiled loops, with the numba kernels' signatures (``kernels._free_run``,
-    ``kernels._eq8``). ``compiled`` tells whether this load compiled (True) or read the cache;
+    """The compiled loops, with the signatures ``FreeRunner.run_scaled`` and
+    ``kernels._batch_kernels`` call them by. ``compiled`` tells whether this load compiled (True) or read the cache;
     ``cache_path`` is the cache file (None: not stored)."""
 
     def __init__(self, cache_folder: Path | None = None) -> None:
@@ -270,7 +272,7 @@ class LlvmKernels:
 
     def free_run_loop(self, Qu, MyT, Gt, gy, src, k_rbf, incr, lo, hi, out, k0) -> None:
         """``FreeRunner.run_scaled``'s loop: out[k] for k >= k0, src updated in place (see
-        ``kernels._free_run``)."""
+        :func:`build_module`)."""
         n, nq = Qu.shape
         ny = len(gy)
         k_rbf = int(k_rbf)

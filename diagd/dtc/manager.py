@@ -477,9 +477,7 @@ class DtcManager:
             else:
                 raise ValueError(f"DTC group {group & 0xFFFFFFFF:#08x} is not supported")
             changes = []
-            own = self._tails.own
-            if own is not None and any(k == own[0] for k, e in self._faults if e in targets):
-                self._tails.own = None  # a cleared fault's tail takes nothing over
+            self._tails.forget({k for k, e in self._faults if e in targets})
             for e in targets:
                 if e.is_fresh():
                     continue

@@ -41,6 +41,11 @@ class FaultTails:
         self.own = None
         self.last_detected = None
 
+    def forget(self, faults: set[str]) -> None:
+        """The DTCs of ``faults`` were cleared: a tail of one of them takes nothing over."""
+        if self.own is not None and self.own[0] in faults:
+            self.own = None
+
     def counts_for(self, fault: str, t: float, detected: bool) -> str:
         """The fault whose DTC a verdict isolated as ``fault`` at time ``t`` (s) counts for."""
         if not detected:

@@ -99,6 +99,11 @@ class AmbientTable:
                 raise FleetError(f"{where}: line {n}: {name!r} given twice")
             table[name] = amb
 
+    @property
+    def gives_any(self) -> bool:
+        """Whether some log may be given an ambient (a row, or a fixed value)."""
+        return bool(self.by_log or self.by_vehicle) or self.default != Ambient()
+
     def for_log(self, url: str, vehicle: str | None) -> Ambient:
         """The ambient of the log at ``url`` (its path or URL as listed) of ``vehicle``."""
         own = self.by_log.get(url) or self.by_log.get(PurePosixPath(url).name) or Ambient()
