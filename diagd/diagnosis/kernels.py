@@ -122,6 +122,7 @@ def _batch_kernels() -> types.SimpleNamespace:
     ns = types.SimpleNamespace()
     ns.free_run_loop = llvm.free_run_loop
     ns.eq8_loop = llvm.eq8_loop
+    ns.table_bytes = llvm.table_bytes
     ns.version = llvm.version
     ns.compiled = llvm.compiled  # this load compiled them (the cache was empty or stale)
 
@@ -148,6 +149,12 @@ def _smoke(ns: types.SimpleNamespace) -> None:
                      np.zeros(1, np.int64), np.zeros(4), 1, True, -1.0, 2.0, res, 1)  # fmt: skip
     if not np.array_equal(res[1:], [[1.0] * 3, [2.0] * 3]):  # y += exp(0), clipped at 2
         raise RuntimeError(f"free-running kernel gives {res[1:].tolist()}")
+    x = np.array([-0.000123456789, 2.5, np.nan])
+    cols = [(np.array([7, -12, 0]), "d"), (x, ".6g"), (x, ".4f"),
+            (np.array(["none", "air_leak", "none"], dtype=object), "s")]  # fmt: skip
+    text = ns.table_bytes(cols)
+    if text != b"7,-0.000123457,-0.0001,none\n-12,2.5,2.5000,air_leak\n0,nan,nan,none\n":
+        raise RuntimeError(f"text kernel gives {text!r}")
 
 
 @contextlib.contextmanager

@@ -1,4 +1,5 @@
-"""The batch kernels as LLVM IR compiled by llvmlite: the free-running model's loop and eq. 8.
+"""The batch kernels as LLVM IR compiled by llvmlite: the free-running model's loop and eq. 8
+(and the trace's CSV text, ``llvmtext``).
 
 Why not numba for these two: importing numba and loading its cached code takes 0.4-0.5 s a run,
 more than the kernels save on a replay of a few minutes' log. llvmlite (the code generator numba
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from diagd.diagnosis import cachedirs
+from diagd.diagnosis import cachedirs, llvmtext
 
 MAGIC = b"diagd-llvm-kernels-1\n"
 ENV_CACHE = "DIAGD_KERNEL_CACHE_DIR"
@@ -36,6 +37,8 @@ _P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 # k0, zy, q, ex): every array C-contiguous, float64 but gy (int64).
 _EQ8_ARGS = (_P, _I, _I, _D, _P, _P)
 _FREE_RUN_ARGS = (_P, _I, _I, _P, _P, _I, _P, _P, _I, _I, _D, _D, _P, _I, _P, _P, _P)
+# table_text(n, ncol, kinds, decs, cols, strs, offs, out, slow, slow_cap, n_slow) -> length
+_TEXT_ARGS = (_I, _I, _P, _P, _P, _P, _P, _P, _P, _I, _P)
 
 
 # -- the IR ----------------------------------------------------------------------------------------
@@ -147,6 +150,8 @@ def build_module() -> Any:
 
     loop(b, k0, n, sample, "k")
     b.ret_void()
+
+    llvmtext.add_text_function(mod)  # the trace's CSV text
     return mod
 
 
@@ -163,8 +168,10 @@ def cache_dir(package_dir: Path | None = None) -> Path:
 
 
 def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:
-    """What the object code depends on: this file, llvmlite, LLVM and the target."""
+    """What the object code depends on: this file and ``llvmtext``, llvmlite, LLVM and the
+    target."""
     h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(Path(llvmtext.__file__).read_bytes())
     for part in (_llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
         h.update(repr(part).encode() + b"\0")
     return h.hexdigest()[:20]
@@ -244,6 +251,7 @@ class LlvmKernels:
         self.version = f"llvmlite {_llvmlite_version()}, LLVM {ll.llvm_version_info[0]}"
         self._eq8 = self._function("eq8", _EQ8_ARGS)
         self._free_run = self._function("free_run", _FREE_RUN_ARGS)
+        self._table_text = self._function("table_text", _TEXT_ARGS, ctypes.c_int64)
 
     @staticmethod
     def _compile(ll: Any, tm: Any) -> bytes:
@@ -254,11 +262,15 @@ class LlvmKernels:
         pb.getModulePassManager().run(mod, pb)
         return bytes(tm.emit_object(mod))
 
-    def _function(self, name: str, args: tuple) -> Any:
+    def _function(self, name: str, args: tuple, ret: Any = None) -> Any:
         addr = self.engine.get_function_address(name)
         if not addr:
             raise RuntimeError(f"llvm kernels: no function {name!r} in the object code")
-        return ctypes.CFUNCTYPE(None, *args)(addr)  # ctypes lets go of the GIL during the call
+        return ctypes.CFUNCTYPE(ret, *args)(addr)  # ctypes lets go of the GIL during the call
+
+    def table_bytes(self, columns: list[tuple[Any, str]]) -> bytes:
+        """``diagd.runtime.trace.table_text(columns)`` as ASCII bytes (``llvmtext``)."""
+        return llvmtext.table_bytes(self._table_text, columns)
 
     def eq8_loop(self, a: np.ndarray, fx: float, e0: np.ndarray, out: np.ndarray) -> None:
         """eq. 8 down each column of ``a`` (n, c) from ``e0`` (c,) into ``out`` (n, c)."""

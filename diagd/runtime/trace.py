@@ -18,6 +18,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from diagd.diagnosis import kernels
 from diagd.errors import DiagdError
 from diagd.schema import TRACE_HEADER, Sample, Verdict
 
@@ -94,7 +95,8 @@ class TraceWriter:
 
     def write_arrays(self, time_s: Any, verdicts: Any, stop: int | None = None) -> None:
         """Rows for a batch (``diagd.diagnosis.pipeline.VerdictArrays``), the first ``stop``
-        of them (default all), same text as ``write``, formatted with numpy (``table_text``)."""
+        of them (default all), same text as ``write``, formatted with numpy (``table_text``)
+        or by the compiled kernel when it is loaded."""
         n = len(time_s) if stop is None else int(stop)
         if n == 0:
             return
@@ -109,7 +111,7 @@ class TraceWriter:
         res = np.asarray(verdicts.residuals[a:b], dtype=float)
         phys = res * np.asarray(self._spans)
         self._put(
-            table_text(
+            _text(
                 [
                     (np.arange(self.rows, self.rows + n), "d"),
                     (t, ".6f"),
@@ -150,6 +152,15 @@ class TraceWriter:
 _NUL = 0
 _TIE_MARGIN = 2.0**-26  # well above the scaling's round-off (at most 2**-33 here)
 _POW10 = np.array([10.0**k for k in range(23)])  # exact doubles
+
+
+def _text(columns: list[tuple[Any, str]]) -> str:
+    """:func:`table_text`, by the compiled kernel (``diagd.diagnosis.llvmtext``) when the batch
+    kernels are loaded (a replay long enough to run the model on them), else by numpy."""
+    kern = kernels.loaded()
+    if kern is None:
+        return table_text(columns)
+    return kern.table_bytes(columns).decode("ascii")
 
 
 def table_text(columns: list[tuple[Any, str]]) -> str:

@@ -1,4 +1,5 @@
-"""The trace's bulk text (numpy, no format call per value) is byte for byte Python's format()."""
+"""The trace's bulk text (numpy, no format call per value; the compiled kernel of
+``diagd.diagnosis.llvmtext``) is byte for byte Python's format()."""
 
 from __future__ import annotations
 
@@ -8,8 +9,27 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from diagd.diagnosis import kernels
+from diagd.runtime import trace
 from diagd.runtime.trace import TraceWriter, table_text
 from diagd.schema import Sample, Verdict
+
+
+def _compiled(columns):
+    ns = kernels.load()
+    assert ns is not None, kernels.failure()
+    return ns.table_bytes(columns).decode("ascii")
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def text(request):
+    """Each way of making the text: the numpy reference, the compiled kernel."""
+    if request.param == "numpy":
+        return table_text
+    if kernels.disabled():
+        pytest.skip("DIAGD_NO_JIT is set")
+    return _compiled
+
 
 EDGES = [
     0.0, -0.0, math.nan, -math.nan, math.inf, -math.inf, 1e-5, 1e-4, 9.999995e-5, 0.1, 0.5,
@@ -35,26 +55,49 @@ def _values(n=40_000, seed=0):
 
 
 @pytest.mark.parametrize("spec", [".6g", ".6f", ".4f"])
-def test_floats_as_python_formats_them(spec):
+def test_floats_as_python_formats_them(spec, text):
     x = _values()
-    got = table_text([(x, spec)]).split("\n")[:-1]
+    got = text([(x, spec)]).split("\n")[:-1]
     want = [format(v, spec) for v in x.tolist()]
     bad = [(v, g, w) for v, g, w in zip(x.tolist(), got, want, strict=True) if g != w]
     assert not bad, bad[:10]
 
 
-def test_integers_strings_and_rows():
-    k = np.array([0, 7, -12, 123456789012, 10**18])
-    names = np.array(["none", "map_sensor", "none", "air_leak", "injector"], dtype=object)
-    x = np.array([0.5, -1e-9, math.nan, 1e7, 3.25])
-    text = table_text([(k, "d"), (names, "s"), (x, ".6g"), (x, ".4f")])
-    want = "".join(
-        f"{a},{b},{c:.6g},{c:.4f}\n" for a, b, c in zip(k.tolist(), names, x.tolist(), strict=True)
+def test_integers_strings_and_rows(text):
+    k = np.array([0, 7, -12, 123456789012, 10**18, -(10**18), 9])
+    names = np.array(
+        ["none", "map_sensor", "none", "air_leak", "injector", "", "none"], dtype=object
     )
-    assert text == want
+    x = np.array([0.5, -1e-9, math.nan, 1e7, 3.25, -0.0, 1e-300])  # 1e-300: left to Python
+    got = text([(k, "d"), (names, "s"), (x, ".6g"), (x, ".4f"), (names, "s")])
+    want = "".join(
+        f"{a},{b},{c:.6g},{c:.4f},{b}\n"
+        for a, b, c in zip(k.tolist(), names, x.tolist(), strict=True)
+    )
+    assert got == want
 
 
-def test_write_arrays_is_write_row_by_row(tmp_path):
+def test_compiled_text_leaves_many_values_to_python(monkeypatch):
+    """More values than the kernel notes in one call (SLOW_CAP): it is called again with room."""
+    if kernels.disabled():
+        pytest.skip("DIAGD_NO_JIT is set")
+    from diagd.diagnosis import llvmtext
+
+    monkeypatch.setattr(llvmtext, "SLOW_CAP", 3)
+    x = np.array([1e-300, 2.5e-301, 1e30, 0.1, 1e-320, 7e40, 1e26, 3.0])
+    got = _compiled([(x, ".6g"), (np.arange(8), "d"), (x * 1e-10, ".6g")])
+    want = "".join(f"{v:.6g},{k},{v * 1e-10:.6g}\n" for k, v in enumerate(x.tolist()))
+    assert got == want
+
+
+@pytest.mark.parametrize("way", ["numpy", "compiled"])
+def test_write_arrays_is_write_row_by_row(tmp_path, monkeypatch, way):
+    if way == "compiled":
+        if kernels.disabled():
+            pytest.skip("DIAGD_NO_JIT is set")
+        assert kernels.load() is not None
+    else:
+        monkeypatch.setattr(trace.kernels, "loaded", lambda: None)
     rng = np.random.default_rng(1)
     n = 3000
     t = 1.7e9 + np.cumsum(rng.uniform(0.0, 0.04, n))
