@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -62,7 +63,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+# The thread counts OpenBLAS (numpy's BLAS) reads when it loads; any of them set: the user's.
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def _one_blas_thread() -> None:
+    """One BLAS thread for this process, unless the user chose (or numpy is loaded already).
+
+    A replay's matrix products are small (8,192 x 7 by 7 x 50 for the classifier): OpenBLAS's
+    threads hand them out and wait for each other, which on a shared 2-core machine cost
+    3-4x the products themselves (measured: the in-process replay of 200,000 frames 0.80 s
+    with them, 0.45-0.52 s without, at load 2-3). Each product's values are the same either
+    way (the threads split the rows and columns, not the sums)."""
+    if "numpy" not in sys.modules and not any(os.environ.get(v) for v in _BLAS_THREADS):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
 def run(args: argparse.Namespace) -> int:
+    _one_blas_thread()
     from diagd.can.logerrors import LogError, LogLineError
     from diagd.cli.live import build_components, make_session
     from diagd.runtime.bulk_replay import replay_batch

@@ -92,3 +92,18 @@ def test_parse_gives_the_chosen_subcommand_its_own_options():
         parse(["replay", "--no-such-option", "a.log"])
     with pytest.raises(SystemExit):
         parse(["no-such-command"])
+
+
+def test_replay_runs_one_blas_thread_unless_the_user_chose(monkeypatch):
+    """Its small matrix products: OpenBLAS's threads cost more than they save (replay.py)."""
+    from diagd.cli import replay
+
+    for name in replay._BLAS_THREADS:
+        monkeypatch.setenv(name, "")  # restored (or removed) after the test
+    monkeypatch.delitem(sys.modules, "numpy")  # as in a fresh `diagd replay` process
+    replay._one_blas_thread()
+    assert replay.os.environ["OPENBLAS_NUM_THREADS"] == "1"
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "")
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    replay._one_blas_thread()
+    assert replay.os.environ["OPENBLAS_NUM_THREADS"] == ""  # the user's choice stands
