@@ -5,7 +5,7 @@ Per engine (default: Set A and the shipped family): a model trained as ``diagd t
 (``bench/generalisation.py``'s ``train_on_engine``: 10 minutes of healthy driving, thresholds
 for 0.1 false-alarm episodes per hour from the model's own residuals), then ``--hours`` of
 unseen healthy driving (20-minute runs, seeds 3000 on). Printed per side of each channel and the
-combined residual: the threshold, the fitted GPD shape, the episode rate the fit expects at the
+combined residual (divided by the threshold envelope's factors where the model has one): the threshold, the fitted GPD shape, the episode rate the fit expects at the
 threshold and the rate seen, the 99.9th percentile of the filtered excursions in the training
 driving and in the unseen, and the largest unseen excursion. A false alarm is one episode
 (``diagd.diagnosis.calibrate.episode_peaks``). docs/method.md, "False-alarm calibration".
@@ -30,23 +30,24 @@ from generalisation import (  # noqa: E402
 
 
 def _sides(diag, runs) -> list[list[np.ndarray]]:
-    """Per side, the filtered free-running excursions of each run (3 s warm-up removed)."""
+    """Per side, the filtered free-running excursions of each run (3 s warm-up removed),
+    divided by the model's threshold envelope where it has one (what its thresholds are for)."""
     from diagd.diagnosis.batchrun import io_arrays
     from diagd.diagnosis.calibrate import SIDES
-    from diagd.diagnosis.detect import combined_residual, eq8_filter
-    from diagd.diagnosis.model import free_run_residuals
+    from diagd.diagnosis.envelope import side_excursions
+    from diagd.diagnosis.train import own_residuals_with_descriptors
 
     out: list[list[np.ndarray]] = [[] for _ in SIDES]
-    warm = diag.warmup_samples
-    for r in runs:
-        _, u, y = io_arrays(r)
-        f = eq8_filter(free_run_residuals(diag.model, u, y), diag.detector.filter_x)[warm:]
-        xs = []
-        for c in range(3):
-            xs += [np.maximum(f[:, c], 0.0), np.maximum(-f[:, c], 0.0)]
-        xs.append(combined_residual(f))
-        for side, x in zip(out, xs, strict=True):
-            side.append(x)
+    runs = [io_arrays(r) for r in runs]
+    filt, desc = own_residuals_with_descriptors(
+        diag.model, runs, diag.detector.filter_x, diag.warmup_samples
+    )
+    for f, d in zip(filt, desc, strict=True):
+        x = side_excursions(f)
+        if diag.envelope is not None:
+            x = x / diag.envelope.scale(d[:, 0], d[:, 1])
+        for i, side in enumerate(out):
+            side.append(x[:, i])
     return out
 
 

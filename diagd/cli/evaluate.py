@@ -229,6 +229,8 @@ def run(args: argparse.Namespace) -> int:
         c: {"hi": float(h * k), "lo": float(lo * k)}
         for c, h, lo, k in zip(CHANNELS, diag.detector.hi, diag.detector.lo, span, strict=True)
     }
+    if diag.envelope is not None:  # the thresholds above are per unit of the cell's factor
+        s["threshold_envelope"] = diag.envelope.to_dict()
     for ev in s["events"]:
         ev["start_s"] = ev["start"] * st  # engine time since the first sample
     if diag.meta.get("detectability"):
@@ -241,6 +243,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(s, indent=2))
     else:
         print(f"model: {s['model']['path']} (preset {diag.preset}); {len(arrays)} samples")
+        if diag.envelope is not None:
+            print(f"model: {diag.envelope.describe()}")
         print(format_report(s))
         print(
             "in physical units: free-running MAE "

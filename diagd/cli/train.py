@@ -93,6 +93,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="thresholds calibrated on the healthy data (peaks over threshold, GPD tail) "
         "for R false-alarm episodes per hour of fault-free driving",
     )
+    p.add_argument(
+        "--fixed-thresholds",
+        action="store_true",
+        help="one threshold per side of each residual everywhere; by default they move with "
+        "the operating point (5 x 5 cells of throttle and the model's predicted speed: wider "
+        "where the healthy driving shows the model errs more or was sparse, narrower where "
+        "it is well known; docs/method.md)",
+    )
     add_ambient(p, training=True)
     p.add_argument(
         "--force",
@@ -116,7 +124,12 @@ def run(args: argparse.Namespace) -> int:
     )
     from diagd.diagnosis.ambient import AmbientError
     from diagd.diagnosis.calibrate import CalibrationError
-    from diagd.diagnosis.train import coverage_gaps, describe_config, train_diagnoser
+    from diagd.diagnosis.train import (
+        DefaultSettings,
+        coverage_gaps,
+        describe_config,
+        train_diagnoser,
+    )
     from diagd.schema import NO_FAULT
 
     faults = args.faults or []
@@ -170,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
             healthy,
             labelled,
             preset=args.preset,
+            settings=DefaultSettings(threshold_envelope=not args.fixed_thresholds),
             meta={"trained_from": [str(p) for p in args.healthy + faults]},
             budget=args.budget if args.preset != "paper" else 0,
             false_alarms_per_hour=args.false_alarms_per_hour if args.preset != "paper" else None,
@@ -229,7 +243,9 @@ def run(args: argparse.Namespace) -> int:
         cal = rep.calibration
         print(
             f"thresholds for {cal.rate_per_hour:g} false alarms/h from {cal.hours * 60:.1f} min "
-            "of healthy driving (the model's free-running residuals; GPD tail fit; 90 % interval):"
+            "of healthy driving (the model's free-running residuals; GPD tail fit; 90 % interval"
+            + ("; per unit of the operating cell's factor" if diag.envelope is not None else "")
+            + "):"
         )
         for f in cal.fits:
             print(
@@ -319,7 +335,7 @@ def _detectability(diag, healthy, sample_time_s: float) -> dict | None:
     try:
         rep = estimate_detectability(
             diag.model, diag.detector, part, warmup_samples=diag.warmup_samples,
-            sample_time_s=sample_time_s,
+            sample_time_s=sample_time_s, envelope=diag.envelope,
         )  # fmt: skip
     except DetectabilityError:
         return None

@@ -144,7 +144,9 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
             warm[rows[held]] = True
         st.guard_left = left
     re = combined_residual(e)
-    detected = alarms(d.detector, e, re) & ~warm
+    env = d.envelope
+    scale = None if env is None else env.scale(us[:, 0], pred[:, 0])
+    detected = alarms(d.detector, e, re, scale) & ~warm
     if d.classifier is not None:
         fault, conf = isolate(co, detected, d.classifier.threshold)
     else:

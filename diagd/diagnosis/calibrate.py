@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from diagd.diagnosis.detect import DetectorConfig, combined_residual
+from diagd.diagnosis.detect import DetectorConfig
+from diagd.diagnosis.envelope import side_excursions
 from diagd.diagnosis.metrics import EPISODE_GAP  # exceedances closer than this: one episode
 from diagd.errors import DiagdError
 
@@ -30,11 +31,13 @@ MIN_PEAKS = 20  # episodes above the base level a GPD fit needs
 # episodes above it (filtered residuals move slowly: their excursions come in long episodes)
 BASE_QUANTILES = (0.98, 0.95, 0.9)
 N_BOOT = 500
-# The GPD shape is held within these (bounded_tail): exponential at most; at least -0.2, about
-# one standard error of xi from 25-60 peaks below 0. A floor of 0 (docs/method.md, "False-alarm
-# calibration") cut the episodes of unseen driving 3-12x and cost too much detection.
+# The GPD shape is held within these (bounded_tail): an exponential tail. A floor of -0.2 (about
+# one standard error of xi from 25-60 peaks below 0) gave 3.5-6 episodes/h of unseen driving on
+# three engines of five; 0 gave 0.5-1.5/h but, with one threshold everywhere, too little
+# detection. With the thresholds per operating cell (diagd.diagnosis.envelope) the floor of 0
+# keeps more detection than -0.2 did without them (docs/method.md, "False-alarm calibration").
 MAX_SHAPE = 0.0
-MIN_SHAPE = -0.2
+MIN_SHAPE = 0.0
 SIDES = ("speed hi", "speed lo", "pressure hi", "pressure lo", "temperature hi",
          "temperature lo", "combined")  # fmt: skip
 
@@ -130,10 +133,10 @@ def bounded_tail(excess: np.ndarray) -> tuple[float, float]:
     driving the 10 minutes did not show goes past it (measured: xi = -0.74 from 26 peaks of 10
     minutes, threshold 0.0142, then 0.0167 reached in a 20-minute healthy run). Measured with
     ``bench/false_alarms.py`` (2 h of unseen healthy driving per engine, thresholds for 0.1
-    episodes/h): 3.5-6.0 episodes/h in all on three engines of five, most on the sides held at
-    the floor (set_a temperature lo 2.5/h, slow_mat_2l0 speed lo 4.0/h); a floor of 0 gave
-    0.5-1.5/h but up to 0.07 less detection on the family and 0.12 less on the 10 ms vehicle
-    (docs/method.md), so it was not kept.
+    episodes/h), one threshold everywhere: with a floor of -0.2, 3.5-6.0 episodes/h on three
+    engines of five, most on the sides held at the floor (set_a temperature lo 2.5/h,
+    slow_mat_2l0 speed lo 4.0/h); a floor of 0 gave 0.5-1.5/h but up to 0.07 less detection.
+    The floor is 0 since the thresholds move with the operating point (MIN_SHAPE above).
     """
     xi, sigma = gpd_pwm(excess)
     if xi > MAX_SHAPE or xi < MIN_SHAPE:
@@ -164,10 +167,14 @@ def calibrate_thresholds(
     false_alarms_per_hour: float = 0.1,
     *,
     seed: int = 0,
+    scales: list[np.ndarray] | None = None,
 ) -> Calibration:
     """Thresholds for ``false_alarms_per_hour`` episodes in total over the seven sides, from
     healthy filtered residuals (a list of (N, 3) runs, warm-up already removed; `diagd train`
     gives the running model's own, see diagd.diagnosis.train.own_residuals).
+
+    scales: per run, (N, 7) factors of a ``ThresholdEnvelope`` at its samples: the thresholds
+    are then for the excursions divided by them (a side alarms above threshold x factor).
 
     :raises CalibrationError: too few episodes above the base level for a tail fit."""
     if not false_alarms_per_hour > 0:
@@ -176,11 +183,10 @@ def calibrate_thresholds(
     hours = len(e) * sample_time_s / 3600.0
     share = false_alarms_per_hour / len(SIDES)  # a union bound: the sides' rates add up
     rng = np.random.default_rng(seed)
-    xs = []
-    for c in range(3):
-        xs += [np.maximum(e[:, c], 0.0), np.maximum(-e[:, c], 0.0)]
-    xs.append(combined_residual(e))
-    fits = tuple(fit_side(x, hours, share, name, rng) for x, name in zip(xs, SIDES, strict=True))
+    x = side_excursions(e)
+    if scales is not None:
+        x = x / np.vstack(scales)
+    fits = tuple(fit_side(x[:, i], hours, share, name, rng) for i, name in enumerate(SIDES))
     th = [f.threshold for f in fits]
     det = DetectorConfig(
         filter_x=filter_x,

@@ -110,11 +110,22 @@ def combined_residual(e: np.ndarray) -> np.ndarray:
     return np.sqrt((e * e).sum(-1))
 
 
-def alarms(cfg: DetectorConfig, e: np.ndarray, re: np.ndarray) -> np.ndarray:
-    """Detected flag per sample from filtered residuals e (N, 3) and combined re (N,)."""
+def alarms(
+    cfg: DetectorConfig, e: np.ndarray, re: np.ndarray, scale: np.ndarray | None = None
+) -> np.ndarray:
+    """Detected flag per sample from filtered residuals e (N, 3) and combined re (N,).
+
+    scale: (N, 7) factors on the thresholds per sample, in the sides' order (speed hi, speed
+    lo, pressure hi, ..., combined; ``diagd.diagnosis.envelope``); None: the thresholds as
+    they are."""
     hi = np.asarray(cfg.hi)
     lo = np.asarray(cfg.lo)
-    return ((e > hi) | (e < -lo)).any(-1) | (re > cfg.combined)
+    if scale is None:
+        return ((e > hi) | (e < -lo)).any(-1) | (re > cfg.combined)
+    s = np.asarray(scale, dtype=float)
+    return ((e > hi * s[:, 0:6:2]) | (e < -(lo * s[:, 1:6:2]))).any(-1) | (
+        re > cfg.combined * s[:, 6]
+    )
 
 
 def thresholds_from_validation(
@@ -133,33 +144,45 @@ def thresholds_from_validation(
 
 
 class ResidualDetector:
-    """Per-sample detector state (floats: three channels are cheaper in plain Python)."""
+    """Per-sample detector state (floats: three channels are cheaper in plain Python).
 
-    def __init__(self, config: DetectorConfig):
+    table: (cells, 7) thresholds per operating cell (``ThresholdEnvelope.table``), SIDES
+    order; ``update`` and ``held`` take the sample's cell. None: the config's thresholds, one
+    cell."""
+
+    def __init__(self, config: DetectorConfig, table: np.ndarray | None = None):
         self.config = config
         self._x = float(config.filter_x)
         self._y = 1.0 - self._x
-        self._hi = tuple(config.hi)
-        self._lo = tuple(-v for v in config.lo)
-        self._comb = float(config.combined)
+        if table is None:
+            h, lo, c = config.hi, config.lo, config.combined
+            table = np.array([[h[0], lo[0], h[1], lo[1], h[2], lo[2], c]], dtype=float)
+        # per cell (hi0, hi1, hi2), (-lo0, -lo1, -lo2), combined
+        self._cells = [
+            ((r[0], r[2], r[4]), (-r[1], -r[3], -r[5]), r[6])
+            for r in np.asarray(table, dtype=float).tolist()
+        ]
         self.reset()
 
     def reset(self) -> None:
         self.e0 = self.e1 = self.e2 = 0.0
 
-    def update(self, r0: float, r1: float, r2: float) -> tuple[float, float, float, float, bool]:
-        """Filter one residual triple; returns (e_speed, e_pressure, e_temperature, re, alarm)."""
+    def update(
+        self, r0: float, r1: float, r2: float, cell: int = 0
+    ) -> tuple[float, float, float, float, bool]:
+        """Filter one residual triple; returns (e_speed, e_pressure, e_temperature, re, alarm)
+        against the thresholds of operating cell ``cell``."""
         x, y = self._x, self._y
         self.e0 = y * r0 + x * self.e0
         self.e1 = y * r1 + x * self.e1
         self.e2 = y * r2 + x * self.e2
-        return self.held()
+        return self.held(cell)
 
-    def held(self) -> tuple[float, float, float, float, bool]:
+    def held(self, cell: int = 0) -> tuple[float, float, float, float, bool]:
         """The current state without a new residual, as ``update`` returns it."""
         e0, e1, e2 = self.e0, self.e1, self.e2
         re = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        hi, lo = self._hi, self._lo
+        hi, lo, comb = self._cells[cell]
         alarm = (
             e0 > hi[0]
             or e0 < lo[0]
@@ -167,6 +190,6 @@ class ResidualDetector:
             or e1 < lo[1]
             or e2 > hi[2]
             or e2 < lo[2]
-            or re > self._comb
+            or re > comb
         )
         return e0, e1, e2, re, alarm

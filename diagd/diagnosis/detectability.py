@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diagd.diagnosis.detect import DetectorConfig, alarms, combined_residual, eq8_filter
+from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.model import EngineModel
 from diagd.schema import CHANNELS, INPUT_FIELDS, MEASURED_FIELDS, SAMPLE_TIME_S
 
@@ -165,10 +166,12 @@ def estimate_detectability(
     magnitudes: Sequence[float] = MAGNITUDES,
     min_evaluated: int = MIN_EVALUATED,
     cancelled: Callable[[], bool] | None = None,
+    envelope: ThresholdEnvelope | None = None,
 ) -> DetectabilityReport:
     """The estimate of the module docstring over ``arrays`` (time_s, the inputs, the measured
     outputs, optionally counter). `DetectabilityError` with too few samples, `Cancelled` when
-    ``cancelled()`` turns true."""
+    ``cancelled()`` turns true. ``envelope``: the model's thresholds per operating cell, as
+    the diagnoser applies them (the thresholds reported are the nominal ones)."""
     mags = tuple(sorted(float(m) for m in magnitudes))
     t = np.asarray(arrays["time_s"], dtype=float)
     u = np.column_stack([np.asarray(arrays[f], dtype=float) for f in INPUT_FIELDS])
@@ -184,6 +187,7 @@ def estimate_detectability(
         [],
         [],
     )  # per stretch: filtered residuals, filtered unit shift (rows after warm-up)
+    scales: list[np.ndarray] = []  # and the envelope's factors
     for a, b in contiguous_stretches(t, counter, ok, sample_time_s):
         if b - a <= warmup_samples:
             continue
@@ -196,6 +200,8 @@ def estimate_detectability(
         s = eq8_filter(unit, detector.filter_x)
         healthy.append(e[warmup_samples:])
         shift.append(s[warmup_samples:])
+        if envelope is not None:
+            scales.append(envelope.scale(us[a:b, 0], pred[:, 0])[warmup_samples:])
     n = sum(len(e) for e in healthy)
     if n < min_evaluated:
         raise DetectabilityError(
@@ -203,6 +209,7 @@ def estimate_detectability(
         )
     e = np.concatenate(healthy)
     s = np.concatenate(shift)
+    scale = np.concatenate(scales) if scales else None
     bounds = np.cumsum([len(x) for x in healthy])[:-1]  # where each stretch starts in e
     hi, lo = np.asarray(detector.hi, dtype=float), np.asarray(detector.lo, dtype=float)
     p_hi = np.quantile(np.maximum(e, 0.0), 0.99, axis=0)
@@ -216,7 +223,7 @@ def estimate_detectability(
         for m in mags:
             ef = e.copy()
             ef[:, c] += m * s[:, c]
-            al = alarms(detector, ef, combined_residual(ef))
+            al = alarms(detector, ef, combined_residual(ef), scale)
             if al.mean() >= DETECTED_FRACTION:
                 found = m
                 firsts = [int(np.argmax(part)) for part in np.split(al, bounds) if part.any()]

@@ -35,6 +35,7 @@ from diagd import __version__
 from diagd.diagnosis.ambient import AmbientCompensation
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import DetectorConfig
+from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.model import EngineModel, ModelConfig, Scaling, _regressor_layout
 from diagd.diagnosis.modelsettings import (  # noqa: F401  (re-exported: their old home)
     _HEX64,
@@ -132,6 +133,8 @@ def save_diagnoser(diag, path: str | Path, dbc_path: str | Path | None = None) -
     if getattr(diag, "ambient", None) is not None:
         # only when there is one, so that files without it (the shipped default) are unchanged
         meta["ambient"] = diag.ambient.to_dict()
+    if getattr(diag, "envelope", None) is not None:
+        meta["envelope"] = diag.envelope.to_dict()  # likewise
     try:
         meta = json.loads(json.dumps(meta, allow_nan=False))  # plain JSON types, as loaded
         meta["json_sha256"] = json_sha256(meta)
@@ -392,6 +395,11 @@ def load_parts(path: str | Path | None = None, dbc_path: str | Path | None = Non
                 None
                 if meta.get("ambient") is None
                 else AmbientCompensation.from_dict(meta["ambient"])
+            ),
+            envelope=(
+                None
+                if meta.get("envelope") is None
+                else ThresholdEnvelope.from_dict(meta["envelope"])
             ),
         )
         compiled = [model.stack_.M, model.stack_.Gt]

@@ -14,6 +14,7 @@ from typing import Any
 from diagd.diagnosis.ambient import AMBIENT_DEGC_RANGE, AMBIENT_KPA_RANGE
 from diagd.diagnosis.calibration import RANGES
 from diagd.diagnosis.classify import FaultClassifier
+from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.model import INPUTS, ModelConfig
 from diagd.schema import CHANNELS
 
@@ -35,7 +36,7 @@ LIMITS: dict[str, tuple[float, float]] = {
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _TOP_KEYS = set(
     "format format_version diagd_version preset dbc_sha256 npz_sha256 scaling model detector "  # noqa: SIM905
-    "classifier class_filter_x warmup_samples info signals ambient".split()
+    "classifier class_filter_x warmup_samples info signals ambient envelope".split()
 )
 
 
@@ -216,7 +217,7 @@ def _check_classifier(meta: dict) -> None:
 def _check_meta(meta: dict) -> None:
     """Every setting of a parsed model description: type, range, finiteness (raises _Bad)."""
     _finite_everywhere(meta, "")
-    required = _TOP_KEYS - {"classifier", "info", "signals", "ambient"}
+    required = _TOP_KEYS - {"classifier", "info", "signals", "ambient", "envelope"}
     if meta.get("signals") is not None and type(meta["signals"]) is not dict:
         raise _Bad("signals", "must be the signal map (a table) or null (engine.dbc's)")
     if meta["format_version"] >= 2:
@@ -263,6 +264,13 @@ def _check_meta(meta: dict) -> None:
             _number(a, "map_temperature_exponent", "ambient.", 0.0, 1.0)
         _number(a, "map_zero_kpa", "ambient.", 0.0, AMBIENT_KPA_RANGE[0] - 1e-9)
         _number(a, "range_hold_s", "ambient.", 0.0, 60.0)
+    if meta.get("envelope") is not None:
+        env = _section(meta, "envelope", {"bins", "factors"}, {"descriptor"})
+        _integer(env, "bins", "envelope.", 1, 20)
+        try:
+            ThresholdEnvelope.from_dict(env)
+        except (ValueError, TypeError) as exc:
+            raise _Bad("envelope", str(exc)) from None
     info = meta.get("info")
     if info is not None:
         if type(info) is not dict:

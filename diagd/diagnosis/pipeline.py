@@ -53,6 +53,7 @@ from diagd.diagnosis.detect import (
     DetectorConfig,
     ResidualDetector,
 )
+from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.gaps import _counter_of, missing_before
 from diagd.diagnosis.model import EngineModel
 from diagd.schema import FAULTS, NO_FAULT, SAMPLE_TIME_S, Sample, Verdict, slots_constructor
@@ -117,6 +118,8 @@ class Diagnoser:
         ``set_ambient`` gives it the run's ambient pressure and temperature; a run's own
         ``ambient_kpa`` / ``ambient_degc`` arrays (``run``) or a sample's attributes
         (``step``) come first where plausible (``diagd.diagnosis.ambient.plausible``).
+    envelope : ``ThresholdEnvelope``: the thresholds per operating cell (throttle x the
+        model's predicted speed, ``diagd.diagnosis.envelope``), or None: as they are.
     max_gap_samples : up to this many missing samples are bridged; more restart the model.
     gap_step_tol, gap_hold_base, gap_hold_per : after a bridged gap of m samples across which an
         input moved by more than gap_step_tol (scaled), the filters hold for the next
@@ -143,6 +146,7 @@ class Diagnoser:
         signals: dict | None = None,
         sample_time_s: float | None = None,
         ambient: AmbientCompensation | None = None,
+        envelope: ThresholdEnvelope | None = None,
         max_gap_samples: int = MAX_GAP_SAMPLES,
         gap_step_tol: float = 0.05,
         gap_hold_base: int = 3,
@@ -161,6 +165,7 @@ class Diagnoser:
         if not (math.isfinite(self.sample_time_s) and self.sample_time_s > 0.0):
             raise ValueError(f"sample_time_s must be a positive number, got {st!r}")
         self.ambient = ambient
+        self.envelope = envelope
         # samples held after an input outside its trained range (AmbientCompensation)
         hold_s = 0.0 if ambient is None else ambient.range_hold_s
         self.range_hold_samples = round(hold_s / self.sample_time_s)
@@ -180,7 +185,7 @@ class Diagnoser:
         self._y_inv = tuple(1.0 / (h - lo) for h, lo in zip(sc.y_hi, sc.y_lo, strict=True))
         self._count = 0
         self._runner = model.runner()
-        self._det = ResidualDetector(detector)
+        self._det = self._detector_state(detector)
         # the classifier's per-sample path, unfiltered outputs for (e0, e1, e2)
         self._class_raw = None if classifier is None else classifier.sample_predictor()
         self._compiled: bool | None = None  # use_compiled
@@ -273,10 +278,14 @@ class Diagnoser:
         running detection is built on. ``run`` uses the new settings too."""
         old = self._det
         self.detector = detector
-        self._det = ResidualDetector(detector)
+        self._det = self._detector_state(detector)
         self._det.e0, self._det.e1, self._det.e2 = old.e0, old.e1, old.e2
         if self._cstep is not None:
-            self._cstep.set_detector(detector)
+            self._cstep.set_detector(detector, self.envelope)
+
+    def _detector_state(self, detector: DetectorConfig) -> ResidualDetector:
+        env = self.envelope
+        return ResidualDetector(detector, None if env is None else env.table(detector))
 
     def reset(self) -> None:
         """Restart the free-running model from the next sample (e.g. after a communication loss)."""
@@ -386,11 +395,13 @@ class Diagnoser:
         r1 = ys[1] - float(yh[1])
         r2 = ys[2] - float(yh[2])
         feed = self._hold_left == 0
+        env = self.envelope
+        cell = 0 if env is None else env.cell(us[0], float(yh[0]))
         if feed:
-            e0, e1, e2, re, alarm = self._det.update(r0, r1, r2)
+            e0, e1, e2, re, alarm = self._det.update(r0, r1, r2, cell)
         else:  # just after an input step inside a gap: the filters hold (module docstring)
             self._hold_left -= 1
-            e0, e1, e2, re, alarm = self._det.held()
+            e0, e1, e2, re, alarm = self._det.held(cell)
         warming = self._since_start < self.warmup_samples
         self._since_start += 1
         detected = alarm and not warming

@@ -21,7 +21,8 @@ from diagd.diagnosis.model import CLIP_SCALED
 H_D, H_K, H_NQ, H_INCR, H_NC, H_DIR = 0, 1, 2, 3, 4, 5
 H_M, H_GT, H_SRC, H_CM, H_CGT, H_CB, H_E, H_CO, H_PAR, H_W, H_Q, H_CQ, H_CTL = range(6, 19)
 H_GATHER, H_START = 19, 20
-N_HEAD = 21
+H_NB, H_TH = 21, 22  # the envelope's bins per axis (1: none) and its threshold table
+N_HEAD = 23
 # parameters at fb[ib[H_PAR]:]
 P_FX, P_HI, P_LO, P_COMB, P_CX, P_CLO, P_CHI, P_INV = 0, 1, 4, 7, 8, 9, 10, 11
 P_UL, P_UI, P_YL, P_YI = 14, 16, 18, 21
@@ -173,6 +174,7 @@ def _diag_step(fb, ib, t, counter, thr, fuel, spd, mapk, mat):
     )  # fmt: skip
     alarm = False
     warming = True
+    th = 0
     if not skipped:
         max_gap = int(fb[par + P_MAXGAP])
         missing = 0
@@ -210,6 +212,14 @@ def _diag_step(fb, ib, t, counter, thr, fuel, spd, mapk, mat):
                 fb[os_ + 5 + i] = fb[os_ + ib[st + i]]
             fb[ctl + C_STARTED] = 1.0
             p0, p1, p2 = y0, y1, y2
+        nb = ib[H_NB]
+        if nb > 1:  # the thresholds' operating cell (ThresholdEnvelope.cell)
+            top = nb - 1.0
+            xa = u0 * nb
+            za = p0 * nb
+            ci = min(max(xa, 0.0), top) if math.isfinite(xa) else 0.0
+            cj = min(max(za, 0.0), top) if math.isfinite(za) else 0.0
+            th = ib[H_TH] + 7 * (int(ci) * nb + int(cj))
         feed = fb[ctl + C_HOLD] == 0.0
         if feed:
             x = fb[par + P_FX]
@@ -225,7 +235,14 @@ def _diag_step(fb, ib, t, counter, thr, fuel, spd, mapk, mat):
             classify_c(fb, ib)
     e0, e1, e2 = fb[oe], fb[oe + 1], fb[oe + 2]
     re = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-    if not skipped:
+    if not skipped and ib[H_NB] > 1:
+        alarm = (
+            e0 > fb[th] or e0 < -fb[th + 1]
+            or e1 > fb[th + 2] or e1 < -fb[th + 3]
+            or e2 > fb[th + 4] or e2 < -fb[th + 5]
+            or re > fb[th + 6]
+        )  # fmt: skip
+    elif not skipped:
         alarm = (
             e0 > fb[par + P_HI] or e0 < fb[par + P_LO]
             or e1 > fb[par + P_HI + 1] or e1 < fb[par + P_LO + 1]
@@ -362,22 +379,31 @@ def pack(diag) -> tuple[np.ndarray, np.ndarray]:
     put(H_Q, np.zeros(nq + 3))
     put(H_CQ, np.zeros(max(nc, 1)))
     put(H_CTL, np.zeros(N_CTL))
+    env = diag.envelope
+    nb = 1 if env is None else env.bins
+    put(H_TH, np.zeros(nb * nb * 7))
     fb = np.concatenate(parts)
     ib = np.zeros(N_HEAD + 2 * d, dtype=np.int64)
     ib[H_D], ib[H_K], ib[H_NQ], ib[H_INCR] = d, k_rbf, nq, int(model.incremental_)
     ib[H_NC], ib[H_DIR] = nc, direction
+    ib[H_NB] = nb
     for key, at in offs.items():
         ib[key] = at
     ib[H_GATHER], ib[H_START] = N_HEAD, N_HEAD + d
     ib[N_HEAD : N_HEAD + d] = gather
     ib[N_HEAD + d :] = start
-    set_detector(fb, ib, diag.detector)
+    set_detector(fb, ib, diag.detector, env)
     reset_state(fb, ib)
     return fb, ib
 
 
-def set_detector(fb: np.ndarray, ib: np.ndarray, detector) -> None:
-    """Write a DetectorConfig's filter constant and thresholds into a packed state."""
+def set_detector(fb: np.ndarray, ib: np.ndarray, detector, envelope=None) -> None:
+    """Write a DetectorConfig's filter constant and thresholds into a packed state (and the
+    thresholds per operating cell of ``envelope``, a ``ThresholdEnvelope``, when given)."""
+    if envelope is not None:
+        table = envelope.table(detector).ravel()
+        at = int(ib[H_TH])
+        fb[at : at + len(table)] = table
     p = int(ib[H_PAR])
     fb[p + P_FX] = float(detector.filter_x)
     fb[p + P_HI : p + P_HI + 3] = [float(v) for v in detector.hi]
@@ -399,8 +425,8 @@ class CompiledStep:
     def reset(self) -> None:
         reset_state(self.fb, self.ib)
 
-    def set_detector(self, detector) -> None:
-        set_detector(self.fb, self.ib, detector)
+    def set_detector(self, detector, envelope=None) -> None:
+        set_detector(self.fb, self.ib, detector, envelope)
 
     def get(self) -> dict:
         """The state, in the numpy path's terms (``Diagnoser`` attributes)."""

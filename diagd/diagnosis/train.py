@@ -27,6 +27,7 @@ from diagd.diagnosis.ambient import AmbientCompensation, zero_flow_pressure
 from diagd.diagnosis.calibrate import CalibrationError, calibrate_thresholds
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import PAPER_DETECTOR, eq8_filter, thresholds_from_validation
+from diagd.diagnosis.envelope import fit_envelope, side_excursions
 from diagd.diagnosis.model import EngineModel, ModelConfig, free_run_residuals
 from diagd.diagnosis.pipeline import Diagnoser, io_arrays
 from diagd.diagnosis.selection import select_structure
@@ -92,6 +93,8 @@ class DefaultSettings:
     classifier_inputs: str = "direction"
     classifier_min_norm: float = 1.0
     classifier_min_width: float = 0.3
+    # with a false-alarm calibration: thresholds per operating cell (diagd.diagnosis.envelope)
+    threshold_envelope: bool = True
 
 
 @dataclass
@@ -234,6 +237,7 @@ def train_diagnoser(
     val_res = [free_run_residuals(model, u, y) for _, u, y in v]
     mae = tuple(float(x) for x in np.mean(np.abs(np.vstack([r[warm:] for r in val_res])), axis=0))
     calibration = None
+    envelope = None
     warnings: list[str] = []
     if preset == "paper":
         det = replace(PAPER_DETECTOR)
@@ -255,13 +259,20 @@ def train_diagnoser(
             full = [io(a) for a in healthy]
             model = EngineModel(cfg_final).fit([r[1] for r in full], [r[2] for r in full])
             judged = full + ([io(a) for a in validation] if validation else [])
-            filt = own_residuals(model, judged, s.filter_x, warm)
+            filt, desc = own_residuals_with_descriptors(model, judged, s.filter_x, warm)
+            scales = None
+            if s.threshold_envelope:
+                envelope = fit_envelope(desc, [side_excursions(f) for f in filt])
+                scales = [envelope.scale(d[:, 0], d[:, 1]) for d in desc]
             try:
                 calibration = calibrate_thresholds(
-                    filt, s.filter_x, sample_time_s, false_alarms_per_hour
+                    filt, s.filter_x, sample_time_s, false_alarms_per_hour, scales=scales
                 )
                 det = calibration.detector
+                if envelope is not None:
+                    notes.append(envelope.describe())
             except CalibrationError as exc:
+                envelope = None
                 if not force:
                     raise
                 warnings.append(f"{exc}; trained anyway (--force) with quantile thresholds")
@@ -320,6 +331,7 @@ def train_diagnoser(
         preset=preset,
         meta=info,
         ambient=ambient,
+        envelope=envelope,
     )
     rep = TrainReport(
         preset=preset,
@@ -362,6 +374,18 @@ def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[
     false alarms <= 0.0008 on 20 unseen minutes for five engines x three k-means draws
     (``bench/generalisation.py --engine all --model-seed 0``, 1, 2)."""
     return [eq8_filter(free_run_residuals(model, u, y), filter_x)[warm:] for _, u, y in runs]
+
+
+def own_residuals_with_descriptors(model: EngineModel, runs, filter_x: float, warm: int):
+    """:func:`own_residuals` and, per run, the envelope's descriptor (N, 2): the scaled
+    throttle and the model's own predicted speed (``diagd.diagnosis.envelope``)."""
+    sc = model.scaling_
+    filt, desc = [], []
+    for _, u, y in runs:
+        pred = model.simulate(u, y[0])
+        filt.append(eq8_filter(sc.y(y) - pred, filter_x)[warm:])
+        desc.append(np.column_stack([sc.u(u)[:, 0], pred[:, 0]])[warm:])
+    return filt, desc
 
 
 def describe_config(cfg: ModelConfig) -> str:

@@ -255,7 +255,7 @@ class DaemonSelfTest:
     def run(self, cancelled: Callable[[], bool]) -> DetectabilityReport:
         with self.session.lock:  # the settings of this moment; the samples are copied
             d = self.session.diagnoser
-            model, detector = d.model, d.detector
+            model, detector, envelope = d.model, d.detector, d.envelope
             warmup, step = int(d.warmup_samples), float(d.sample_time_s)
         return estimate_detectability(
             model,
@@ -265,4 +265,5 @@ class DaemonSelfTest:
             sample_time_s=step,
             magnitudes=self.magnitudes,
             cancelled=cancelled,
+            envelope=envelope,
         )

@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 
 from diagd.diagnosis.calibrate import calibrate_thresholds
+from diagd.diagnosis.envelope import fit_envelope, side_excursions
 from diagd.diagnosis.pipeline import io_arrays
-from diagd.diagnosis.train import DEFAULT_MODEL, own_residuals, train_diagnoser
+from diagd.diagnosis.train import (
+    DEFAULT_MODEL,
+    DefaultSettings,
+    own_residuals,
+    own_residuals_with_descriptors,
+    train_diagnoser,
+)
 from virtual_ecu.scenario import load_scenario
 from virtual_ecu.simulate import simulate
 
@@ -39,7 +46,22 @@ def test_own_residuals_are_not_optimistic(ten_minutes):
 
 
 def test_calibrated_thresholds_are_those_of_the_running_model(ten_minutes):
+    """With the envelope (the default): fitted on the running model's own residuals at its own
+    operating points, the thresholds calibrated on the excursions over its factors; without
+    it, the plain calibration of those residuals."""
     diag, rep = train_diagnoser(ten_minutes, false_alarms_per_hour=0.1)
     runs = [io_arrays(r) for r in ten_minutes]
-    cal = calibrate_thresholds(own_residuals(diag.model, runs, 0.9, 150), 0.9, 0.02, 0.1)
+    filt, desc = own_residuals_with_descriptors(diag.model, runs, 0.9, 150)
+    env = fit_envelope(desc, [side_excursions(f) for f in filt])
+    np.testing.assert_array_equal(diag.envelope.factors, env.factors)
+    scales = [env.scale(d[:, 0], d[:, 1]) for d in desc]
+    cal = calibrate_thresholds(filt, 0.9, 0.02, 0.1, scales=scales)
     assert diag.detector == cal.detector == rep.calibration.detector
+    assert any("operating cell" in n for n in rep.notes)
+
+    plain, rep = train_diagnoser(
+        ten_minutes, false_alarms_per_hour=0.1, settings=DefaultSettings(threshold_envelope=False)
+    )
+    cal = calibrate_thresholds(own_residuals(plain.model, runs, 0.9, 150), 0.9, 0.02, 0.1)
+    assert plain.envelope is None
+    assert plain.detector == cal.detector == rep.calibration.detector

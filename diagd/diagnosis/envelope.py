@@ -1,0 +1,166 @@
+"""Thresholds that move with the operating point: a factor per operating cell and side.
+
+A free-running model's error is not the same everywhere: larger where the healthy driving was
+sparse (a long hold at full throttle, a deep throttle drop at high speed) and smaller at the
+steady states it saw often. One fixed threshold per side is set by the worst places and wastes
+sensitivity at the others (``docs/method.md``, "Thresholds that move with the operating point").
+
+The operating point is the cell of (throttle, the model's own predicted speed), both scaled
+to the model's training ranges, on a ``bins`` x ``bins`` grid (edges clipped into it). Both
+come from the inputs alone: the free-running model does not read the measured outputs, so no
+sensor or actuator fault moves the cell. Per cell and side (``SIDES``: speed hi, speed lo,
+pressure hi, pressure lo, temperature hi, temperature lo, combined) the factor is the cell's
+healthy ``quantile`` of that side's filtered excursions over the whole driving's, shrunk
+towards ``prior_ratio`` by ``prior`` effective samples (the filtered residual's samples are
+correlated: ``memory`` of them count as one)::
+
+    factor = (n q_cell + prior x prior_ratio x q_all) / (n + prior) / q_all
+
+so that a cell the driving barely visited gets ``prior_ratio`` (wider than the average: the
+model is least known there), a well-driven one its own measure. Factors are held within
+``FACTOR_RANGE``. The thresholds are then calibrated on the excursions divided by their
+factors (``diagd.diagnosis.calibrate``), and a side alarms where its excursion exceeds its
+threshold times the sample's factor.
+
+Numerics only: no I/O. Units: the descriptor in the model's scaled units (0..1 over the
+training range), the factors dimensionless.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from diagd.diagnosis.detect import DetectorConfig, combined_residual
+
+N_SIDES = 7  # SIDES of diagd.diagnosis.calibrate, in that order
+FACTOR_RANGE = (0.5, 4.0)
+BINS = 5
+PRIOR = 100.0  # effective samples
+PRIOR_RATIO = 1.5
+QUANTILE = 0.99
+MEMORY = 10  # samples of the eq. 8 filter (X = 0.9) that count as one
+MIN_CELL_SAMPLES = 20  # fewer: the cell's quantile is not estimated (the prior alone)
+
+
+def side_excursions(e: np.ndarray) -> np.ndarray:
+    """(N, 7) excursions (>= 0) of filtered residuals e (N, 3) per side, SIDES order."""
+    e = np.asarray(e, dtype=float)
+    cols = []
+    for c in range(3):
+        cols += [np.maximum(e[:, c], 0.0), np.maximum(-e[:, c], 0.0)]
+    cols.append(combined_residual(e))
+    return np.column_stack(cols)
+
+
+@dataclass(frozen=True, eq=False)
+class ThresholdEnvelope:
+    """Factors on the seven sides' thresholds per operating cell (module docstring).
+
+    bins: cells per axis (throttle, predicted speed); factors: (bins * bins, 7), cell
+    ``i_throttle * bins + i_speed``, SIDES order."""
+
+    bins: int
+    factors: np.ndarray
+
+    def __post_init__(self) -> None:
+        f = np.asarray(self.factors, dtype=float)
+        if not (isinstance(self.bins, int) and 1 <= self.bins <= 20):
+            raise ValueError(f"envelope bins must be an integer 1..20, got {self.bins!r}")
+        if f.shape != (self.bins * self.bins, N_SIDES):
+            raise ValueError(
+                f"envelope factors must be ({self.bins * self.bins}, {N_SIDES}), got {f.shape}"
+            )
+        lo, hi = FACTOR_RANGE
+        if not (np.isfinite(f).all() and (f >= lo).all() and (f <= hi).all()):
+            raise ValueError(f"envelope factors must be finite and within {lo:g}..{hi:g}")
+        object.__setattr__(self, "factors", f)
+
+    def cells(self, throttle: np.ndarray, speed: np.ndarray) -> np.ndarray:
+        """Cell per sample from scaled throttle and predicted speed (non-finite: cell 0)."""
+        b = self.bins
+        top = float(b - 1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            x = np.asarray(throttle, dtype=float) * b
+            y = np.asarray(speed, dtype=float) * b
+        i = np.clip(np.where(np.isfinite(x), x, 0.0), 0.0, top)
+        j = np.clip(np.where(np.isfinite(y), y, 0.0), 0.0, top)
+        return i.astype(np.int64) * b + j.astype(np.int64)
+
+    def cell(self, throttle: float, speed: float) -> int:
+        """:meth:`cells` for one sample (the same arithmetic, in Python floats)."""
+        b = self.bins
+        top = float(b - 1)
+        x, y = throttle * b, speed * b
+        i = min(max(x, 0.0), top) if math.isfinite(x) else 0.0
+        j = min(max(y, 0.0), top) if math.isfinite(y) else 0.0
+        return int(i) * b + int(j)
+
+    def scale(self, throttle: np.ndarray, speed: np.ndarray) -> np.ndarray:
+        """(N, 7) factors per sample."""
+        return self.factors[self.cells(throttle, speed)]
+
+    def table(self, detector: DetectorConfig) -> np.ndarray:
+        """(cells, 7) thresholds per cell, positive magnitudes, SIDES order."""
+        base = np.array(
+            [detector.hi[0], detector.lo[0], detector.hi[1], detector.lo[1], detector.hi[2],
+             detector.lo[2], detector.combined], dtype=float,
+        )  # fmt: skip
+        return self.factors * base
+
+    def to_dict(self) -> dict:
+        return {
+            "descriptor": "throttle x predicted speed, scaled",
+            "bins": self.bins,
+            "factors": self.factors.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ThresholdEnvelope:
+        bins = d["bins"]
+        if type(bins) is not int:
+            raise ValueError(f"envelope bins must be an integer, got {bins!r}")
+        return cls(bins, np.asarray(d["factors"], dtype=float))
+
+    def describe(self) -> str:
+        """One line: the spread of the factors per channel."""
+        f = self.factors
+        parts = []
+        for name, cols in (("speed", [0, 1]), ("pressure", [2, 3]), ("temperature", [4, 5])):
+            v = f[:, cols]
+            parts.append(f"{name} {v.min():.2f}-{v.max():.2f}")
+        return (
+            f"thresholds per operating cell ({self.bins}x{self.bins}, throttle x predicted "
+            "speed): factors " + ", ".join(parts)
+        )
+
+
+def fit_envelope(
+    descriptors: list[np.ndarray],
+    excursions: list[np.ndarray],
+    *,
+    bins: int = BINS,
+    prior: float = PRIOR,
+    prior_ratio: float = PRIOR_RATIO,
+    quantile: float = QUANTILE,
+    memory: int = MEMORY,
+) -> ThresholdEnvelope:
+    """The envelope of healthy runs: per run, descriptors (N, 2) (scaled throttle, predicted
+    speed) and side excursions (N, 7) (:func:`side_excursions`), warm-up removed."""
+    d = np.vstack(descriptors)
+    x = np.vstack(excursions)
+    if len(d) != len(x) or d.shape[1:] != (2,) or x.shape[1:] != (N_SIDES,):
+        raise ValueError("descriptors (N, 2) and excursions (N, 7) must match")
+    env = ThresholdEnvelope(bins, np.ones((bins * bins, N_SIDES)))
+    cell = env.cells(d[:, 0], d[:, 1])
+    q_all = np.quantile(x, quantile, axis=0)
+    q_all = np.where(q_all > 0, q_all, 1.0)
+    f = np.empty((bins * bins, N_SIDES))
+    for c in range(bins * bins):
+        rows = x[cell == c]
+        n = len(rows) / memory
+        q = np.quantile(rows, quantile, axis=0) if len(rows) >= MIN_CELL_SAMPLES else q_all
+        f[c] = (n * q + prior * prior_ratio * q_all) / (n + prior) / q_all
+    return ThresholdEnvelope(bins, np.clip(f, *FACTOR_RANGE))

@@ -1,0 +1,162 @@
+"""Thresholds per operating cell (diagd.diagnosis.envelope): the fit, the cell arithmetic, the
+same detections on every path (batch and step, numpy and compiled, through gaps and a threshold
+written mid-run), the model file, and the calibration that divides by the factors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from diagd.diagnosis import kernels, modelfile
+from diagd.diagnosis.calibrate import calibrate_thresholds
+from diagd.diagnosis.envelope import (
+    FACTOR_RANGE,
+    PRIOR_RATIO,
+    ThresholdEnvelope,
+    fit_envelope,
+    side_excursions,
+)
+from diagd.diagnosis.modelfile import ModelFileError
+from diagd.diagnosis.pipeline import Diagnoser
+from tests.diagnosis.test_gaps import _samples
+from tests.diagnosis.test_kernels import _gapped
+
+simulate = pytest.importorskip("virtual_ecu.simulate").simulate
+load_scenario = pytest.importorskip("virtual_ecu.scenario").load_scenario
+
+
+def test_a_cell_with_larger_excursions_gets_a_larger_factor_and_an_empty_one_the_prior():
+    rng = np.random.default_rng(1)
+    n = 40_000
+    d = np.column_stack([rng.uniform(0, 0.6, n), rng.uniform(0, 1, n)])  # throttle < 0.6 only
+    x = np.abs(rng.normal(size=(n, 7)))
+    loud = (d[:, 0] < 0.2) & (d[:, 1] < 0.2)  # cell 0
+    x[loud] *= 3.0
+    env = fit_envelope([d], [x])
+    f = env.factors
+    assert f[0].min() > 1.5  # the loud cell (its 3x also raises the whole driving's quantile)
+    quiet = [c for c in range(5, 15)]  # throttle 0.2..0.6: visited, ordinary
+    assert f[quiet].max() < 1.2
+    empty = [c for c in range(20, 25)]  # throttle above 0.8: never driven
+    np.testing.assert_allclose(f[empty], PRIOR_RATIO)
+    assert f.min() >= FACTOR_RANGE[0] and f.max() <= FACTOR_RANGE[1]
+
+
+def test_scalar_and_vector_cells_agree_at_edges_and_outside():
+    env = ThresholdEnvelope(5, np.ones((25, 7)))
+    vals = [-3.0, -0.1, 0.0, 0.19999, 0.2, 0.5, 0.79, 0.8, 0.99, 1.0, 1.7, math.nan, math.inf]
+    u = np.array([a for a in vals for _ in vals])
+    s = np.array([b for _ in vals for b in vals])
+    vec = env.cells(u, s)
+    assert vec.tolist() == [env.cell(a, b) for a, b in zip(u, s, strict=True)]
+    assert vec.min() >= 0 and vec.max() <= 24
+    assert env.cell(0.5, 0.9) == 2 * 5 + 4
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"bins": 5, "factors": np.ones((24, 7))},
+        {"bins": 5, "factors": np.full((25, 7), 9.0)},
+        {"bins": 0, "factors": np.ones((0, 7))},
+        {"bins": 5, "factors": np.full((25, 7), np.nan)},
+    ],
+)
+def test_a_bad_envelope_is_refused(bad):
+    with pytest.raises(ValueError, match="envelope"):
+        ThresholdEnvelope(bad["bins"], bad["factors"])
+
+
+def _synthetic(seed=3):
+    rng = np.random.default_rng(seed)
+    return ThresholdEnvelope(5, rng.uniform(0.5, 2.0, (25, 7)))
+
+
+@pytest.fixture(scope="module")
+def gapped():
+    return _gapped(simulate(load_scenario("paper")))
+
+
+@pytest.fixture(scope="module")
+def diag():
+    return Diagnoser(**{**modelfile.load_parts(), "envelope": _synthetic()})
+
+
+def _steps(d, samples, switch_at=None, detector=None):
+    d.reset()
+    out = []
+    for k, s in enumerate(samples):
+        if k == switch_at:
+            d.set_detector(detector)
+        out.append(d.step(s))
+    return out
+
+
+def test_every_path_gives_the_same_detections_with_an_envelope(diag, gapped):
+    plain = Diagnoser.from_file()
+    base = plain.run(gapped).detected
+    diag.use_compiled(False)
+    ref = diag.run(gapped)
+    assert (ref.detected != base).sum() > 50  # the envelope acts
+    samples = _samples(gapped)
+    step = _steps(diag, samples)
+    assert [v.detected for v in step] == ref.detected.tolist()
+    if kernels.load() is not None:
+        assert diag.use_compiled(True) or kernels.step_kernel() is None
+        np.testing.assert_array_equal(diag.run(gapped).detected, ref.detected)
+        if diag.use_compiled(True):
+            fast = _steps(diag, samples)
+            assert [v.detected for v in fast] == ref.detected.tolist()
+    diag.use_compiled(None)
+    diag.reset()
+
+
+def test_a_threshold_written_mid_run_keeps_the_envelope(diag, gapped):
+    samples = _samples({f: v[:1500] for f, v in gapped.items()})
+    strict = dataclasses.replace(diag.detector, combined=diag.detector.combined / 4)
+    out = {}
+    for on in (False, True):
+        if on and not diag.use_compiled(True):
+            pytest.skip("no compiled step here")
+        if not on:
+            diag.use_compiled(False)
+        out[on] = [v.detected for v in _steps(diag, samples, 700, strict)]
+        diag.set_detector(Diagnoser.from_file().detector)
+    diag.use_compiled(None)
+    diag.reset()
+    assert out[False] == out[True]
+    # the batch path with the strict thresholds from the start agrees after the switch settles
+    d2 = Diagnoser(**{**modelfile.load_parts(), "envelope": diag.envelope, "detector": strict})
+    d2.use_compiled(False)
+    batch = d2.run({f: v[:1500] for f, v in gapped.items()}).detected
+    assert out[False][700:] == batch[700:].tolist()
+
+
+def test_the_model_file_keeps_the_envelope_and_refuses_a_damaged_one(diag, tmp_path):
+    p = diag.save(tmp_path / "m.npz")
+    back = Diagnoser.from_file(p)
+    np.testing.assert_array_equal(back.envelope.factors, diag.envelope.factors)
+    js = p.with_suffix(".json")
+    meta = json.loads(js.read_text())
+    meta["envelope"]["factors"][3][2] = 40.0
+    meta["json_sha256"] = modelfile.json_sha256(meta)
+    js.write_text(json.dumps(meta))
+    with pytest.raises(ModelFileError, match="envelope"):
+        Diagnoser.from_file(p)
+    # a file without an envelope (the shipped default) loads without one
+    assert Diagnoser.from_file().envelope is None
+
+
+def test_the_calibration_divides_the_excursions_by_the_factors():
+    rng = np.random.default_rng(5)
+    e = [np.cumsum(rng.normal(size=(30_000, 3)), 0) * 0.001 % 0.05 - 0.025]
+    plain = calibrate_thresholds(e, 0.9, 0.02, 0.1)
+    halved = calibrate_thresholds(e, 0.9, 0.02, 0.1, scales=[np.full((30_000, 7), 2.0)])
+    for a, b in zip(plain.fits, halved.fits, strict=True):
+        assert b.threshold == pytest.approx(a.threshold / 2, rel=1e-9)
+    x = side_excursions(e[0])
+    assert x.shape == (30_000, 7) and (x >= 0).all()
