@@ -82,6 +82,10 @@ def load_thresholds(model_path: Path | None, dbc_path: Path | None):
     except ModelFileError as exc:
         return None, str(exc), None
     name = str(model_path) if model_path is not None else "the shipped model"
+    env = diag.envelope
+    if env is not None:  # the bus does not say which cell a sample is in: show the nominal
+        f = env.factors
+        name += f" (nominal: per operating cell x {f.min():.2f}-{f.max():.2f})"
     spans = diag.model.scaling_.y_span
     return Thresholds.from_detector(diag.detector, source=name, spans=spans), None, diag.signals
 

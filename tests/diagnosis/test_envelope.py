@@ -151,6 +151,16 @@ def test_the_model_file_keeps_the_envelope_and_refuses_a_damaged_one(diag, tmp_p
     assert Diagnoser.from_file().envelope is None
 
 
+def test_the_monitor_says_its_thresholds_are_the_nominal_ones(diag, tmp_path):
+    from diagd.cli.monitor import load_thresholds
+
+    th, err, _ = load_thresholds(diag.save(tmp_path / "m.npz"), None)
+    assert err is None and "nominal: per operating cell" in th.source
+    assert th.hi == tuple(diag.detector.hi)
+    th, err, _ = load_thresholds(None, None)
+    assert "nominal" not in th.source
+
+
 def test_the_calibration_divides_the_excursions_by_the_factors():
     rng = np.random.default_rng(5)
     e = [np.cumsum(rng.normal(size=(30_000, 3)), 0) * 0.001 % 0.05 - 0.025]
