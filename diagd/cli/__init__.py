@@ -90,7 +90,35 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: the program's own arguments) and return its exit
+    status. As the program itself (``argv`` None), a command that sets ``exit_at_once`` (replay)
+    ends the process here, see :func:`_exit_at_once`."""
     args = parse(argv)
+    rc = _run(args)
+    if argv is None and getattr(args, "exit_at_once", False):
+        _exit_at_once(rc)
+    return rc
+
+
+def _exit_at_once(rc: int) -> None:
+    """End the process with status ``rc`` without the interpreter's teardown: freeing every
+    module and object, then LLVM's own (20-30 ms after a replay that loaded the compiled
+    kernels, a twentieth of a long replay). Only for a command that has closed what it
+    opened (replay closes its trace, events and store before it returns); the standard
+    streams are flushed here, and if that fails the normal exit reports it as it would."""
+    import os
+
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        return
+    if "logging" in sys.modules:
+        sys.modules["logging"].shutdown()
+    os._exit(rc)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

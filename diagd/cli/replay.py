@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_ambient(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no summary, only errors")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, exit_at_once=True)  # it closes what it opens (diagd.cli.main)
 
 
 # The thread counts OpenBLAS (numpy's BLAS) reads when it loads; any of them set: the user's.
