@@ -92,3 +92,7 @@ def test_readme_blocks_run_as_written(scratch):
     for name in ("diagd-demo/bus.log", "run.log", "truth.csv", "trace.csv", "my-model.npz"):
         assert (scratch / name).exists(), name
     assert (scratch / "figures").is_dir() and any((scratch / "figures").glob("*.png"))
+    # the recipe's model calibrated its thresholds, per operating cell (diagd.diagnosis.envelope)
+    meta = json.loads((scratch / "my-model.json").read_text())
+    assert meta["info"]["calibration"]["false_alarms_per_hour"] == 0.1
+    assert meta["envelope"]["bins"] == 5

@@ -8,7 +8,9 @@ backward jump of the time stamps) starts its own rows. Per minute and residual c
 the share of the threshold each side reaches: ``share_hi = max(p99, 0) / hi`` and
 ``share_lo = max(-p1, 0) / lo`` (1.0: at the threshold); the combined residual (eq. 9) likewise
 against its own threshold. Samples still warming up (model restart) are counted but left out
-of the statistics; ``detections`` counts detected samples.
+of the statistics; ``detections`` counts detected samples. A model with thresholds per
+operating cell (``diagd.diagnosis.envelope``) is measured against its nominal thresholds: the
+shares stay comparable across minutes that drive other cells.
 
 Memory: the samples of the minute being filled are kept until it closes (3000 at 50 Hz).
 """

@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     import can
 
     from diagd.diagnosis.detect import DetectorConfig
+    from diagd.diagnosis.envelope import ThresholdEnvelope
     from diagd.diagnosis.model import EngineModel
     from diagd.schema import Sample, Verdict
 
@@ -143,6 +144,9 @@ class RunningDiagnoser(Protocol):
 
     @property
     def sample_time_s(self) -> float: ...
+
+    @property
+    def envelope(self) -> ThresholdEnvelope | None: ...  # thresholds per operating cell
 
 
 class DecoderCounters(Protocol):
