@@ -21,7 +21,7 @@ from diagd.diagnosis.model import CLIP_SCALED
 H_D, H_K, H_NQ, H_INCR, H_NC, H_DIR = 0, 1, 2, 3, 4, 5
 H_M, H_GT, H_SRC, H_CM, H_CGT, H_CB, H_E, H_CO, H_PAR, H_W, H_Q, H_CQ, H_CTL = range(6, 19)
 H_GATHER, H_START = 19, 20
-H_NB, H_TH = 21, 22  # the envelope's bins per axis (1: none) and its threshold table
+H_NB, H_TH = 21, 22  # the envelope's bins per axis (0: none) and its threshold table
 N_HEAD = 23
 # parameters at fb[ib[H_PAR]:]
 P_FX, P_HI, P_LO, P_COMB, P_CX, P_CLO, P_CHI, P_INV = 0, 1, 4, 7, 8, 9, 10, 11
@@ -213,7 +213,7 @@ def _diag_step(fb, ib, t, counter, thr, fuel, spd, mapk, mat):
             fb[ctl + C_STARTED] = 1.0
             p0, p1, p2 = y0, y1, y2
         nb = ib[H_NB]
-        if nb > 1:  # the thresholds' operating cell (ThresholdEnvelope.cell)
+        if nb > 0:  # the thresholds' operating cell (ThresholdEnvelope.cell)
             top = nb - 1.0
             xa = u0 * nb
             za = p0 * nb
@@ -235,7 +235,7 @@ def _diag_step(fb, ib, t, counter, thr, fuel, spd, mapk, mat):
             classify_c(fb, ib)
     e0, e1, e2 = fb[oe], fb[oe + 1], fb[oe + 2]
     re = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-    if not skipped and ib[H_NB] > 1:
+    if not skipped and ib[H_NB] > 0:
         alarm = (
             e0 > fb[th] or e0 < -fb[th + 1]
             or e1 > fb[th + 2] or e1 < -fb[th + 3]
@@ -380,8 +380,8 @@ def pack(diag) -> tuple[np.ndarray, np.ndarray]:
     put(H_CQ, np.zeros(max(nc, 1)))
     put(H_CTL, np.zeros(N_CTL))
     env = diag.envelope
-    nb = 1 if env is None else env.bins
-    put(H_TH, np.zeros(nb * nb * 7))
+    nb = 0 if env is None else env.bins
+    put(H_TH, np.zeros(max(nb, 1) ** 2 * 7))
     fb = np.concatenate(parts)
     ib = np.zeros(N_HEAD + 2 * d, dtype=np.int64)
     ib[H_D], ib[H_K], ib[H_NQ], ib[H_INCR] = d, k_rbf, nq, int(model.incremental_)

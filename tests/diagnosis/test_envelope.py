@@ -115,6 +115,20 @@ def test_every_path_gives_the_same_detections_with_an_envelope(diag, gapped):
     diag.reset()
 
 
+def test_a_one_cell_envelope_scales_every_path_alike(gapped):
+    """bins = 1: one factor per side everywhere (the compiled step must not take it for none)."""
+    env = ThresholdEnvelope(1, np.array([[0.6, 0.7, 0.8, 0.9, 1.1, 1.2, 0.5]]))
+    d = Diagnoser(**{**modelfile.load_parts(), "envelope": env})
+    part = gapped
+    d.use_compiled(False)
+    ref = d.run(part).detected
+    assert (ref != Diagnoser.from_file().run(part).detected).any()
+    samples = _samples(part)
+    assert [v.detected for v in _steps(d, samples)] == ref.tolist()
+    if d.use_compiled(True):
+        assert [v.detected for v in _steps(d, samples)] == ref.tolist()
+
+
 def test_a_threshold_written_mid_run_keeps_the_envelope(diag, gapped):
     samples = _samples({f: v[:1500] for f, v in gapped.items()})
     strict = dataclasses.replace(diag.detector, combined=diag.detector.combined / 4)
