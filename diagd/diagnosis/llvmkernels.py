@@ -22,7 +22,10 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
+import sys
 import tempfile
+import types
 from pathlib import Path
 from typing import Any
 
@@ -168,8 +171,8 @@ def cache_dir(package_dir: Path | None = None) -> Path:
 
 
 def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:
-    """What the object code depends on: this file and ``llvmtext``, llvmlite, LLVM and the
-    target."""
+    """What the object code depends on: this file and ``llvmtext``, llvmlite, LLVM (``ll``:
+    llvmlite.binding, or anything with its ``llvm_version_info``) and the target."""
     h = hashlib.sha256(Path(__file__).read_bytes())
     h.update(Path(llvmtext.__file__).read_bytes())
     for part in (_llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
@@ -181,6 +184,125 @@ def _llvmlite_version() -> str:
     import llvmlite
 
     return str(llvmlite.__version__)
+
+
+# -- loading the cached code without llvmlite's Python modules -----------------------------------
+# Importing llvmlite.binding takes about 40 ms (its 30-odd modules; loading its library, 9 ms):
+# a tenth of a long replay. Loading cached code needs a dozen of the library's C functions,
+# declared here as llvmlite 0.50 declares them (binding/targets.py, executionengine.py,
+# object_file.py, module.py), and used only with that llvmlite on Linux; anything else, any
+# failure, or a cache miss: llvmlite.binding, as before.
+_DIRECT_LLVMLITE = ("0.50.",)  # versions whose C functions match the declarations below
+_C = ctypes.c_char_p
+_DIRECT_FUNCTIONS: dict[str, tuple[Any, tuple]] = {
+    "LLVMPY_InitializeNativeTarget": (None, ()),
+    "LLVMPY_InitializeNativeAsmPrinter": (None, ()),
+    "LLVMPY_GetVersionInfo": (ctypes.c_uint, ()),
+    "LLVMPY_GetProcessTriple": (None, (ctypes.POINTER(_C),)),
+    "LLVMPY_GetHostCPUName": (None, (ctypes.POINTER(_C),)),
+    "LLVMPY_GetHostCPUFeatures": (ctypes.c_int, (ctypes.POINTER(_C),)),
+    "LLVMPY_DisposeString": (None, (_C,)),
+    "LLVMPY_GetTargetFromTriple": (_P, (_C, ctypes.POINTER(_C))),
+    "LLVMPY_CreateTargetMachine": (
+        _P,
+        (_P, _C, _C, _C, ctypes.c_int, _C, _C, ctypes.c_int, ctypes.c_int, _C),
+    ),  # fmt: skip
+    "LLVMPY_GetGlobalContext": (_P, ()),
+    "LLVMPY_ParseAssembly": (_P, (_P, _C, ctypes.POINTER(_C))),
+    "LLVMPY_CreateMCJITCompiler": (_P, (_P, _P, ctypes.c_bool, ctypes.POINTER(_C))),
+    "LLVMPY_CreateObjectFile": (_P, (_C, ctypes.c_size_t)),
+    "LLVMPY_MCJITAddObjectFile": (None, (_P, _P)),
+    "LLVMPY_FinalizeObject": (None, (_P,)),
+    "LLVMPY_GetFunctionAddress": (ctypes.c_uint64, (_P, _C)),
+}
+
+
+class _DirectLoad:
+    """The cached object code in an MCJIT engine of llvmlite's library, through its C functions
+    (see above). The engine lives as long as the process (it is never disposed of)."""
+
+    def __init__(self, lib: Any, engine: int, path: Path, version: str, keep: list) -> None:
+        self._lib, self._engine, self.path, self.version = lib, engine, path, version
+        self._keep = keep  # the object code's bytes, while the engine holds the object file
+
+    def get_function_address(self, name: str) -> int:
+        return int(self._lib.LLVMPY_GetFunctionAddress(self._engine, name.encode("ascii")))
+
+    @classmethod
+    def of_cache(cls, folder: Path) -> _DirectLoad | None:
+        """The engine over the cache file in ``folder``, or None (not this way: see above)."""
+        if os.environ.get("DIAGD_LLVMLITE_BINDING") or "llvmlite.binding" in sys.modules:
+            return None  # asked for, or loaded already: llvmlite's own way costs nothing more
+        try:
+            import llvmlite  # the package alone: its version
+
+            lib_path = Path(llvmlite.__file__).parent / "binding" / "libllvmlite.so"
+            if (
+                not sys.platform.startswith("linux")
+                or not str(llvmlite.__version__).startswith(_DIRECT_LLVMLITE)
+                or platform.machine().lower() in ("arm64", "aarch64")  # llvmlite's own memory
+                or not lib_path.is_file()
+            ):
+                return None
+            lib = ctypes.CDLL(str(lib_path))
+            for name, (res, args) in _DIRECT_FUNCTIONS.items():
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = res, list(args)
+            return cls._load(lib, folder, str(llvmlite.__version__))
+        except Exception:  # whatever it is, llvmlite.binding says it properly
+            return None
+
+    @classmethod
+    def _load(cls, lib: Any, folder: Path, llvmlite_version: str) -> _DirectLoad | None:
+        def text(fn, *args) -> str:
+            out = _C(None)
+            fn(*args, ctypes.byref(out))
+            try:
+                return (out.value or b"").decode("utf-8")
+            finally:
+                if out.value is not None:
+                    lib.LLVMPY_DisposeString(out)
+
+        lib.LLVMPY_InitializeNativeTarget()
+        lib.LLVMPY_InitializeNativeAsmPrinter()
+        v = int(lib.LLVMPY_GetVersionInfo())
+        llvm = []
+        while v:
+            llvm.append(v & 0xFF)
+            v >>= 8
+        llvm_version = tuple(reversed(llvm))
+        triple = text(lib.LLVMPY_GetProcessTriple)
+        cpu = text(lib.LLVMPY_GetHostCPUName)
+        flags = {f[1:]: f[0] == "+" for f in text(lib.LLVMPY_GetHostCPUFeatures).split(",") if f}
+        features = ",".join(f"{'+' if on else '-'}{k}" for k, on in sorted(flags.items()))
+        key = cache_key(
+            types.SimpleNamespace(llvm_version_info=llvm_version), triple, cpu, features
+        )
+        path = folder / f"diagd-kernels-{key}.o"
+        code = read_cached(path)
+        if code is None:
+            return None  # compiling needs llvmlite.binding anyway
+
+        def made(handle: Any, err: Any, what: str) -> Any:
+            if not handle:
+                raise RuntimeError(f"{what}: {(err.value or b'').decode(errors='replace')}")
+            return handle
+
+        err = _C(None)
+        target = made(lib.LLVMPY_GetTargetFromTriple(triple.encode(), ctypes.byref(err)), err,
+                      "target")  # fmt: skip
+        tm = made(lib.LLVMPY_CreateTargetMachine(target, triple.encode(), cpu.encode(),
+                                                 features.encode(), 3, b"default", b"jitdefault",
+                                                 0, 0, b""), err, "target machine")  # fmt: skip
+        module = made(lib.LLVMPY_ParseAssembly(lib.LLVMPY_GetGlobalContext(), b"",
+                                               ctypes.byref(err)), err, "module")  # fmt: skip
+        engine = made(lib.LLVMPY_CreateMCJITCompiler(module, tm, False, ctypes.byref(err)), err,
+                      "engine")  # fmt: skip
+        obj = made(lib.LLVMPY_CreateObjectFile(code, len(code)), err, "object file")
+        lib.LLVMPY_MCJITAddObjectFile(engine, obj)
+        lib.LLVMPY_FinalizeObject(engine)
+        version = f"llvmlite {llvmlite_version}, LLVM {llvm_version[0]}"
+        return cls(lib, engine, path, version, [code])
 
 
 def read_cached(path: Path) -> bytes | None:
@@ -227,6 +349,22 @@ class LlvmKernels:
     ``cache_path`` is the cache file (None: not stored)."""
 
     def __init__(self, cache_folder: Path | None = None) -> None:
+        folder = cache_folder if cache_folder is not None else cache_dir()
+        self.cache_path: Path | None
+        direct = _DirectLoad.of_cache(folder)
+        if direct is not None:  # the usual run: the cached code, without llvmlite's Python side
+            self.compiled = False
+            self.cache_path = direct.path
+            self.engine: Any = direct
+            self.version = direct.version
+        else:
+            self._load(folder)
+        self._eq8 = self._function("eq8", _EQ8_ARGS)
+        self._free_run = self._function("free_run", _FREE_RUN_ARGS)
+        self._table_text = self._function("table_text", _TEXT_ARGS, ctypes.c_int64)
+
+    def _load(self, folder: Path) -> None:
+        """Through llvmlite.binding: the cached code, or compiled (and cached) first."""
         import llvmlite.binding as ll
 
         ll.initialize_native_target()
@@ -236,22 +374,18 @@ class LlvmKernels:
         tm = ll.Target.from_triple(triple).create_target_machine(
             cpu=cpu, features=features, opt=3, codemodel="jitdefault"
         )
-        folder = cache_folder if cache_folder is not None else cache_dir()
         path = folder / f"diagd-kernels-{cache_key(ll, triple, cpu, features)}.o"
         code = read_cached(path)
         self.compiled = code is None
         if code is None:
             code = self._compile(ll, tm)
-            self.cache_path: Path | None = path if write_cached(path, code) else None
+            self.cache_path = path if write_cached(path, code) else None
         else:
             self.cache_path = path
         self.engine = ll.create_mcjit_compiler(ll.parse_assembly(""), tm)
         self.engine.add_object_file(ll.ObjectFileRef.from_data(code))
         self.engine.finalize_object()
         self.version = f"llvmlite {_llvmlite_version()}, LLVM {ll.llvm_version_info[0]}"
-        self._eq8 = self._function("eq8", _EQ8_ARGS)
-        self._free_run = self._function("free_run", _FREE_RUN_ARGS)
-        self._table_text = self._function("table_text", _TEXT_ARGS, ctypes.c_int64)
 
     @staticmethod
     def _compile(ll: Any, tm: Any) -> bytes:

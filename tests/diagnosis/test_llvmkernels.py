@@ -111,3 +111,52 @@ def test_arrays_that_would_read_out_of_bounds_are_refused(cached):
     ]:
         with pytest.raises(err):
             k.free_run_loop(**dict(args, **{key: bad}))
+
+
+PROBE = """
+import json, sys
+from pathlib import Path
+import numpy as np
+from diagd.diagnosis.detect import _eq8_loop
+from diagd.diagnosis.llvmkernels import LlvmKernels
+k = LlvmKernels(Path(sys.argv[1]))
+x = np.random.default_rng(3).normal(size=(300, 2))
+out = np.empty_like(x)
+k.eq8_loop(x, 0.9, np.zeros(2), out)
+text = k.table_bytes([(x[:, 0], ".6g"), (np.arange(300), "d")]).decode()
+want = "".join(f"{a:.6g},{b}\\n" for a, b in zip(x[:, 0].tolist(), range(300)))
+print(json.dumps({"binding": "llvmlite.binding" in sys.modules, "compiled": k.compiled,
+                  "eq8": bool(np.array_equal(out, _eq8_loop(x, 0.9, 0))), "text": text == want,
+                  "version": k.version, "cache": str(k.cache_path)}))
+"""
+
+
+@pytest.mark.parametrize("binding", ["direct", "llvmlite.binding"])
+def test_cached_code_loads_without_llvmlite_binding(cached, binding):
+    """The usual run reads the cache through libllvmlite's C functions (llvmlite.binding's
+    import: 40 ms); DIAGD_LLVMLITE_BINDING=1 (or another llvmlite) goes llvmlite's way."""
+    import json
+    import os
+    import platform
+    import subprocess
+    import sys
+
+    import llvmlite
+
+    folder, first = cached
+    env = {k: v for k, v in os.environ.items() if k != "DIAGD_LLVMLITE_BINDING"}
+    if binding != "direct":
+        env["DIAGD_LLVMLITE_BINDING"] = "1"
+    r = subprocess.run([sys.executable, "-c", PROBE, str(folder)], capture_output=True,
+                       text=True, timeout=120, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["eq8"] and got["text"] and not got["compiled"]
+    assert got["version"] == first.version and got["cache"] == str(first.cache_path)
+    direct = (
+        binding == "direct"
+        and sys.platform.startswith("linux")
+        and llvmlite.__version__.startswith(llvmkernels._DIRECT_LLVMLITE)
+        and platform.machine().lower() not in ("arm64", "aarch64")
+    )
+    assert got["binding"] is not direct
