@@ -46,6 +46,11 @@ class FaultTails:
         if self.own is not None and self.own[0] in faults:
             self.own = None
 
+    def note_detection(self, t: float) -> None:
+        """A detection isolated as no fault at time ``t`` (s): what ``counts_for`` records
+        of it (the detections go on)."""
+        self.last_detected = t
+
     def counts_for(self, fault: str, t: float, detected: bool) -> str:
         """The fault whose DTC a verdict isolated as ``fault`` at time ``t`` (s) counts for."""
         if not detected:

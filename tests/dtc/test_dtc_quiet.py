@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from diagd.dtc.manager import DtcManager
@@ -24,6 +24,12 @@ def _verdict(k, detected=False, fault=NO_FAULT, warm=False):
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(op, min_size=1, max_size=25))
+# found by hypothesis (2026-12-25): the quiet path skipped the unisolated detections that keep
+# the MAP fault's tail going, so the next speed detection set P0336 instead of counting for P0106
+@example(
+    [("fault", "map_sensor", 11), ("fault", "map_sensor", 40), ("ok", 40), ("unisolated", 10),
+     ("fault", "speed_sensor", 1)]
+)  # fmt: skip
 def test_quiet_fast_path_equals_full_path(ops):
     fast, full = DtcManager(), DtcManager()
     full._compute_quiet = lambda: False  # never quiet: every sample takes the full path
