@@ -173,10 +173,6 @@ class DtcManager:
             if self._quiet and (
                 verdict.warming_up or not verdict.detected or verdict.fault == NO_FAULT
             ):
-                if verdict.detected and not verdict.warming_up:
-                    # an unisolated detection tests every DTC passed (nothing to change when
-                    # quiet), but it keeps a fault's tail going, as the full path's counts_for
-                    self._tails.note_detection(verdict.sample * self.sample_time_s)
                 return []
             changes: list[DtcChange] = []
             if not verdict.warming_up:

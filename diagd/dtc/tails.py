@@ -3,7 +3,7 @@
 After a fault goes away the engine takes seconds to settle (speed recovers through its inertia):
 a speed-only residual then looks like the injector fault's. Detections isolated as fault B
 within `TAIL_S` of the last detection isolated as fault A != B, once A has been isolated for
-`ESTABLISHED_S`, count for A, while no `QUIET_S` without a detection came between. Measured with
+`ESTABLISHED_S`, count for A, while no `QUIET_S` without an isolated detection came between. Measured with
 the shipped model (bench/single_faults.py, 50 runs): without it every air-leak run also confirmed
 P026C; the tails last up to 3.7 s (evaluate's settling is 3 s). Times are engine time, s.
 """
@@ -33,7 +33,9 @@ class FaultTails:
         self.tail_s = float(tail_s)
         # (fault, first, last verdict time) of the fault isolated last, while it goes on
         self.own: tuple[str, float, float] | None = None
-        self.last_detected: float | None = None  # verdict time of the last detection
+        # verdict time of the last isolated detection (an unisolated one changes nothing: a
+        # DTC memory with nothing to do skips it, diagd.dtc.manager's quiet path)
+        self.last_detected: float | None = None
         self.results = 0
 
     def restart(self) -> None:
@@ -46,19 +48,12 @@ class FaultTails:
         if self.own is not None and self.own[0] in faults:
             self.own = None
 
-    def note_detection(self, t: float) -> None:
-        """A detection isolated as no fault at time ``t`` (s): what ``counts_for`` records
-        of it (the detections go on)."""
-        self.last_detected = t
-
     def counts_for(self, fault: str, t: float, detected: bool) -> str:
         """The fault whose DTC a verdict isolated as ``fault`` at time ``t`` (s) counts for."""
-        if not detected:
+        if not detected or fault == NO_FAULT:
             return fault
         going_on = self.last_detected is not None and 0.0 <= t - self.last_detected <= QUIET_S
         self.last_detected = t
-        if fault == NO_FAULT:
-            return fault
         own = self.own
         if own is not None and 0.0 <= t - own[2] <= self.tail_s:
             if fault == own[0]:

@@ -72,6 +72,22 @@ def test_the_tail_ends_and_a_moment_at_an_onset_takes_nothing_over():
     assert _confirmed(m) == {"P2279"} and m.tail_results == 100
 
 
+def test_unisolated_detections_do_not_carry_a_tail_into_the_next_fault():
+    """The paper log: between the injector's tail and the air leak's onset the residual stays
+    above its threshold, unisolated; the leak is its own fault, P026C fails once."""
+    m = DtcManager()
+    k = 0
+    for fault, detected, seconds in (
+        (NO_FAULT, False, 1.0), ("injector", True, 5.0), (NO_FAULT, True, 1.5),
+        ("air_leak", True, 5.0),
+    ):  # fmt: skip
+        for _ in range(round(seconds / DT)):
+            m.update(Verdict(k, k * DT, (0.0, 0.0, 0.0), 0.0, detected, fault, 0.9))
+            k += 1
+    assert _confirmed(m) == {"P2279", "P026C"} and m.tail_results == 0
+    assert m.record("P026C").occurrence == 1
+
+
 def test_the_tail_is_engine_time_in_a_replay_faster_than_real_time():
     """At 20x (verdicts stamped 1 ms apart) the windows are the engine's seconds, counted in
     samples, as at real time: the paper scenario's faults 6 s apart stay apart."""
