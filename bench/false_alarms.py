@@ -5,8 +5,9 @@ Per engine (default: Set A and the shipped family): a model trained as ``diagd t
 (``bench/generalisation.py``'s ``train_on_engine``: 10 minutes of healthy driving, thresholds
 for 0.1 false-alarm episodes per hour from the model's own residuals), then ``--hours`` of
 unseen healthy driving (20-minute runs, seeds 3000 on). Printed per side of each channel and the
-combined residual (divided by the threshold envelope's factors where the model has one): the threshold, the fitted GPD shape, the episode rate the fit expects at the
-threshold and the rate seen, the 99.9th percentile of the filtered excursions in the training
+combined residual (divided by the threshold envelope's factors where the model has one): the
+threshold, the fitted GPD shape, the episode rate the fit expects at the threshold and the rate
+seen, the 99.9th percentile of the filtered excursions in the training
 driving and in the unseen, and the largest unseen excursion. A false alarm is one episode
 (``diagd.diagnosis.calibrate.episode_peaks``). docs/method.md, "False-alarm calibration".
 """

@@ -110,6 +110,13 @@ def combined_residual(e: np.ndarray) -> np.ndarray:
     return np.sqrt((e * e).sum(-1))
 
 
+def side_thresholds(cfg: DetectorConfig) -> np.ndarray:
+    """The thresholds as 7 positive magnitudes in the sides' order: speed hi, speed lo,
+    pressure hi, pressure lo, temperature hi, temperature lo, combined."""
+    h, lo = cfg.hi, cfg.lo
+    return np.array([h[0], lo[0], h[1], lo[1], h[2], lo[2], cfg.combined], dtype=float)
+
+
 def alarms(
     cfg: DetectorConfig, e: np.ndarray, re: np.ndarray, scale: np.ndarray | None = None
 ) -> np.ndarray:
@@ -155,8 +162,7 @@ class ResidualDetector:
         self._x = float(config.filter_x)
         self._y = 1.0 - self._x
         if table is None:
-            h, lo, c = config.hi, config.lo, config.combined
-            table = np.array([[h[0], lo[0], h[1], lo[1], h[2], lo[2], c]], dtype=float)
+            table = side_thresholds(config)[None, :]
         # per cell (hi0, hi1, hi2), (-lo0, -lo1, -lo2), combined
         self._cells = [
             ((r[0], r[2], r[4]), (-r[1], -r[3], -r[5]), r[6])

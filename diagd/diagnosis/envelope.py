@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diagd.diagnosis.detect import DetectorConfig, combined_residual
+from diagd.diagnosis.detect import DetectorConfig, combined_residual, side_thresholds
 
 N_SIDES = 7  # SIDES of diagd.diagnosis.calibrate, in that order
 FACTOR_RANGE = (0.5, 4.0)
@@ -104,11 +104,7 @@ class ThresholdEnvelope:
 
     def table(self, detector: DetectorConfig) -> np.ndarray:
         """(cells, 7) thresholds per cell, positive magnitudes, SIDES order."""
-        base = np.array(
-            [detector.hi[0], detector.lo[0], detector.hi[1], detector.lo[1], detector.hi[2],
-             detector.lo[2], detector.combined], dtype=float,
-        )  # fmt: skip
-        return self.factors * base
+        return self.factors * side_thresholds(detector)
 
     def to_dict(self) -> dict:
         return {

@@ -373,7 +373,7 @@ def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[
     (in-sample against unseen 99th percentile 1.02 / 1.07 / 0.93 on Set A), and per-sample
     false alarms <= 0.0008 on 20 unseen minutes for five engines x three k-means draws
     (``bench/generalisation.py --engine all --model-seed 0``, 1, 2)."""
-    return [eq8_filter(free_run_residuals(model, u, y), filter_x)[warm:] for _, u, y in runs]
+    return own_residuals_with_descriptors(model, runs, filter_x, warm)[0]
 
 
 def own_residuals_with_descriptors(model: EngineModel, runs, filter_x: float, warm: int):
