@@ -312,6 +312,9 @@ class DtcManager:
         with self._lock:
             c = self._report(e, result, time_s, 0.0)
             self._persist()
+            # as `update` ends: a U0401 result once a second must not take the next sample
+            # off the quiet path (batch replay sent every tick's next sample through it)
+            self._quiet = self._compute_quiet()
             return [c] if c is not None else []
 
     def _report(self, e: DtcEntry, result: str, time_s: float, conf: float) -> DtcChange | None:

@@ -14,6 +14,7 @@ op = st.one_of(
     st.tuples(st.just("unisolated"), st.integers(1, 10)),
     st.tuples(st.just("warm"), st.integers(1, 10)),
     st.tuples(st.sampled_from(["cycle", "clear", "lost", "restored"])),
+    st.tuples(st.just("frames"), st.integers(0, 400)),  # a tick's U0401 test: rejected frames
 )
 
 
@@ -34,6 +35,7 @@ def test_quiet_fast_path_equals_full_path(ops):
     fast, full = DtcManager(), DtcManager()
     full._compute_quiet = lambda: False  # never quiet: every sample takes the full path
     k = 0
+    frames = [0, 0]  # the decoder's cumulative accepted, rejected
     for m in (fast, full):
         m.start_operation_cycle(0.0)
     for o in ops:
@@ -59,9 +61,31 @@ def test_quiet_fast_path_equals_full_path(ops):
                 m.start_operation_cycle(kk * 0.02)
             elif o[0] == "clear":
                 m.clear()
+            elif o[0] == "frames":
+                if m is fast:
+                    frames[0] += 1000
+                    frames[1] += o[1]
+                m.frame_stats(kk * 0.02, *frames)
             elif o[0] == "lost":
                 m.communication_lost(kk * 0.02)
             else:
                 m.communication_restored(kk * 0.02)
         k = kk
         assert fast.records() == full.records()
+
+
+def test_a_passed_frame_test_keeps_the_memory_quiet():
+    """Batch replay ticks once a second; a U0401 result that changes nothing must leave the next
+    sample on the quiet path (it sent each tick's next sample through the full one)."""
+    m = DtcManager()
+    m.start_operation_cycle(0.0)
+    for k in range(200):
+        m.update(_verdict(k))
+    assert m.quiet
+    for s in range(1, 4):
+        m.frame_stats(4.0 + s, 1000 * s, 0)  # U0401 passed
+        assert m.quiet
+    m.frame_stats(8.0, 4000, 3000)  # most frames rejected: U0401 fails, the faults stay quiet
+    assert m.quiet
+    m.communication_lost(9.0)  # U0100 failed: the next sample passes it again, so not quiet
+    assert not m.quiet
