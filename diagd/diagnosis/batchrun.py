@@ -234,7 +234,9 @@ def _one_start(d, st, cont, rows, m, t, us, ys, cnt, pred, e, co, warm, kern, eq
     if len(fr):
         er = eq8(ys[fr] - pr[fed], d.detector.filter_x, e0=e0)
         e[fr] = er
-        if d.classifier is not None:
+        if d.classifier is not None and kern is not None:
+            co[fr] = kern.classify(d.classifier, er, d.class_filter_x, co0)
+        elif d.classifier is not None:
             co[fr] = eq8(_predict(d.classifier, er), d.class_filter_x, e0=co0)
     if not fed.all():  # held through the rows after an input step in a gap
         seen = np.maximum.accumulate(np.where(fed, np.arange(n), -1))

@@ -1,5 +1,5 @@
-"""Compiled per-sample recursions: the free-running model and eq. 8 for batches (LLVM IR through
-llvmlite, ``llvmkernels``), the online step (numba, ``stepkernel``).
+"""Compiled per-sample recursions: the free-running model, eq. 8 and the classifier for batches
+(LLVM IR through llvmlite, ``llvmkernels``), the online step (numba, ``stepkernel``).
 
 The numpy code in ``model.py``, ``detect.py``, ``classify.py`` and ``pipeline.py`` is the
 reference; these kernels compute the same recursions in compiled loops (equal to within
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import sys
 import threading
@@ -135,6 +136,23 @@ def _batch_kernels() -> types.SimpleNamespace:
         return out.reshape(a.shape)
 
     ns.eq8 = eq8
+
+    def classify(clf, er, filter_x, co0):
+        """eq8(clf.predict_raw(er), filter_x, e0=co0) in one loop (``llvmclassify``)."""
+        M, Gt, bias = clf.compiled_arrays
+        direction = clf.inputs == "direction"
+        scale = clf.input_scale if direction and clf.input_scale is not None else (1.0,) * 3
+        out = np.empty((len(er), len(bias)))
+        ns.classify_loop(
+            np.ascontiguousarray(er, dtype=float), 1.0 / np.asarray(scale, dtype=float),
+            direction, np.ascontiguousarray(M.T), np.ascontiguousarray(Gt),
+            np.ascontiguousarray(bias, dtype=float), float(filter_x),
+            np.ascontiguousarray(co0, dtype=float), out,
+        )  # fmt: skip
+        return out
+
+    ns.classify_loop = llvm.classify_loop
+    ns.classify = classify
     return ns
 
 
@@ -149,6 +167,12 @@ def _smoke(ns: types.SimpleNamespace) -> None:
                      np.zeros(1, np.int64), np.zeros(4), 1, True, -1.0, 2.0, res, 1)  # fmt: skip
     if not np.array_equal(res[1:], [[1.0] * 3, [2.0] * 3]):  # y += exp(0), clipped at 2
         raise RuntimeError(f"free-running kernel gives {res[1:].tolist()}")
+    co = np.empty((2, 1))  # one Gaussian at 0 of width 1, weight 2, bias 1; X = 0.5
+    mt = np.array([[-1.0], [0.0], [0.0], [0.0], [0.0], [0.0], [0.0]])
+    ns.classify_loop(np.array([[0.0, 0, 0], [1.0, 0, 0]]), np.ones(3), False, mt,
+                     np.array([[2.0]]), np.ones(1), 0.5, np.zeros(1), co)  # fmt: skip
+    if not np.allclose(co[:, 0], [1.5, 0.75 + (1.0 + 2.0 / math.e) / 2]):
+        raise RuntimeError(f"classifier kernel gives {co[:, 0]}")
     x = np.array([-0.000123456789, 2.5, np.nan])
     cols = [(np.array([7, -12, 0]), "d"), (x, ".6g"), (x, ".4f"),
             (np.array(["none", "air_leak", "none"], dtype=object), "s")]  # fmt: skip

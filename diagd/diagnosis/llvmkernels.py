@@ -1,12 +1,13 @@
 """The batch kernels as LLVM IR compiled by llvmlite: the free-running model's loop and eq. 8
-(and the trace's CSV text, ``llvmtext``).
+(and the classifier with its filter, ``llvmclassify``; the trace's CSV text, ``llvmtext``).
 
-Why not numba for these two: importing numba and loading its cached code takes 0.4-0.5 s a run,
+Why not numba for these: importing numba and loading its cached code takes 0.4-0.5 s a run,
 more than the kernels save on a replay of a few minutes' log. llvmlite (the code generator numba
 is built on, installed from wheels with it) imports in about 0.05 s, and this module's cached
 object code loads in a few milliseconds. The IR is written out here for the two loops; the numpy
 loops (``model.FreeRunner._loop``, ``detect._eq8_loop``) stay the reference, tested equal within
-1e-12 (eq. 8 bit for bit) in tests/diagnosis/test_kernels.py. The online step stays on numba
+1e-12 (eq. 8 bit for bit) in tests/diagnosis/test_kernels.py. The Gaussians' exponentials are
+``llvmmath.emit_exp`` (vectorised, within 1 ulp of numpy's ``exp``), not the C library's. The online step stays on numba
 (``stepkernel``): the live daemon loads it once and keeps it.
 
 The object code is cached under a key of this file's source, llvmlite's and LLVM's versions, the
@@ -31,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from diagd.diagnosis import cachedirs, llvmtext
+from diagd.diagnosis import cachedirs, llvmclassify, llvmtext
+from diagd.diagnosis.llvmmath import at, emit_exp, loop
 
 MAGIC = b"diagd-llvm-kernels-1\n"
 ENV_CACHE = "DIAGD_KERNEL_CACHE_DIR"
@@ -40,6 +42,8 @@ _P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 # k0, zy, q, ex): every array C-contiguous, float64 but gy (int64).
 _EQ8_ARGS = (_P, _I, _I, _D, _P, _P)
 _FREE_RUN_ARGS = (_P, _I, _I, _P, _P, _I, _P, _P, _I, _I, _D, _D, _P, _I, _P, _P, _P)
+# classify(er, n, inv, direction, MT, k, Gt, c, bias, fx, co0, out, a) (llvmclassify)
+_CLASSIFY_ARGS = (_P, _I, _P, _I, _P, _I, _P, _I, _P, _D, _P, _P, _P)
 # table_text(n, ncol, kinds, decs, cols, strs, offs, out, slow, slow_cap, n_slow) -> length
 _TEXT_ARGS = (_I, _I, _P, _P, _P, _P, _P, _P, _P, _I, _P)
 
@@ -51,29 +55,8 @@ def build_module() -> Any:
 
     dbl, i64 = ir.DoubleType(), ir.IntType(64)
     pd, pi = dbl.as_pointer(), i64.as_pointer()
-    zero, one, three = ir.Constant(i64, 0), ir.Constant(i64, 1), ir.Constant(i64, 3)
+    zero, three = ir.Constant(i64, 0), ir.Constant(i64, 3)
     mod = ir.Module("diagd_kernels")
-    exp = mod.declare_intrinsic("llvm.exp", [dbl])
-
-    def loop(b, start, stop, body, name):
-        """for i in range(start, stop): body(b, i), with an i64 counter."""
-        pre = b.block
-        cond = b.append_basic_block(name + ".cond")
-        inner = b.append_basic_block(name + ".body")
-        done = b.append_basic_block(name + ".end")
-        b.branch(cond)
-        b.position_at_end(cond)
-        i = b.phi(i64, name + ".i")
-        i.add_incoming(start, pre)
-        b.cbranch(b.icmp_signed("<", i, stop), inner, done)
-        b.position_at_end(inner)
-        body(b, i)
-        i.add_incoming(b.add(i, one), b.block)
-        b.branch(cond)
-        b.position_at_end(done)
-
-    def at(b, ptr, idx):
-        return b.load(b.gep(ptr, [idx]))
 
     # eq. 8 down each column of a (n, c) from e0: e = (1 - X) r + X e, as detect._eq8_loop
     f = ir.Function(mod, ir.FunctionType(ir.VoidType(), [pd, i64, i64, dbl, pd, pd]), "eq8")
@@ -104,7 +87,8 @@ def build_module() -> Any:
                                                          pd]), "free_run")  # fmt: skip
     Qu, n, nq, MyT, Gt, ny, gy, src, krbf, incr, lo, hi, out, k0, zy, q, ex = f.args
     b = ir.IRBuilder(f.append_basic_block("entry"))
-    acc = b.alloca(dbl)
+    accs = b.alloca(dbl, size=3)
+    acc = [b.gep(accs, [ir.Constant(i64, ch)]) for ch in range(3)]
     d0 = ir.Constant(dbl, 0.0)
 
     def add_to(b, p, v):
@@ -129,17 +113,24 @@ def build_module() -> Any:
         loop(b, zero, ny, fed_back(ny, False), "lin")
         row_q = b.mul(k, nq)
         loop(b, zero, nq, lambda b, r: add_to(b, b.gep(q, [r]), at(b, Qu, b.add(row_q, r))), "qu")
-        loop(b, zero, krbf, lambda b, i: b.store(b.call(exp, [at(b, q, i)]), b.gep(ex, [i])),
+        loop(b, zero, krbf, lambda b, i: b.store(emit_exp(mod, b, at(b, q, i)), b.gep(ex, [i])),
              "exp")  # fmt: skip
         row_o = b.mul(k, three)
+        # the three channels' sums side by side, each Gaussian by Gaussian as a dot product
+        # sums (three chains at once instead of one after the other)
+        for ch in range(3):
+            b.store(d0, acc[ch])
+
+        def gauss(b, i):
+            ei = at(b, ex, i)
+            for ch in range(3):
+                g = at(b, Gt, b.add(b.mul(ir.Constant(i64, ch), krbf), i))
+                add_to(b, acc[ch], b.fmul(g, ei))
+
+        loop(b, zero, krbf, gauss, "dot")
 
         def channel(b, ch):
-            b.store(d0, acc)
-            row_g = b.mul(ch, krbf)
-            loop(b, zero, krbf,
-                 lambda b, i: add_to(b, acc, b.fmul(at(b, Gt, b.add(row_g, i)), at(b, ex, i))),
-                 "dot")  # fmt: skip
-            y = b.fadd(b.load(acc), at(b, q, b.add(krbf, ch)))
+            y = b.fadd(b.load(b.gep(accs, [ch])), at(b, q, b.add(krbf, ch)))
             y = b.select(b.icmp_signed("!=", incr, zero), b.fadd(y, at(b, src, ch)), y)
             # min(max(y, lo), hi) as Python (and numba) evaluate it: a NaN stays NaN
             y = b.select(b.fcmp_ordered(">", lo, y), lo, y)
@@ -154,6 +145,7 @@ def build_module() -> Any:
     loop(b, k0, n, sample, "k")
     b.ret_void()
 
+    llvmclassify.add_classify_function(mod)  # the classifier and its filter
     llvmtext.add_text_function(mod)  # the trace's CSV text
     return mod
 
@@ -362,6 +354,7 @@ class LlvmKernels:
         self._eq8 = self._function("eq8", _EQ8_ARGS)
         self._free_run = self._function("free_run", _FREE_RUN_ARGS)
         self._table_text = self._function("table_text", _TEXT_ARGS, ctypes.c_int64)
+        self._classify = self._function("classify", _CLASSIFY_ARGS)
 
     def _load(self, folder: Path) -> None:
         """Through llvmlite.binding: the cached code, or compiled (and cached) first."""
@@ -440,4 +433,23 @@ class LlvmKernels:
             Qu.ctypes.data, n, nq, MyT.ctypes.data, Gt.ctypes.data, ny, gy.ctypes.data,
             src.ctypes.data, k_rbf, int(bool(incr)), float(lo), float(hi), out.ctypes.data,
             int(k0), zy.ctypes.data, q.ctypes.data, ex.ctypes.data,
+        )  # fmt: skip
+
+    def classify_loop(self, er, inv, direction, MT, Gt, bias, fx, co0, out) -> None:
+        """The classifier's outputs for the filtered residuals ``er`` (n, 3), filtered by eq. 8
+        from ``co0`` (c,), into ``out`` (n, c) (see ``llvmclassify``)."""
+        n = len(er)
+        c, k = Gt.shape
+        _f64("er", er, (n, 3))
+        _f64("inv", inv, (3,))
+        _f64("MT", MT, (llvmclassify.N_TERMS, k))
+        _f64("Gt", Gt, (c, k))
+        _f64("bias", bias, (c,))
+        _f64("co0", co0, (c,))
+        _f64("out", out, (n, c))
+        a = np.empty(k)
+        self._classify(
+            er.ctypes.data, n, inv.ctypes.data, int(bool(direction)), MT.ctypes.data, k,
+            Gt.ctypes.data, c, bias.ctypes.data, float(fx), co0.ctypes.data, out.ctypes.data,
+            a.ctypes.data,
         )  # fmt: skip

@@ -158,6 +158,85 @@ def test_eq8_kernel_is_bit_identical_to_the_loop(kern):
     assert kern.eq8(x[:, 0], 0.9).shape == (5000,)
 
 
+@pytest.fixture(scope="module")
+def ir_exp():
+    """llvmmath.emit_exp alone, compiled for this CPU: exp over an array."""
+    import ctypes
+
+    import llvmlite.binding as ll
+    from llvmlite import ir
+
+    from diagd.diagnosis.llvmmath import at, emit_exp, loop
+
+    dbl, i64 = ir.DoubleType(), ir.IntType(64)
+    mod = ir.Module("exp_test")
+    f = ir.Function(mod, ir.FunctionType(ir.VoidType(), [dbl.as_pointer(), i64,
+                                                         dbl.as_pointer()]), "vexp")  # fmt: skip
+    x, n, out = f.args
+    b = ir.IRBuilder(f.append_basic_block("entry"))
+    loop(b, ir.Constant(i64, 0), n,
+         lambda b, i: b.store(emit_exp(mod, b, at(b, x, i)), b.gep(out, [i])), "x")  # fmt: skip
+    b.ret_void()
+    ll.initialize_native_target()
+    ll.initialize_native_asmprinter()
+    tm = ll.Target.from_triple(ll.get_process_triple()).create_target_machine(
+        cpu=ll.get_host_cpu_name(), features=ll.get_host_cpu_features().flatten(), opt=3
+    )
+    m = ll.parse_assembly(str(mod))
+    engine = ll.create_mcjit_compiler(m, tm)
+    engine.finalize_object()
+    fn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p)(
+        engine.get_function_address("vexp")
+    )
+
+    def vexp(v):
+        v = np.ascontiguousarray(v, dtype=float)
+        o = np.empty_like(v)
+        fn(v.ctypes.data, len(v), o.ctypes.data)
+        return o
+
+    vexp.engine = engine  # kept alive with the function
+    return vexp
+
+
+def test_the_kernels_exponential_is_within_an_ulp_of_numpys(kern, ir_exp):
+    """llvmmath.emit_exp against numpy's exp: over the whole range, subnormal results, the
+    overflow and underflow edges, infinities, NaN and signed zeros."""
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.uniform(-50, 0, 200_000), rng.uniform(-745, 709.7, 200_000),
+                        rng.uniform(-1, 1, 100_000), np.arange(-1100, 1100) * np.log(2) / 2])  # fmt: skip
+    with np.errstate(over="ignore"):
+        ref = np.exp(x)
+    got = ir_exp(x)
+    normal = np.isfinite(ref) & (ref >= 2.0**-1022)
+    ulp = np.abs(got[normal] - ref[normal]) / np.spacing(ref[normal])
+    assert ulp.max() <= 1.0
+    assert np.mean(ulp == 0) > 0.9
+    sub = ~normal & np.isfinite(ref)  # subnormal results: within one subnormal step
+    assert np.abs(got[sub] - ref[sub]).max() <= 2.0**-1074 * 2
+    edges = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 709.78, 709.79, 710, 1e300,
+                      -745.13, -745.2, -1e300, 1e-300, -1e-300])  # fmt: skip
+    with np.errstate(over="ignore"):
+        np.testing.assert_array_equal(ir_exp(edges), np.exp(edges))
+
+
+@pytest.mark.parametrize("preset", ["default", "paper"])
+def test_classifier_kernel_equals_numpy(kern, presets, preset):
+    """The classifier and its filter in one loop against predict_raw and eq. 8 (the default
+    classifier takes the residuals' direction, the paper's the residuals), from a state."""
+    d = presets[preset]
+    clf = d.classifier
+    rng = np.random.default_rng(12)
+    er = rng.normal(0, 0.05, (5000, 3))
+    er[100] = 0.0  # a zero residual: the direction's norm floor
+    er[200] = [1e-300, 0.0, 0.0]
+    co0 = rng.uniform(0, 1, len(FAULTS))
+    ref = kern.eq8(clf.predict_raw(er), d.class_filter_x, e0=co0)
+    np.testing.assert_allclose(kern.classify(clf, er, d.class_filter_x, co0), ref, rtol=0,
+                               atol=TOL)  # fmt: skip
+    assert kern.classify(clf, er[:0], d.class_filter_x, co0).shape == (0, len(FAULTS))
+
+
 @pytest.mark.parametrize("preset", ["default", "paper"])
 def test_free_run_kernel_equals_numpy(kern, presets, preset):
     m = presets[preset].model
