@@ -30,7 +30,7 @@ from diagd.diagnosis.ambient import (
 from diagd.diagnosis.classify import isolate
 from diagd.diagnosis.detect import alarms, combined_residual, eq8_filter
 from diagd.diagnosis.gaps import _counter_array, batch_gaps, missing_before
-from diagd.schema import FAULTS, NO_FAULT
+from diagd.schema import FAULTS
 
 
 @dataclass
@@ -150,7 +150,7 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     if d.classifier is not None:
         fault, conf = isolate(co, detected, d.classifier.threshold)
     else:
-        fault, conf = np.full(n, NO_FAULT, dtype=object), np.zeros(n)
+        fault, conf = isolate(co, np.zeros(n, dtype=bool), 0.0)  # every sample "none"
     fields = {
         "sample": np.arange(n),
         "time_s": t,

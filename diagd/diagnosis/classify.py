@@ -236,9 +236,14 @@ def isolate(outputs: np.ndarray, detected: np.ndarray, threshold: float):
     reaches the threshold, else it is detected but unisolated ("none", confidence 0).
     """
     outputs = np.atleast_2d(outputs)
-    best = outputs.argmax(1)
-    conf = outputs[np.arange(len(outputs)), best]
-    ok = np.asarray(detected) & (conf >= threshold)
-    names = np.array(FAULTS, dtype=object)[best]
-    fault = np.where(ok, names, NO_FAULT).astype(object)
-    return fault, np.where(ok, conf, 0.0)
+    detected = np.broadcast_to(np.asarray(detected, dtype=bool), (len(outputs),))
+    fault = np.empty(len(outputs), dtype=object)
+    fault.fill(NO_FAULT)  # np.full casts a str through a unicode array first: 25x slower
+    confidence = np.zeros(len(outputs))
+    rows = np.flatnonzero(detected)  # the others are "none" (most of a healthy log)
+    best = outputs[rows].argmax(1)
+    conf = outputs[rows, best]
+    ok = conf >= threshold
+    fault[rows[ok]] = np.array(FAULTS, dtype=object)[best[ok]]
+    confidence[rows[ok]] = conf[ok]
+    return fault, confidence

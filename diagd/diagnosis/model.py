@@ -33,6 +33,7 @@ INPUTS: tuple[str, ...] = ("throttle", "fuel")
 # Predictions are clipped to this band (scaled units) so a free-running model far outside its
 # training range saturates instead of overflowing; the residual is then simply large.
 CLIP_SCALED = (-1.0, 2.0)
+QU_BLOCK = 4096  # rows of the inputs' share of q made at a time for the compiled loop
 
 
 @dataclass(frozen=True)
@@ -442,7 +443,7 @@ class FreeRunner:
             k0 = 1
             steps = us
             assert ys0 is not None
-            Qu, My, gy, src = self._prepare(steps, ys0)
+            Wu, MuT, My, gy, src = self._prepare(steps, ys0)
             full = out
             full[0] = ys0
         else:
@@ -453,16 +454,21 @@ class FreeRunner:
                     for r in range(lu)]  # fmt: skip
             k0 = lu
             steps = np.vstack((np.array(hist, dtype=float).reshape(lu, len(INPUTS)), us))
-            Qu, My, gy, src = self._prepare(steps, state[2:5])
+            Wu, MuT, My, gy, src = self._prepare(steps, state[2:5])
             src[n_c:] = [state[5 + i] for i, t in enumerate(terms) if t[0] == "y"]
             full = np.empty((len(steps), n_c))
         if compiled is not None:
+            # Qu a block at a time: 4,096 rows stay in the cache (all of it: 31 MB for 100,000
+            # samples, written once and read once); the loop goes on from src
             MyT = np.ascontiguousarray(My.T)
-            compiled.free_run_loop(
-                Qu, MyT, self._Gt, gy, src, self._K, self._incr, self._lo, self._hi, full, k0
-            )
+            for a in range(0, len(steps), QU_BLOCK):
+                b = min(a + QU_BLOCK, len(steps))
+                compiled.free_run_loop(
+                    np.ascontiguousarray(Wu[a:b] @ MuT), MyT, self._Gt, gy, src, self._K,
+                    self._incr, self._lo, self._hi, full[a:b], max(k0 - a, 0),
+                )  # fmt: skip
         else:
-            self._loop(Qu, My, gy, src, full, k0)
+            self._loop(np.ascontiguousarray(Wu @ MuT), My, gy, src, full, k0)
         if state is not None:
             out[:] = full[k0:]
         self.end_state = self._end_state(steps, src)
@@ -488,7 +494,8 @@ class FreeRunner:
         return st
 
     def _prepare(self, us: np.ndarray, ys0: np.ndarray):
-        """The loop's inputs: Qu (N, rows of M), the inputs' share of q for every sample; My,
+        """The loop's inputs: Wu (N, terms) and MuT, whose product Qu (N, rows of M) is the
+        inputs' share of q for every sample (made by the caller, a block at a time); My,
         the columns of M of the fed-back terms; gy, their gather from src; src, the state
         [y(k-1) (3), zy(k-1)] at the start."""
         n = len(us)
@@ -509,7 +516,7 @@ class FreeRunner:
         M = self._M
         cols_u = np.array(u_idx + [d + i for i in u_idx] + [2 * d])
         cols_y = np.array(y_idx + [d + i for i in y_idx])
-        Qu = np.hstack((Zu * Zu, Zu, np.ones((n, 1)))) @ M[:, cols_u].T
+        Wu = np.hstack((Zu * Zu, Zu, np.ones((n, 1))))
         My = np.ascontiguousarray(M[:, cols_y])
         # y terms of z(k) gathered from [y(k-1) (3), zy(k-1)].
         pos = {t: c for c, t in enumerate(terms[i] for i in y_idx)}
@@ -523,7 +530,7 @@ class FreeRunner:
         src = np.empty(n_c + len(y_idx))
         src[:n_c] = ys0
         src[n_c:] = [ys0[j] for _, j, _ in (terms[i] for i in y_idx)]
-        return np.ascontiguousarray(Qu), My, gy, src
+        return Wu, M[:, cols_u].T, My, gy, src
 
     def _loop(self, Qu, My, gy, src, out, k0: int = 1) -> None:
         """The numpy reference loop of ``run_scaled``: out[k0:] (rows before it: history)."""
