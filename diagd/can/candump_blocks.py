@@ -49,14 +49,9 @@ BLOCK_BYTES = 1 << 20
 MAX_BLOCK_LINES = 1 << 15  # a block of real frames (~47 bytes a line) has ~22k lines
 
 
-def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Parse same-length lines laid out exactly like ``template`` (a ``FAST_RE`` match).
-
-    ``rows`` is a (k, L) uint8 array of the lines. Returns which rows follow the template
-    byte for byte (same punctuation, channel and timestamp decimal point; digits where it has
-    digits, hex where it has hex) and their fields. The rest go the per-line way, so this is
-    only ever a faster route to what ``FAST_RE`` would accept.
-    """
+def _layout(template: re.Match) -> dict:
+    """The columns of lines laid out like ``template`` (a ``FAST_RE`` match): which hold the
+    timestamp's digits, the ID, the data and the R/T suffix; every other byte is fixed."""
     line = template.string.encode("ascii")
     L = len(line)
     t0, t1 = template.span(1)
@@ -64,13 +59,57 @@ def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict
     i0, i1 = template.span(3 if std else 4)
     d0, d1 = template.span(5)
     rt = template.start(6) if template.group(6) is not None else -1
-    variable = np.zeros(L, dtype=bool)
     ts_cols = np.array([c for c in range(t0, t1) if line[c] != 0x2E], dtype=np.int64)
-    variable[ts_cols] = True
-    variable[i0:i1] = True
-    variable[d0:d1] = True
+    kinds = np.zeros(L, dtype=np.uint8)  # 0: a fixed byte
+    kinds[ts_cols] = 1
+    kinds[i0:i1] = 2
+    kinds[d0:d1] = 3
     if rt >= 0:
-        variable[rt] = True
+        kinds[rt] = 4
+    decimals = (t1 - 1 - line.index(b".", t0, t1)) if b"." in line[t0:t1] else 0
+    return {"line": line, "L": L, "std": std, "i0": i0, "i1": i1, "d0": d0, "d1": d1, "rt": rt,
+            "ts_cols": ts_cols, "kinds": kinds, "decimals": decimals}  # fmt: skip
+
+
+def _fields(ok: np.ndarray, lay: dict, ts_scaled, ids, data, rx) -> dict[str, np.ndarray]:
+    """The accepted rows' fields (``ok`` is their mask), as both routes give them."""
+    k = int(np.count_nonzero(ok))
+    return {
+        "rx": rx if lay["rt"] >= 0 else np.ones(k, dtype=bool),
+        "ts": ts_scaled.astype(np.float64) / 10.0 ** lay["decimals"],
+        "ids": ids,
+        "flags": np.full(k, 0 if lay["std"] else FLAG_EXTENDED, dtype=np.int64),
+        "lengths": np.full(k, (lay["d1"] - lay["d0"]) // 2, dtype=np.int64),
+        "data": data,
+    }
+
+
+def _parse_fixed_compiled(kern, a: np.ndarray, starts: np.ndarray, template: re.Match):
+    """:func:`_parse_fixed` of the rows of ``a`` at ``starts`` by the compiled loop
+    (``diagd.diagnosis.llvmcandump``): the same rows accepted, the same fields."""
+    lay = _layout(template)
+    ok, scaled, ids, data, rx = kern.candump_fixed(
+        a, np.ascontiguousarray(starts, dtype=np.int64), np.frombuffer(lay["line"], np.uint8),
+        np.flatnonzero(lay["kinds"] == 0).astype(np.int64), lay["ts_cols"],
+        (lay["i0"], lay["i1"], lay["d0"], lay["d1"]), lay["rt"], _HEX_VALUE,
+        0x37 if lay["std"] else 0x31,
+    )  # fmt: skip
+    return ok, _fields(ok, lay, scaled[ok], ids[ok], data[ok], rx[ok])
+
+
+def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Parse same-length lines laid out exactly like ``template`` (a ``FAST_RE`` match).
+
+    ``rows`` is a (k, L) uint8 array of the lines. Returns which rows follow the template
+    byte for byte (same punctuation, channel and timestamp decimal point; digits where it has
+    digits, hex where it has hex) and their fields. The rest go the per-line way, so this is
+    only ever a faster route to what ``FAST_RE`` would accept. The numpy reference of
+    :func:`_parse_fixed_compiled`.
+    """
+    lay = _layout(template)
+    line, std, rt, ts_cols = lay["line"], lay["std"], lay["rt"], lay["ts_cols"]
+    i0, i1, d0, d1 = lay["i0"], lay["i1"], lay["d0"], lay["d1"]
+    variable = lay["kinds"] != 0
     fixed = np.flatnonzero(~variable)
     ok = (rows[:, fixed] == np.frombuffer(line, np.uint8)[fixed]).all(axis=1)
     digits = rows[:, ts_cols] - np.uint8(0x30)  # bytes below '0' wrap above 9
@@ -90,21 +129,22 @@ def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict
     if rt >= 0:
         ok &= _IS_RT[rows[:, rt]]
     k = int(np.count_nonzero(ok))
-    decimals = (t1 - 1 - line.index(b".", t0, t1)) if b"." in line[t0:t1] else 0
-    ts = scaled[ok].astype(np.float64) / 10.0**decimals
     ids = id_hex[ok] @ (16 ** np.arange(i1 - i0 - 1, -1, -1, dtype=np.int64))
     data = np.zeros((k, 8), dtype=np.uint8)
     if nbytes:
         dv = data_hex[ok].reshape(k, nbytes, 2)
         data[:, :nbytes] = dv[:, :, 0] * 16 + dv[:, :, 1]
-    return ok, {
-        "rx": (rows[ok, rt] | 0x20) == 0x72 if rt >= 0 else np.ones(k, dtype=bool),  # r/R
-        "ts": ts,
-        "ids": ids,
-        "flags": np.full(k, 0 if std else FLAG_EXTENDED, dtype=np.int64),
-        "lengths": np.full(k, nbytes, dtype=np.int64),
-        "data": data,
-    }
+    rx = (rows[ok, rt] | 0x20) == 0x72 if rt >= 0 else None  # r/R
+    return ok, _fields(ok, lay, scaled[ok], ids, data, rx)
+
+
+def _compiled(lines: int):
+    """The compiled kernels for a group of ``lines`` lines: loaded already, or loaded now if
+    the group is long enough to pay for it (``kernels.for_batch``); None: the numpy route."""
+    from diagd.diagnosis import kernels
+
+    kern = kernels.for_batch(lines)
+    return kern if kern is not None and hasattr(kern, "candump_fixed") else None
 
 
 def _ts_digits_ok(template: re.Match) -> bool:
@@ -244,22 +284,29 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
     vectorized = 0
     fast = FAST_RE.fullmatch
     values, counts = np.unique(lens, return_counts=True)
+    kern = None
     for L in values[(counts >= _MIN_GROUP) & (values >= 10)].tolist():
         rows_idx = np.flatnonzero(lens == L)
-        # row gather through a sliding window: one L-byte copy per line, no index matrix
-        rows = np.lib.stride_tricks.sliding_window_view(a, L)[starts[rows_idx]]
+        kern = kern or _compiled(rows_idx.shape[0])
+        # numpy: the rows gathered through a sliding window (one L-byte copy per line, no index
+        # matrix); the compiled loop reads them in place
+        rows = None if kern else np.lib.stride_tricks.sliding_window_view(a, L)[starts[rows_idx]]
         for _ in range(_MAX_TEMPLATES):
             if rows_idx.shape[0] < _MIN_GROUP:
                 break
             template = None
             for j in range(min(8, rows_idx.shape[0])):
-                m = fast(rows[j].tobytes().decode("ascii", "replace"))
+                st = int(starts[rows_idx[j]])
+                m = fast(buf[st : st + L].decode("ascii", "replace"))
                 if m is not None and _ts_digits_ok(m):
                     template = m
                     break
             if template is None:
                 break
-            ok, f = _parse_fixed(rows, template)
+            if rows is None:
+                ok, f = _parse_fixed_compiled(kern, a, starts[rows_idx], template)
+            else:
+                ok, f = _parse_fixed(rows, template)
             hit = rows_idx[ok]
             vectorized += hit.shape[0]
             done[hit] = True
@@ -276,7 +323,8 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
             rest = ~ok
             rest[: j + 1] = False  # rows up to the template: failed FAST_RE, or the template
             # row itself, parsed or left to the per-line parser (so each round makes progress)
-            rows_idx, rows = rows_idx[rest], rows[rest]
+            rows_idx = rows_idx[rest]
+            rows = None if rows is None else rows[rest]
     keep = done.copy()
     skipped = 0
     bad_rows: list[int] = []

@@ -151,6 +151,7 @@ def _batch_kernels() -> types.SimpleNamespace:
         )  # fmt: skip
         return out
 
+    ns.candump_fixed = llvm.candump_fixed
     ns.classify_loop = llvm.classify_loop
     ns.classify = classify
     return ns

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from diagd.diagnosis import cachedirs, llvmclassify, llvmtext
+from diagd.diagnosis import cachedirs, llvmcandump, llvmclassify, llvmtext
 from diagd.diagnosis.llvmmath import at, emit_exp, loop
 
 MAGIC = b"diagd-llvm-kernels-1\n"
@@ -44,6 +44,9 @@ _EQ8_ARGS = (_P, _I, _I, _D, _P, _P)
 _FREE_RUN_ARGS = (_P, _I, _I, _P, _P, _I, _P, _P, _I, _I, _D, _D, _P, _I, _P, _P, _P)
 # classify(er, n, inv, direction, MT, k, Gt, c, bias, fx, co0, out, a) (llvmclassify)
 _CLASSIFY_ARGS = (_P, _I, _P, _I, _P, _I, _P, _I, _P, _D, _P, _P, _P)
+# candump_fixed(buf, starts, k, tmpl, fixed, nf, tsc, nt, i0, i1, d0, d1, rt, hexval, id_max,
+#               ok, scaled, ids, data, rx)
+_CANDUMP_ARGS = (_P, _P, _I, _P, _P, _I, _P, _I, _I, _I, _I, _I, _I, _P, _I, _P, _P, _P, _P, _P)
 # table_text(n, ncol, kinds, decs, cols, strs, offs, out, slow, slow_cap, n_slow) -> length
 _TEXT_ARGS = (_I, _I, _P, _P, _P, _P, _P, _P, _P, _I, _P)
 
@@ -146,6 +149,7 @@ def build_module() -> Any:
     b.ret_void()
 
     llvmclassify.add_classify_function(mod)  # the classifier and its filter
+    llvmcandump.add_candump_function(mod)  # candump lines of one layout
     llvmtext.add_text_function(mod)  # the trace's CSV text
     return mod
 
@@ -355,6 +359,7 @@ class LlvmKernels:
         self._free_run = self._function("free_run", _FREE_RUN_ARGS)
         self._table_text = self._function("table_text", _TEXT_ARGS, ctypes.c_int64)
         self._classify = self._function("classify", _CLASSIFY_ARGS)
+        self._candump = self._function("candump_fixed", _CANDUMP_ARGS)
 
     def _load(self, folder: Path) -> None:
         """Through llvmlite.binding: the cached code, or compiled (and cached) first."""
@@ -453,3 +458,33 @@ class LlvmKernels:
             Gt.ctypes.data, c, bias.ctypes.data, float(fx), co0.ctypes.data, out.ctypes.data,
             a.ctypes.data,
         )  # fmt: skip
+
+    def candump_fixed(self, buf, starts, tmpl, fixed, tsc, spans, rt, hexval, id_max):
+        """Rows at ``buf[starts]`` (uint8, int64) laid out as ``tmpl`` (uint8): ``fixed`` and
+        ``tsc`` (int64) its fixed and timestamp-digit columns, ``spans`` (i0, i1, d0, d1) the
+        ID's and the data's, ``rt`` the suffix's column (-1: none); see ``llvmcandump``.
+        Returns (ok bool, scaled int64, ids int64, data uint8 (k, 8), rx bool)."""
+        k, L = len(starts), len(tmpl)
+        for name, arr, dt in (("buf", buf, np.uint8), ("starts", starts, np.int64),
+                              ("tmpl", tmpl, np.uint8), ("fixed", fixed, np.int64),
+                              ("tsc", tsc, np.int64), ("hexval", hexval, np.int16)):  # fmt: skip
+            if not isinstance(arr, np.ndarray) or arr.dtype != dt or not arr.flags.c_contiguous:
+                raise TypeError(f"{name}: a C-contiguous {np.dtype(dt).name} array is needed")
+        i0, i1, d0, d1 = (int(v) for v in spans)
+        cols = np.concatenate((fixed, tsc, [i0, i1 - 1, rt], [d0, d1 - 1] if d1 > d0 else []))
+        if (len(hexval) != 256 or not 0 <= i0 < i1 <= L or not 0 <= d0 <= d1 <= L
+                or (d1 - d0) % 2 or d1 - d0 > 16 or len(tsc) > 18
+                or cols.min() < -1 or cols.max() >= L):  # fmt: skip
+            raise ValueError("candump_fixed: inconsistent layout")
+        if k and (starts.min() < 0 or starts.max() + L > len(buf)):
+            raise ValueError("candump_fixed: a row outside the buffer")
+        ok, rx = np.empty(k, np.uint8), np.empty(k, np.uint8)
+        scaled, ids = np.empty(k, np.int64), np.empty(k, np.int64)
+        data = np.zeros((k, 8), np.uint8)
+        self._candump(
+            buf.ctypes.data, starts.ctypes.data, k, tmpl.ctypes.data, fixed.ctypes.data,
+            len(fixed), tsc.ctypes.data, len(tsc), i0, i1, d0, d1, int(rt), hexval.ctypes.data,
+            int(id_max), ok.ctypes.data, scaled.ctypes.data, ids.ctypes.data, data.ctypes.data,
+            rx.ctypes.data,
+        )  # fmt: skip
+        return ok.view(bool), scaled, ids, data, rx.view(bool)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import io
 import random
 import sys
+import types
 
 import can
 import numpy as np
@@ -13,6 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from diagd.can import candump_blocks
 from diagd.can.arrays import SampleArrays
 from diagd.can.bulk import iter_sample_arrays, read_frames, read_samples
 from diagd.can.candump import parse_candump_line
@@ -408,6 +411,35 @@ def test_chunked_equals_whole(tmp_path):
 
 
 # ----------------------------------------------------------------------------- vectorized route
+ROUTES = ["numpy", "compiled"]  # candump_blocks' fixed-layout route: numpy or llvmcandump
+
+
+@contextlib.contextmanager
+def fixed_layout_route(route: str):
+    """Parse with the numpy route or the compiled one, whatever the block's size; yields a
+    list that counts the compiled calls (so a test sees the route it asked for was taken)."""
+    calls: list[int] = []
+    if route == "numpy":
+        kern = None
+    else:
+        from diagd.diagnosis import kernels
+
+        kern = kernels.load()
+        if kern is None:
+            pytest.skip(f"compiled kernels unavailable: {kernels.failure()}")
+        real = kern.candump_fixed
+
+        def counted(*args):
+            calls.append(len(args[1]))
+            return real(*args)
+
+        kern = types.SimpleNamespace(candump_fixed=counted)
+    saved = candump_blocks._compiled
+    candump_blocks._compiled = lambda lines: kern
+    try:
+        yield calls
+    finally:
+        candump_blocks._compiled = saved
 
 
 def _random_lines(rng: random.Random, n: int) -> list[str]:
@@ -442,16 +474,19 @@ def _random_lines(rng: random.Random, n: int) -> list[str]:
     return lines
 
 
+@pytest.mark.parametrize("route", ROUTES)
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_vectorized_route_equals_line_by_line(tmp_path, seed):
+def test_vectorized_route_equals_line_by_line(tmp_path, seed, route):
     rng = random.Random(seed)
     path = tmp_path / "many.log"
     path.write_text("\n".join(_random_lines(rng, 3000)) + "\n", newline="")
     bad_lines: list[BadLine] = []
     msgs = list(iter_log_frames(path, on_bad=bad_lines.append))
     bad_arrays: list[BadLine] = []
-    frames, stats = read_frames(path, on_bad=bad_arrays.append)
+    with fixed_layout_route(route) as compiled_calls:
+        frames, stats = read_frames(path, on_bad=bad_arrays.append)
     assert stats.vectorized > 1500  # most lines took the fast route
+    assert bool(compiled_calls) == (route == "compiled")
     assert bad_arrays == bad_lines and len(bad_lines) > 20
     assert len(frames) == len(msgs)
     assert frames.frame_id.tolist() == [m.arbitration_id for m in msgs]
@@ -478,8 +513,9 @@ def test_vectorized_route_equals_line_by_line(tmp_path, seed):
         ]
     ),
 )
+@pytest.mark.parametrize("route", ROUTES)
 def test_vectorized_route_accepts_exactly_what_the_line_parser_accepts(
-    pos, char, copies, which, base
+    pos, char, copies, which, base, route
 ):
     lines = [base] * copies
     k = which % copies
@@ -487,7 +523,8 @@ def test_vectorized_route_accepts_exactly_what_the_line_parser_accepts(
     lines[k] = base[:p] + char + base[p + 1 :]
     text = "\n".join(lines) + "\n"
     bad_a: list[BadLine] = []
-    frames, stats = read_frames(io.StringIO(text), on_bad=bad_a.append)
+    with fixed_layout_route(route):
+        frames, stats = read_frames(io.StringIO(text), on_bad=bad_a.append)
     bad_b: list[BadLine] = []
     msgs = list(iter_log_frames(io.StringIO(text), on_bad=bad_b.append))
     assert stats.vectorized >= copies - 1
