@@ -310,11 +310,16 @@ class DtcManager:
         if e is None:
             return []
         with self._lock:
+            was_quiet = self._quiet
             c = self._report(e, result, time_s, 0.0)
             self._persist()
             # as `update` ends: a U0401 result once a second must not take the next sample
-            # off the quiet path (batch replay sent every tick's next sample through it)
-            self._quiet = self._compute_quiet()
+            # off the quiet path (batch replay sent every tick's next sample through it).
+            # U0401's own state is not part of quiet: then only an unsaved change matters.
+            if e is self._frames:
+                self._quiet = was_quiet and not (self._dirty or self._state_dirty)
+            else:
+                self._quiet = self._compute_quiet()
             return [c] if c is not None else []
 
     def _report(self, e: DtcEntry, result: str, time_s: float, conf: float) -> DtcChange | None:
