@@ -32,8 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from diagd.diagnosis import cachedirs, llvmcandump, llvmclassify, llvmtext
+from diagd.diagnosis import cachedirs, llvmcandump, llvmclassify, llvmmath, llvmtext
 from diagd.diagnosis.llvmmath import at, emit_exp, loop
+
+# the modules whose IR is in the object code besides this one's (the cache key reads them all)
+KERNEL_SOURCES = (llvmmath, llvmclassify, llvmcandump, llvmtext)
 
 MAGIC = b"diagd-llvm-kernels-1\n"
 ENV_CACHE = "DIAGD_KERNEL_CACHE_DIR"
@@ -167,10 +170,12 @@ def cache_dir(package_dir: Path | None = None) -> Path:
 
 
 def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:
-    """What the object code depends on: this file and ``llvmtext``, llvmlite, LLVM (``ll``:
-    llvmlite.binding, or anything with its ``llvm_version_info``) and the target."""
+    """What the object code depends on: this file and the modules that write the rest of its
+    IR (``KERNEL_SOURCES``), llvmlite, LLVM (``ll``: llvmlite.binding, or anything with its
+    ``llvm_version_info``) and the target."""
     h = hashlib.sha256(Path(__file__).read_bytes())
-    h.update(Path(llvmtext.__file__).read_bytes())
+    for mod in KERNEL_SOURCES:
+        h.update(Path(mod.__file__).read_bytes())
     for part in (_llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
         h.update(repr(part).encode() + b"\0")
     return h.hexdigest()[:20]
@@ -471,10 +476,10 @@ class LlvmKernels:
             if not isinstance(arr, np.ndarray) or arr.dtype != dt or not arr.flags.c_contiguous:
                 raise TypeError(f"{name}: a C-contiguous {np.dtype(dt).name} array is needed")
         i0, i1, d0, d1 = (int(v) for v in spans)
-        cols = np.concatenate((fixed, tsc, [i0, i1 - 1, rt], [d0, d1 - 1] if d1 > d0 else []))
+        cols = np.concatenate((fixed, tsc, [i0, i1 - 1], [d0, d1 - 1] if d1 > d0 else []))
         if (len(hexval) != 256 or not 0 <= i0 < i1 <= L or not 0 <= d0 <= d1 <= L
-                or (d1 - d0) % 2 or d1 - d0 > 16 or len(tsc) > 18
-                or cols.min() < -1 or cols.max() >= L):  # fmt: skip
+                or (d1 - d0) % 2 or d1 - d0 > 16 or len(tsc) > 18 or not -1 <= rt < L
+                or cols.min() < 0 or cols.max() >= L):  # fmt: skip
             raise ValueError("candump_fixed: inconsistent layout")
         if k and (starts.min() < 0 or starts.max() + L > len(buf)):
             raise ValueError("candump_fixed: a row outside the buffer")

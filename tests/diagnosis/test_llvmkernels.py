@@ -4,6 +4,8 @@ numpy reference are tests/diagnosis/test_kernels.py's."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -111,6 +113,54 @@ def test_arrays_that_would_read_out_of_bounds_are_refused(cached):
     ]:
         with pytest.raises(err):
             k.free_run_loop(**dict(args, **{key: bad}))
+
+
+def test_the_key_follows_every_module_that_writes_ir(cached, tmp_path, monkeypatch):
+    """Each llvm*.py beside llvmkernels writes part of the object code: a change to any of them
+    must give another cache file, not load the old code."""
+    import llvmlite.binding as ll
+
+    folder = Path(llvmkernels.__file__).parent
+    writers = {p.stem for p in folder.glob("llvm*.py")} - {"llvmkernels"}
+    assert {m.__name__.rsplit(".", 1)[1] for m in llvmkernels.KERNEL_SOURCES} == writers
+    before = llvmkernels.cache_key(ll, "x86_64-unknown-linux-gnu", "znver2", "+avx2")
+    for mod in llvmkernels.KERNEL_SOURCES:
+        copy = tmp_path / Path(mod.__file__).name
+        copy.write_bytes(Path(mod.__file__).read_bytes() + b"# changed\n")
+        with monkeypatch.context() as m:
+            m.setattr(mod, "__file__", str(copy))
+            assert (
+                llvmkernels.cache_key(ll, "x86_64-unknown-linux-gnu", "znver2", "+avx2") != before
+            )
+
+
+def test_the_classifier_and_candump_kernels_refuse_inconsistent_arrays(cached):
+    _, k = cached
+    cls = dict(er=np.zeros((4, 3)), inv=np.ones(3), direction=True, MT=np.zeros((7, 2)),
+               Gt=np.zeros((5, 2)), bias=np.zeros(5), fx=0.9, co0=np.zeros(5),
+               out=np.zeros((4, 5)))  # fmt: skip
+    k.classify_loop(**cls)  # consistent: runs
+    for key, bad, err in [("er", np.zeros((4, 2)), ValueError), ("MT", np.zeros((6, 2)), ValueError),
+                          ("Gt", np.zeros((5, 3)), ValueError), ("out", np.zeros((3, 5)), ValueError),
+                          ("co0", np.zeros(4), ValueError),
+                          ("er", np.zeros((4, 3), np.float32), TypeError)]:  # fmt: skip
+        with pytest.raises(err):
+            k.classify_loop(**dict(cls, **{key: bad}))
+    line = np.frombuffer(b"(1.5) c 123#ab", np.uint8).copy()
+    buf = np.tile(line, 3)
+    cd = dict(buf=buf, starts=np.array([0, 14, 28]), tmpl=line,
+              fixed=np.array([0, 2, 4, 5, 6, 7, 11]), tsc=np.array([1, 3]),
+              spans=(8, 11, 12, 14), rt=-1, hexval=np.full(256, -1, np.int16), id_max=0x37)  # fmt: skip
+    ok, *_ = k.candump_fixed(**cd)  # consistent: runs (no hex digit: every row refused)
+    assert not ok.any()
+    for key, bad in [("starts", np.array([0, 14, 29])), ("starts", np.array([-1])),
+                     ("spans", (8, 11, 12, 15)), ("spans", (8, 11, 12, 13)), ("rt", 14),
+                     ("fixed", np.array([0, 20])), ("fixed", np.array([-1])), ("rt", -2),
+                     ("hexval", np.full(255, -1, np.int16))]:  # fmt: skip
+        with pytest.raises(ValueError):
+            k.candump_fixed(**dict(cd, **{key: bad}))
+    with pytest.raises(TypeError):
+        k.candump_fixed(**dict(cd, starts=np.array([0, 14], np.int32)))
 
 
 PROBE = """
