@@ -175,7 +175,7 @@ def cache_key(ll: Any, triple: str, cpu: str, features: str) -> str:
     ``llvm_version_info``) and the target."""
     h = hashlib.sha256(Path(__file__).read_bytes())
     for mod in KERNEL_SOURCES:
-        h.update(Path(mod.__file__).read_bytes())
+        h.update(Path(str(mod.__file__)).read_bytes())
     for part in (_llvmlite_version(), ll.llvm_version_info, triple, cpu, features):
         h.update(repr(part).encode() + b"\0")
     return h.hexdigest()[:20]
