@@ -139,11 +139,12 @@ def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict
 
 
 def _compiled(lines: int):
-    """The compiled kernels for a group of ``lines`` lines: loaded already, or loaded now if
-    the group is long enough to pay for it (``kernels.for_batch``); None: the numpy route."""
+    """The compiled kernels if they are loaded (bulk replay loads them before its first round
+    for a long log; a parse alone, or streaming, never loads them: LLVM's 80 MB); None: the
+    numpy route. ``lines``: the group's size (unused; the tests' hook has it)."""
     from diagd.diagnosis import kernels
 
-    kern = kernels.for_batch(lines)
+    kern = kernels.loaded()
     return kern if kern is not None and hasattr(kern, "candump_fixed") else None
 
 

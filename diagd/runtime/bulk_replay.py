@@ -21,6 +21,7 @@ round), so a U0401 window can differ by that one frame.
 from __future__ import annotations
 
 import dataclasses
+import os
 from bisect import bisect_left
 from collections.abc import Callable, Iterable
 from functools import partial
@@ -33,6 +34,7 @@ from diagd.can.arrays import FrameArrays, slice_frames
 from diagd.can.bulk import iter_frame_arrays
 from diagd.can.checks import DROP_REASONS, OUTCOMES
 from diagd.can.logerrors import BadLine
+from diagd.diagnosis import kernels
 from diagd.runtime.replay import (
     BACKWARD_JUMP_S,
     MAX_IDS_KEPT,
@@ -78,6 +80,7 @@ def replay_batch(
     :raises ReplayInterrupted: on Ctrl-C, with the summary so far (the trace holds every
         sample diagnosed before it)."""
     summary = start_summary(sources)
+    _load_kernels_for(summary.files)
     _bad = bad_line_collector(summary, on_bad)
     # All files are checked (format, existence) before any is read, as in streaming.
     part_frames = max(1, min(chunk_frames, 65536))
@@ -130,6 +133,24 @@ def replay_batch(
         summary.interrupted = True
         raise ReplayInterrupted(finish_summary(session, summary)) from None
     return finish_summary(session, summary)
+
+
+# a sample is two candump lines of 40 bytes or more: files at least this large hold a batch
+BYTES_PER_SAMPLE = 80
+
+
+def _load_kernels_for(files: Iterable[str]) -> None:
+    """Load the compiled kernels now when the files hold a batch's worth of samples (the model
+    would load them after the first round is parsed): the parse of the first round uses them
+    too. Unreadable names, URLs and compressed logs count what ``os.stat`` says, or nothing."""
+    total = 0
+    for name in files:
+        try:
+            total += os.stat(name).st_size
+        except (OSError, TypeError, ValueError):
+            continue
+    if total >= kernels.BATCH_MIN_SAMPLES * BYTES_PER_SAMPLE:
+        kernels.for_batch(kernels.BATCH_MIN_SAMPLES)
 
 
 def _rounds(parts: Iterable[FrameArrays], size: int) -> Iterable[FrameArrays]:
