@@ -138,10 +138,10 @@ def _parse_fixed(rows: np.ndarray, template: re.Match) -> tuple[np.ndarray, dict
     return ok, _fields(ok, lay, scaled[ok], ids, data, rx)
 
 
-def _compiled(lines: int):
+def _compiled():
     """The compiled kernels if they are loaded (bulk replay loads them before its first round
     for a long log; a parse alone, or streaming, never loads them: LLVM's 80 MB); None: the
-    numpy route. ``lines``: the group's size (unused; the tests' hook has it)."""
+    numpy route."""
     from diagd.diagnosis import kernels
 
     kern = kernels.loaded()
@@ -285,10 +285,9 @@ def parse_block(buf: bytes, line_no0: int, errors: str, name: str, source_index:
     vectorized = 0
     fast = FAST_RE.fullmatch
     values, counts = np.unique(lens, return_counts=True)
-    kern = None
+    kern = _compiled()
     for L in values[(counts >= _MIN_GROUP) & (values >= 10)].tolist():
         rows_idx = np.flatnonzero(lens == L)
-        kern = kern or _compiled(rows_idx.shape[0])
         # numpy: the rows gathered through a sliding window (one L-byte copy per line, no index
         # matrix); the compiled loop reads them in place
         rows = None if kern else np.lib.stride_tricks.sliding_window_view(a, L)[starts[rows_idx]]

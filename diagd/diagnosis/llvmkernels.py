@@ -7,8 +7,8 @@ is built on, installed from wheels with it) imports in about 0.05 s, and this mo
 object code loads in a few milliseconds. The IR is written out here for the two loops; the numpy
 loops (``model.FreeRunner._loop``, ``detect._eq8_loop``) stay the reference, tested equal within
 1e-12 (eq. 8 bit for bit) in tests/diagnosis/test_kernels.py. The Gaussians' exponentials are
-``llvmmath.emit_exp`` (vectorised, within 1 ulp of numpy's ``exp``), not the C library's. The online step stays on numba
-(``stepkernel``): the live daemon loads it once and keeps it.
+``llvmmath.emit_exp`` (vectorised, within 1 ulp of numpy's ``exp``), not the C library's. The
+online step stays on numba (``stepkernel``): the live daemon loads it once and keeps it.
 
 The object code is cached under a key of this file's source, llvmlite's and LLVM's versions, the
 target triple and the CPU's name and features: in ``$DIAGD_KERNEL_CACHE_DIR`` when it is set, else

@@ -435,7 +435,7 @@ def fixed_layout_route(route: str):
 
         kern = types.SimpleNamespace(candump_fixed=counted)
     saved = candump_blocks._compiled
-    candump_blocks._compiled = lambda lines: kern
+    candump_blocks._compiled = lambda: kern
     try:
         yield calls
     finally:
