@@ -74,7 +74,7 @@ def run_virtual(seconds: float) -> dict[str, Any]:
 
     from diagd.can.busconfig import open_bus, resolve_bus_config
     from diagd.can.reconnect import ResilientBus
-    from diagd.cli.live import build_components, make_session
+    from diagd.cli.components import build_components, make_session
     from diagd.runtime.daemon import Daemon
     from diagd.runtime.events import EventLog
     from virtual_ecu.broadcast import broadcast

@@ -8,7 +8,6 @@ The DBC file is the single source of truth for frame IDs, signal layout and the 
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -17,6 +16,7 @@ from typing import TYPE_CHECKING
 
 from diagd.can.e2e import profile2_crc
 from diagd.errors import DbcError
+from diagd.lazylog import LazyLogger
 from diagd.resources import DBC_NAME, dbc_sha256, default_dbc_path
 
 __all__ = ["DBC_NAME", "DbcError", "dbc_sha256", "default_dbc_path"]  # re-exported
@@ -24,7 +24,7 @@ __all__ = ["DBC_NAME", "DbcError", "dbc_sha256", "default_dbc_path"]  # re-expor
 if TYPE_CHECKING:
     import cantools
 
-logger = logging.getLogger(__name__)
+logger = LazyLogger(__name__)
 
 
 AIRPATH_ID = 0x100

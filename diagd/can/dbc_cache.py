@@ -24,7 +24,6 @@ import hashlib
 import importlib.util
 import json
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -99,6 +98,8 @@ def write_entry(sha: str, frames: list, problem: str | None, folder: Path | None
         "frames": frames,
         "digest": _digest(frames),
     }
+    import tempfile  # here: only the first run with a DBC writes its entry
+
     tmp = None
     try:
         folder.mkdir(parents=True, exist_ok=True)

@@ -33,7 +33,6 @@ batches can be chained.
 
 from __future__ import annotations
 
-import logging
 import math
 import struct
 from collections.abc import Mapping
@@ -65,9 +64,10 @@ from diagd.can.checks import (
 from diagd.can.dbc import ACTUATION_ID, AIRPATH_ID, load_database
 from diagd.can.e2e import CRC8_TABLE16, profile2_crc
 from diagd.can.layout import FrameLayout, compile_layouts
+from diagd.lazylog import LazyLogger
 from diagd.schema import Sample, slots_constructor
 
-logger = logging.getLogger(__name__)
+logger = LazyLogger(__name__)
 
 _WORDS_1_TO_7 = struct.Struct(">x3HB")  # bytes 1-2, 3-4, 5-6 big-endian words, then byte 7
 

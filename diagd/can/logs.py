@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import gzip
 import io
-import logging
 import os
 import sys
 from collections.abc import Callable, Iterator, Mapping
@@ -40,11 +39,12 @@ from diagd.can.logerrors import (
     OnBad,
     report_bad,
 )
+from diagd.lazylog import LazyLogger
 
 if TYPE_CHECKING:
     import can
 
-logger = logging.getLogger(__name__)
+logger = LazyLogger(__name__)
 
 STDIN = "-"
 # A .gz is read as long as it expands like a CAN log: after its first GZIP_FREE_BYTES out, no

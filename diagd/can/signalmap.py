@@ -15,18 +15,12 @@ shipped map ``dbc/engine.signals.toml`` describes ``engine.dbc`` and is the defa
 
 from __future__ import annotations
 
-import difflib
 import math
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 from diagd.errors import DiagdError
 from diagd.resources import default_dbc_path
@@ -175,6 +169,12 @@ def load_signal_map(path: str | Path) -> SignalMap:
         raise SignalMapError(f"signal map not found: {p}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SignalMapError(f"cannot read signal map {p}: {exc}") from None
+    # only here: a model's own map (the usual case) is not TOML
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -248,7 +248,7 @@ def _refs(raw: Any, sect: str, roles: tuple[str, ...], fail) -> dict[str, Signal
     out = {}
     for role, spec in raw.items():
         if role not in roles:
-            near = difflib.get_close_matches(role, roles, n=1)
+            near = _close_matches(role, roles, n=1)
             hint = f" (did you mean {near[0]}?)" if near else ""
             raise fail(f"[{sect}] has unknown role {role!r}{hint}; roles: {', '.join(roles)}")
         key = f"{sect}.{role}"
@@ -330,10 +330,10 @@ def _ids(raw: Any, sect: str, defaults: Mapping[str, int], fail) -> dict[str, in
 
 
 def _nearest(name: str, choices, what: str) -> str:
-    near = difflib.get_close_matches(name, list(choices), n=3, cutoff=0.5)
+    near = _close_matches(name, list(choices), n=3, cutoff=0.5)
     if not near:
         lower = {c.lower(): c for c in choices}
-        near = [lower[c] for c in difflib.get_close_matches(name.lower(), list(lower), n=3)]
+        near = [lower[c] for c in _close_matches(name.lower(), list(lower), n=3)]
     return f"; nearest {what}: {', '.join(near)}" if near else ""
 
 
@@ -456,3 +456,10 @@ __all__ = [
     "parse_signal_map",
     "to_toml",
 ]
+
+
+def _close_matches(word: str, choices: Sequence[str], **kw: Any) -> list[str]:
+    """difflib's close matches, imported only for an error message that suggests one."""
+    import difflib
+
+    return difflib.get_close_matches(word, choices, **kw)

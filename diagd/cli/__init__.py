@@ -38,20 +38,33 @@ SUBCOMMANDS = {
 }
 
 
-def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentParser:
+DESCRIPTION = (
+    "Engine air-path fault diagnosis on the CAN bus. Without a subcommand, diagd runs as a "
+    "daemon on a live bus: it decodes ECM_AirPath/ECM_Actuation frames, runs the "
+    "independent RBF engine model, detects and isolates faults, keeps DTCs and answers UDS."
+)
+
+
+def build_parser(
+    commands: Iterable[str] | None = None, *, daemon: bool = True
+) -> argparse.ArgumentParser:
     """The `diagd` parser. ``commands``: the subcommands whose modules are imported and whose
     parsers are built (default: all); the others are listed by name and help line only, which
-    is all `diagd --help` shows of them."""
+    is all `diagd --help` shows of them. ``daemon`` False: without the daemon's options (the
+    top-level ones) and without the other subcommands' names, for a command line that starts
+    with its subcommand (see :func:`parse`)."""
+    if not daemon:
+        parser = Parser(prog="diagd", description=DESCRIPTION, formatter_class=HelpFormatter)
+        sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+        for name in commands or ():
+            _register(sub, name)
+        return parser
     from diagd.cli import live
 
     real = set(SUBCOMMANDS if commands is None else commands)
     parser = Parser(
         prog="diagd",
-        description=(
-            "Engine air-path fault diagnosis on the CAN bus. Without a subcommand, diagd runs as a "
-            "daemon on a live bus: it decodes ECM_AirPath/ECM_Actuation frames, runs the "
-            "independent RBF engine model, detects and isolates faults, keeps DTCs and answers UDS."
-        ),
+        description=DESCRIPTION,
         epilog=live.LIVE_EPILOG
         + "\n"
         + exit_codes()
@@ -65,23 +78,33 @@ def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentPars
     for name, help_line in SUBCOMMANDS.items():
         if name not in real:
             sub.add_parser(name, help=help_line, add_help=False)  # never parsed: see main()
-            continue
-        module = f"diagd.cli.{name.replace('-', '_')}"  # fleet-report: diagd/cli/fleet_report.py
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name == module:
-                continue  # not built yet
-            raise
-        mod.register(sub)
+        else:
+            _register(sub, name)
     return parser
+
+
+def _register(sub: argparse._SubParsersAction, name: str) -> None:
+    """Import subcommand ``name``'s module and add its parser to ``sub``."""
+    module = f"diagd.cli.{name.replace('-', '_')}"  # fleet-report: diagd/cli/fleet_report.py
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name == module:
+            return  # not built yet
+        raise
+    mod.register(sub)
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     """Parse the command line, importing only the chosen subcommand's module: a first pass with
     every subcommand a stub finds which one is chosen (and answers `diagd --help` and
-    `--version` itself), the second parses with that one's real parser."""
+    `--version` itself), the second parses with that one's real parser. A command line that
+    starts with its subcommand (`diagd replay ...`, the usual form) has no daemon option to
+    parse before it: one pass, with that subcommand's parser alone (replay's start-up does not
+    pay for the daemon's options, 10-15 ms)."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in SUBCOMMANDS:
+        return build_parser((argv[0],), daemon=False).parse_args(argv)
     parser = build_parser(())
     first, _ = parser.parse_known_args(argv)
     if first.command is not None:

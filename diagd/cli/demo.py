@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     import can
 
     from diagd.can.dbc import DTC_ID, RESIDUALS_ID, STATUS_ID
-    from diagd.cli.live import build_components, make_session
+    from diagd.cli.components import build_components, make_session
     from diagd.dtc.status import STATUS_REPORTED
     from diagd.runtime.daemon import Daemon
     from diagd.runtime.events import EventLog

@@ -82,7 +82,7 @@ def _one_blas_thread() -> None:
 def run(args: argparse.Namespace) -> int:
     _one_blas_thread()
     from diagd.can.logerrors import LogError, LogLineError
-    from diagd.cli.live import build_components, make_session
+    from diagd.cli.components import build_components, make_session
     from diagd.runtime.bulk_replay import replay_batch
     from diagd.runtime.events import EventLog
     from diagd.runtime.replay import ReplayInterrupted, replay

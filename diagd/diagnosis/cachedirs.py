@@ -8,13 +8,14 @@ that a read-only install works.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 
 def writable(folder: Path) -> bool:
     """Can files be created in ``folder`` (created if missing)? Tried, as numba does: as root,
     permission bits say nothing, only a read-only file system refuses."""
+    import tempfile  # here: a replay of a short log never asks
+
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".diagd-probe-"):

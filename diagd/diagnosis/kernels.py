@@ -20,7 +20,6 @@ broken llvmlite or numba gives the numpy path with one warning line.
 from __future__ import annotations
 
 import contextlib
-import logging
 import math
 import os
 import sys
@@ -32,8 +31,9 @@ from typing import Any
 import numpy as np
 
 from diagd.diagnosis import cachedirs
+from diagd.lazylog import LazyLogger
 
-log = logging.getLogger(__name__)
+log = LazyLogger(__name__)
 
 # Diagnoser.run loads the kernels for batches at least this long: importing llvmlite and loading
 # the cached object code takes about 0.05 s, the numpy model loop 7-30 us a sample.

@@ -78,6 +78,58 @@ def test_only_the_chosen_subcommand_module_is_imported():
     assert "diagd.cli.replay" in mods
     for other in ("train", "evaluate", "report", "monitor", "fleet", "demo", "signals"):
         assert f"diagd.cli.{other}" not in mods
+    # `diagd replay ...` has no daemon option before it: the daemon's parser is not built
+    assert "diagd.cli.live" not in mods and "diagd.cli.service_config" not in mods
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["replay", "--stream", "--trace", "t.csv", "-q", "a.log", "b.log"],
+        ["replay", "a.log"],
+        ["config", "example"],
+        ["evaluate", "run.log", "--truth", "t.csv", "--json"],
+        ["replay", "--no-such-option", "a.log"],
+        ["replay"],
+    ],
+)
+def test_a_command_line_that_starts_with_its_subcommand_parses_as_the_full_parser_does(argv):
+    """`parse` takes one pass with the subcommand's parser alone there (start-up); what it gives
+    is what the full parser (daemon options and every subcommand) gives for the same line."""
+    from diagd.cli import parse
+
+    try:
+        full = vars(build_parser().parse_args(argv))
+    except SystemExit:  # a line the full parser refuses is refused by the fast one too
+        with pytest.raises(SystemExit):
+            parse(argv)
+        return
+    fast = vars(parse(argv))
+    assert fast["command"] == argv[0]
+    assert {k: full[k] for k in fast} == fast  # the daemon's own defaults are all it lacks
+    assert set(full) - set(fast) <= {a.dest for a in build_parser(())._actions}
+
+
+def test_a_short_replay_imports_nothing_it_does_not_use(tmp_path):
+    """A healthy log without a problem logs nothing and writes no cache: no logging, tempfile
+    or difflib (3-4 ms of start-up together), nor the daemon's option machinery."""
+    import dataclasses
+
+    from virtual_ecu.record import record
+    from virtual_ecu.scenario import load_scenario
+
+    log = tmp_path / "two.log"
+    record(dataclasses.replace(load_scenario("healthy"), samples=1), log)
+    probe = (
+        f"import sys\nfrom diagd.cli import main\nmain(['replay', '-q', {str(log)!r}])\n"
+        "print(' '.join(sys.modules))"
+    )
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    mods = set(r.stdout.split())
+    assert "diagd.runtime.bulk_replay" in mods  # it did replay
+    unused = {"logging", "tempfile", "difflib", "diagd.cli.live", "diagd.cli.service_config"}
+    assert not mods & unused, sorted(mods & unused)
 
 
 def test_parse_gives_the_chosen_subcommand_its_own_options():

@@ -94,7 +94,7 @@ def test_docs_name_the_metrics_served_and_the_panel_is_json(tmp_path):
 
     from prometheus_client import generate_latest
 
-    from diagd.cli.live import build_components, make_session
+    from diagd.cli.components import build_components, make_session
     from diagd.runtime.events import EventLog
     from diagd.runtime.metrics import DaemonMetrics
 
