@@ -223,6 +223,17 @@ def out_of_range(us: np.ndarray) -> np.ndarray:
         return np.asarray(((us < 0.0) | (us > 1.0)).any(axis=1))
 
 
+def guarded_rows(us: np.ndarray, above: bool, comp, ambient_kpa, ambient_degc) -> np.ndarray:
+    """Rows of the scaled inputs ``us`` (N, 2) that start a range hold: above the trained
+    range when ``above`` (``ThresholdEnvelope.hold_above_s``), outside it away from the
+    training ambient of ``comp`` (:func:`off_reference`; per row or scalars)."""
+    out = out_of_range(us) & off_reference(comp, ambient_kpa, ambient_degc)
+    if above:
+        with np.errstate(invalid="ignore"):
+            out = out | (us > 1.0).any(axis=1)
+    return np.asarray(out)
+
+
 def input_guard(out: np.ndarray, hold: int, left: int = 0) -> tuple[np.ndarray, int]:
     """Which of a row of diagnosed samples are held, and the hold left after them.
 

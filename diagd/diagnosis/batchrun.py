@@ -22,9 +22,8 @@ from diagd.diagnosis import kernels
 from diagd.diagnosis.ambient import (
     AmbientCompensation,
     ambients,
+    guarded_rows,
     input_guard,
-    off_reference,
-    out_of_range,
     refer_outputs,
 )
 from diagd.diagnosis.classify import isolate
@@ -136,7 +135,7 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     if hold:
         # an input outside its trained range holds the verdicts (``Diagnoser.step``); a
         # restart given (the daemon's reset) clears the hold, one for a gap does not
-        out = out_of_range(us) & valid & off_reference(d.ambient, amb, amb_t)
+        out = guarded_rows(us, d.hold_above, d.ambient, amb, amb_t) & valid
         left = st_in.guard_left
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             rows = a + np.flatnonzero(valid[a:b])

@@ -22,6 +22,14 @@ model is least known there), a well-driven one its own measure. Factors are held
 factors (``diagd.diagnosis.calibrate``), and a side alarms where its excursion exceeds its
 threshold times the sample's factor.
 
+Outside the operating range the healthy driving showed the model extrapolates, and a threshold
+from that driving says nothing there: with ``hold_above_s`` > 0 the verdicts are held (not
+detected, flagged ``warming_up``, as in a warm-up) while an input (throttle, fuel) was above its
+trained range within the last ``hold_above_s`` seconds, the way an ECU's monitor runs only
+within its enable conditions (``Diagnoser.step``, ``diagd.diagnosis.ambient.input_guard``).
+Above only: an input below its range is as likely a fault (an air leak: less air, less
+feed-forward fuel) as driving the healthy data missed.
+
 Numerics only: no I/O. Units: the descriptor in the model's scaled units (0..1 over the
 training range), the factors dimensionless.
 """
@@ -60,10 +68,12 @@ class ThresholdEnvelope:
     """Factors on the seven sides' thresholds per operating cell (module docstring).
 
     bins: cells per axis (throttle, predicted speed); factors: (bins * bins, 7), cell
-    ``i_throttle * bins + i_speed``, SIDES order."""
+    ``i_throttle * bins + i_speed``, SIDES order; hold_above_s: verdicts held for this long
+    after an input above its trained range, s (0: never; module docstring)."""
 
     bins: int
     factors: np.ndarray
+    hold_above_s: float = 0.0
 
     def __post_init__(self) -> None:
         f = np.asarray(self.factors, dtype=float)
@@ -76,7 +86,11 @@ class ThresholdEnvelope:
         lo, hi = FACTOR_RANGE
         if not (np.isfinite(f).all() and (f >= lo).all() and (f <= hi).all()):
             raise ValueError(f"envelope factors must be finite and within {lo:g}..{hi:g}")
+        h = self.hold_above_s
+        if not (isinstance(h, float | int) and not isinstance(h, bool) and 0.0 <= h <= 60.0):
+            raise ValueError(f"envelope hold_above_s must be in 0..60 s, got {h!r}")
         object.__setattr__(self, "factors", f)
+        object.__setattr__(self, "hold_above_s", float(h))
 
     def cells(self, throttle: np.ndarray, speed: np.ndarray) -> np.ndarray:
         """Cell per sample from scaled throttle and predicted speed (non-finite: cell 0)."""
@@ -107,18 +121,21 @@ class ThresholdEnvelope:
         return self.factors * side_thresholds(detector)
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "descriptor": "throttle x predicted speed, scaled",
             "bins": self.bins,
             "factors": self.factors.tolist(),
         }
+        if self.hold_above_s:  # files without a hold stay as they were
+            d["hold_above_s"] = self.hold_above_s
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> ThresholdEnvelope:
         bins = d["bins"]
         if type(bins) is not int:
             raise ValueError(f"envelope bins must be an integer, got {bins!r}")
-        return cls(bins, np.asarray(d["factors"], dtype=float))
+        return cls(bins, np.asarray(d["factors"], dtype=float), d.get("hold_above_s", 0.0))
 
     def describe(self) -> str:
         """One line: the spread of the factors per channel."""
@@ -127,9 +144,14 @@ class ThresholdEnvelope:
         for name, cols in (("speed", [0, 1]), ("pressure", [2, 3]), ("temperature", [4, 5])):
             v = f[:, cols]
             parts.append(f"{name} {v.min():.2f}-{v.max():.2f}")
+        held = (
+            f"; verdicts held {self.hold_above_s:g} s after an input above its trained range"
+            if self.hold_above_s
+            else ""
+        )
         return (
             f"thresholds per operating cell ({self.bins}x{self.bins}, throttle x predicted "
-            "speed): factors " + ", ".join(parts)
+            "speed): factors " + ", ".join(parts) + held
         )
 
 
@@ -142,9 +164,11 @@ def fit_envelope(
     prior_ratio: float = PRIOR_RATIO,
     quantile: float = QUANTILE,
     memory: int = MEMORY,
+    hold_above_s: float = 0.0,
 ) -> ThresholdEnvelope:
     """The envelope of healthy runs: per run, descriptors (N, 2) (scaled throttle, predicted
-    speed) and side excursions (N, 7) (:func:`side_excursions`), warm-up removed."""
+    speed) and side excursions (N, 7) (:func:`side_excursions`), warm-up removed;
+    ``hold_above_s``: see :class:`ThresholdEnvelope`."""
     d = np.vstack(descriptors)
     x = np.vstack(excursions)
     if len(d) != len(x) or d.shape[1:] != (2,) or x.shape[1:] != (N_SIDES,):
@@ -159,4 +183,4 @@ def fit_envelope(
         n = len(rows) / memory
         q = np.quantile(rows, quantile, axis=0) if len(rows) >= MIN_CELL_SAMPLES else q_all
         f[c] = (n * q + prior * prior_ratio * q_all) / (n + prior) / q_all
-    return ThresholdEnvelope(bins, np.clip(f, *FACTOR_RANGE))
+    return ThresholdEnvelope(bins, np.clip(f, *FACTOR_RANGE), hold_above_s)

@@ -265,8 +265,10 @@ def _check_meta(meta: dict) -> None:
         _number(a, "map_zero_kpa", "ambient.", 0.0, AMBIENT_KPA_RANGE[0] - 1e-9)
         _number(a, "range_hold_s", "ambient.", 0.0, 60.0)
     if meta.get("envelope") is not None:
-        env = _section(meta, "envelope", {"bins", "factors"}, {"descriptor"})
+        env = _section(meta, "envelope", {"bins", "factors"}, {"descriptor", "hold_above_s"})
         _integer(env, "bins", "envelope.", 1, 20)
+        if "hold_above_s" in env:
+            _number(env, "hold_above_s", "envelope.", 0.0, 60.0)
         try:
             ThresholdEnvelope.from_dict(env)
         except (ValueError, TypeError) as exc:

@@ -166,9 +166,13 @@ class Diagnoser:
             raise ValueError(f"sample_time_s must be a positive number, got {st!r}")
         self.ambient = ambient
         self.envelope = envelope
-        # samples held after an input outside its trained range (AmbientCompensation)
+        # samples held after an input outside its trained range (AmbientCompensation: below
+        # or above it, away from the training ambient; ThresholdEnvelope: above it); one hold
+        # length, the longer of the two
         hold_s = 0.0 if ambient is None else ambient.range_hold_s
-        self.range_hold_samples = round(hold_s / self.sample_time_s)
+        above_s = 0.0 if envelope is None else envelope.hold_above_s
+        self.hold_above = above_s > 0.0
+        self.range_hold_samples = round(max(hold_s, above_s) / self.sample_time_s)
         self._guard_left = 0
         self.ambient_kpa: float | None = None  # the run's ambient (set_ambient), kPa
         self.ambient_degc: float | None = None  # and degC
@@ -261,9 +265,10 @@ class Diagnoser:
     def _held(self, u0: float, u1: float, sample) -> bool:
         """The range hold at a diagnosed sample with scaled inputs (u0, u1), counted down
         (``diagd.diagnosis.ambient.input_guard``)."""
-        if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0) and off_reference(
-            self.ambient, *self._ambient_of(sample)
-        ):  # as ambient.out_of_range
+        if (self.hold_above and (u0 > 1.0 or u1 > 1.0)) or (
+            not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0)
+            and off_reference(self.ambient, *self._ambient_of(sample))
+        ):  # as ambient.guarded_rows
             self._guard_left = self.range_hold_samples
         if self._guard_left > 0:
             self._guard_left -= 1

@@ -95,6 +95,9 @@ class DefaultSettings:
     classifier_min_width: float = 0.3
     # with a false-alarm calibration: thresholds per operating cell (diagd.diagnosis.envelope)
     threshold_envelope: bool = True
+    # ... and the verdicts held this long after an input above its trained range, s (the
+    # model extrapolates there; ThresholdEnvelope.hold_above_s)
+    hold_above_s: float = 2.0
 
 
 @dataclass
@@ -262,7 +265,9 @@ def train_diagnoser(
             filt, desc = own_residuals_with_descriptors(model, judged, s.filter_x, warm)
             scales = None
             if s.threshold_envelope:
-                envelope = fit_envelope(desc, [side_excursions(f) for f in filt])
+                envelope = fit_envelope(
+                    desc, [side_excursions(f) for f in filt], hold_above_s=s.hold_above_s
+                )
                 scales = [envelope.scale(d[:, 0], d[:, 1]) for d in desc]
             try:
                 calibration = calibrate_thresholds(

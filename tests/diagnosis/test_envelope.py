@@ -184,3 +184,71 @@ def test_the_calibration_divides_the_excursions_by_the_factors():
         assert b.threshold == pytest.approx(a.threshold / 2, rel=1e-9)
     x = side_excursions(e[0])
     assert x.shape == (30_000, 7) and (x >= 0).all()
+
+
+def _above_range(gapped, diag):
+    """The gapped paper run with the fuel above the model's trained range twice (300 and 40
+    samples: a long hold at more fuel than the healthy driving had, and a short one)."""
+    part = {k: v.copy() for k, v in gapped.items()}
+    hi = diag.model.scaling_.u_hi[1]
+    part["fuel_gps"][1000:1300] = hi * 1.05
+    part["fuel_gps"][4000:4040] = hi * 1.01
+    return part
+
+
+def test_the_verdicts_are_held_after_an_input_above_its_range_in_every_path(gapped):
+    """hold_above_s: while an input was above its trained range within the last 2 s, no
+    detection and warming_up set (the model extrapolates there); batch, a batch in chunks,
+    the numpy step and the compiled step agree, through the run's gaps and restarts."""
+    parts = modelfile.load_parts()
+    held_env = dataclasses.replace(_synthetic(), hold_above_s=2.0)
+    d = Diagnoser(**{**parts, "envelope": held_env})
+    plain = Diagnoser(**{**parts, "envelope": _synthetic()})
+    assert d.range_hold_samples == 100 and plain.range_hold_samples == 0
+    part = _above_range(gapped, d)
+    d.use_compiled(False)
+    ref = d.run(part)
+    base = plain.run(part)
+    newly = ref.warming_up & ~base.warming_up
+    assert 300 + 99 <= newly.sum() <= 300 + 40 + 2 * 99  # each stretch and the 2 s after it
+    assert not (ref.detected & newly).any()
+    assert base.detected[newly].any()  # it detected there before: the hold is what stops it
+    assert (ref.detected == base.detected)[~newly].all()  # and nothing else changed
+    n = len(part["time_s"])
+    d.reset()
+    chunks = [  # split inside each stretch above the range and inside a hold after one
+        d.run({k: v[a:b] for k, v in part.items()}, resume=True)
+        for a, b in ((0, 1100), (1100, 1250), (1250, 4020), (4020, n))
+    ]
+    assert np.array_equal(np.concatenate([c.warming_up for c in chunks]), ref.warming_up)
+    assert np.array_equal(np.concatenate([c.detected for c in chunks]), ref.detected)
+    samples = _samples(part)
+    for compiled in (False, True):
+        if compiled and not d.use_compiled(True):
+            continue
+        step = _steps(d, samples)
+        assert [v.warming_up for v in step] == ref.warming_up.tolist(), compiled
+        assert [v.detected for v in step] == ref.detected.tolist(), compiled
+    d.use_compiled(None)
+    d.reset()
+
+
+def test_the_hold_above_the_range_is_kept_in_the_model_file(tmp_path):
+    parts = modelfile.load_parts()
+    held = Diagnoser(**{**parts, "envelope": dataclasses.replace(_synthetic(), hold_above_s=2.0)})
+    p = held.save(tmp_path / "m.npz")
+    back = Diagnoser.from_file(p)
+    assert back.envelope.hold_above_s == 2.0 and back.range_hold_samples == 100
+    js = p.with_suffix(".json")
+    meta = json.loads(js.read_text())
+    meta["envelope"]["hold_above_s"] = 600.0
+    meta["json_sha256"] = modelfile.json_sha256(meta)
+    js.write_text(json.dumps(meta))
+    with pytest.raises(ModelFileError, match="hold_above_s"):
+        Diagnoser.from_file(p)
+    q = Diagnoser(**{**parts, "envelope": _synthetic()}).save(tmp_path / "n.npz")
+    meta = json.loads(q.with_suffix(".json").read_text())
+    assert "hold_above_s" not in meta["envelope"]  # without a hold the file is as it was
+    assert Diagnoser.from_file(q).range_hold_samples == 0
+    with pytest.raises(ValueError, match="hold_above_s"):
+        ThresholdEnvelope(5, np.ones((25, 7)), hold_above_s=-1.0)
