@@ -245,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
             f"thresholds for {cal.rate_per_hour:g} false alarms/h from {cal.hours * 60:.1f} min "
             "of healthy driving (the model's free-running residuals; GPD tail fit; 90 % interval"
             + ("; per unit of the operating cell's factor" if diag.envelope is not None else "")
+            + _confirmation(diag)
             + "):"
         )
         for f in cal.fits:
@@ -348,3 +349,11 @@ def _detectability(diag, healthy, sample_time_s: float) -> dict | None:
             for c in rep.channels
         ],
     }  # fmt: skip
+
+
+def _confirmation(diag) -> str:
+    """The thresholds' confirmation rule, for the calibration's heading ('' when at once)."""
+    k = diag.detector.confirm_samples
+    if k <= 1:
+        return ""
+    return f"; a detection confirmed after {k} alarms in a row, {k * diag.sample_time_s:g} s"

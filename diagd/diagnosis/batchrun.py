@@ -27,7 +27,7 @@ from diagd.diagnosis.ambient import (
     refer_outputs,
 )
 from diagd.diagnosis.classify import isolate
-from diagd.diagnosis.detect import alarms, combined_residual, eq8_filter
+from diagd.diagnosis.detect import alarms, combined_residual, confirmed, eq8_filter
 from diagd.diagnosis.gaps import _counter_array, batch_gaps, missing_before
 from diagd.schema import FAULTS
 
@@ -46,6 +46,7 @@ class OnlineState:
     hold_left: int = 0
     since_start: int = 0
     guard_left: int = 0  # samples still held after an input outside its trained range
+    confirm_run: int = 0  # alarms in a row so far (DetectorConfig.confirm_samples)
 
     @property
     def co_array(self) -> np.ndarray:
@@ -146,6 +147,12 @@ def run_batch(d, arrays, restarts=None, resume: bool = False):
     env = d.envelope
     scale = None if env is None else env.scale(us[:, 0], pred[:, 0])
     detected = alarms(d.detector, e, re, scale) & ~warm
+    k = d.detector.confirm_samples
+    if k > 1:  # confirmed after k alarms in a row (Diagnoser.step); a restart given clears it
+        run = st_in.confirm_run
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            detected[a:b], run = confirmed(detected[a:b], k, run if a == 0 else 0)
+        st.confirm_run = run
     if d.classifier is not None:
         fault, conf = isolate(co, detected, d.classifier.threshold)
     else:

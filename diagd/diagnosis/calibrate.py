@@ -168,6 +168,7 @@ def calibrate_thresholds(
     *,
     seed: int = 0,
     scales: list[np.ndarray] | None = None,
+    confirm_samples: int = 1,
 ) -> Calibration:
     """Thresholds for ``false_alarms_per_hour`` episodes in total over the seven sides, from
     healthy filtered residuals (a list of (N, 3) runs, warm-up already removed; `diagd train`
@@ -175,17 +176,20 @@ def calibrate_thresholds(
 
     scales: per run, (N, 7) factors of a ``ThresholdEnvelope`` at its samples: the thresholds
     are then for the excursions divided by them (a side alarms above threshold x factor).
+    confirm_samples: the detector confirms a detection after this many alarms in a row
+    (``DetectorConfig.confirm_samples``): the thresholds are then for each side's excursion
+    held that long, its running minimum over as many samples (:func:`held_excursions`).
 
     :raises CalibrationError: too few episodes above the base level for a tail fit."""
     if not false_alarms_per_hour > 0:
         raise ValueError("false_alarms_per_hour must be > 0")
-    e = np.vstack(filtered)
-    hours = len(e) * sample_time_s / 3600.0
+    hours = sum(len(f) for f in filtered) * sample_time_s / 3600.0
     share = false_alarms_per_hour / len(SIDES)  # a union bound: the sides' rates add up
     rng = np.random.default_rng(seed)
-    x = side_excursions(e)
+    runs = [side_excursions(f) for f in filtered]
     if scales is not None:
-        x = x / np.vstack(scales)
+        runs = [x / s for x, s in zip(runs, scales, strict=True)]
+    x = np.vstack([held_excursions(r, confirm_samples) for r in runs])
     fits = tuple(fit_side(x[:, i], hours, share, name, rng) for i, name in enumerate(SIDES))
     th = [f.threshold for f in fits]
     det = DetectorConfig(
@@ -193,8 +197,25 @@ def calibrate_thresholds(
         hi=(th[0], th[2], th[4]),
         lo=(th[1], th[3], th[5]),
         combined=th[6],
+        confirm_samples=confirm_samples,
     )
     return Calibration(det, fits, hours, false_alarms_per_hour)
+
+
+def held_excursions(x: np.ndarray, k: int) -> np.ndarray:
+    """Per side, the level each sample's excursion and the k - 1 before it all exceed (the
+    running minimum over k samples of one run's (N, 7) excursions; the first k - 1 rows 0).
+
+    A side alarms for k samples in a row exactly where this exceeds its threshold, so a tail
+    fit on it gives the episode rate of a detector that confirms after k alarms (the
+    detector's confirmation counts alarms on any side in a row; counted per side here, as
+    every other part of the calibration)."""
+    if k <= 1 or len(x) == 0:
+        return x
+    out = np.zeros_like(x)
+    if len(x) >= k:
+        out[k - 1 :] = np.lib.stride_tricks.sliding_window_view(x, k, axis=0).min(axis=-1)
+    return out
 
 
 def expected_episodes_per_hour(fit: SideFit, hours: float, threshold: float) -> float:

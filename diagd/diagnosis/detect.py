@@ -28,20 +28,25 @@ _LFILTER_MIN_VALUES = 1_000_000
 @dataclass(frozen=True)
 class DetectorConfig:
     """Filter constant and thresholds (scaled units). hi/lo are positive magnitudes, one per
-    channel, CHANNELS order."""
+    channel, CHANNELS order. confirm_samples: a sample is detected once the alarm has held for
+    this many consecutive samples, itself included (1: at once; :func:`confirmed`)."""
 
     filter_x: float
     hi: tuple[float, ...]
     lo: tuple[float, ...]
     combined: float
+    confirm_samples: int = 1
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "filter_x": self.filter_x,
             "hi": list(self.hi),
             "lo": list(self.lo),
             "combined": self.combined,
         }
+        if self.confirm_samples != 1:  # files without it (the shipped default) stay as they were
+            d["confirm_samples"] = self.confirm_samples
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> DetectorConfig:
@@ -52,7 +57,32 @@ class DetectorConfig:
         x = float(d["filter_x"])
         if not 0.0 <= x < 1.0:
             raise ValueError(f"filter_x must be in [0, 1), got {x}")
-        return cls(x, hi, lo, float(d["combined"]))
+        k = d.get("confirm_samples", 1)
+        if type(k) is not int or not 1 <= k <= MAX_CONFIRM_SAMPLES:
+            raise ValueError(
+                f"confirm_samples must be an integer 1..{MAX_CONFIRM_SAMPLES}, got {k!r}"
+            )
+        return cls(x, hi, lo, float(d["combined"]), k)
+
+
+MAX_CONFIRM_SAMPLES = 50  # 1 s at 20 ms
+
+
+def confirmed(alarm: np.ndarray, k: int, run_in: int = 0) -> tuple[np.ndarray, int]:
+    """Which of a row of samples' alarms are confirmed detections, and the run after them.
+
+    A sample is confirmed when the alarm has held for ``k`` consecutive samples, itself
+    included; ``run_in``: consecutive alarms just before the row. As ``Diagnoser.step``
+    counts: ``run = min(run + 1, k) if alarm else 0``; confirmed where ``run >= k``. Returns
+    (confirmed (N,) bool, the run after the last sample, at most k)."""
+    a = np.asarray(alarm, dtype=bool)
+    n = len(a)
+    if k <= 1 or n == 0:
+        return a.copy(), (min(run_in, k) if n == 0 else int(a[-1]))
+    pos = np.arange(n)
+    last_off = np.maximum.accumulate(np.where(a, -1, pos))
+    run = np.where(last_off >= 0, pos - last_off, pos + 1 + run_in)
+    return run >= k, int(min(run[-1], k))
 
 
 # The paper's thresholds (section 5): speed 0.2, pressure +0.1/-0.13, temperature 0.1, eq. 9 0.18.

@@ -37,7 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diagd.diagnosis.detect import DetectorConfig, alarms, combined_residual, eq8_filter
+from diagd.diagnosis.detect import (
+    DetectorConfig,
+    alarms,
+    combined_residual,
+    confirmed,
+    eq8_filter,
+)
 from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.model import EngineModel
 from diagd.schema import CHANNELS, INPUT_FIELDS, MEASURED_FIELDS, SAMPLE_TIME_S
@@ -224,6 +230,10 @@ def estimate_detectability(
             ef = e.copy()
             ef[:, c] += m * s[:, c]
             al = alarms(detector, ef, combined_residual(ef), scale)
+            if detector.confirm_samples > 1:  # as the diagnoser confirms, stretch by stretch
+                al = np.concatenate(
+                    [confirmed(p, detector.confirm_samples)[0] for p in np.split(al, bounds)]
+                )
             if al.mean() >= DETECTED_FRACTION:
                 found = m
                 firsts = [int(np.argmax(part)) for part in np.split(al, bounds) if part.any()]

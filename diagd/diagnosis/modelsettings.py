@@ -14,6 +14,7 @@ from typing import Any
 from diagd.diagnosis.ambient import AMBIENT_DEGC_RANGE, AMBIENT_KPA_RANGE
 from diagd.diagnosis.calibration import RANGES
 from diagd.diagnosis.classify import FaultClassifier
+from diagd.diagnosis.detect import MAX_CONFIRM_SAMPLES
 from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.model import INPUTS, ModelConfig
 from diagd.schema import CHANNELS
@@ -240,8 +241,10 @@ def _check_meta(meta: dict) -> None:
         for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
             if not b - a >= MIN_SPAN:
                 raise _Bad(f"scaling.{hi_k}[{i}]", f"must exceed {lo_k}[{i}] by {MIN_SPAN:g}")
-    d = _section(meta, "detector", {"filter_x", "hi", "lo", "combined"}, set())
+    d = _section(meta, "detector", {"filter_x", "hi", "lo", "combined"}, {"confirm_samples"})
     _number(d, "filter_x", "detector.", *LIMITS["filter_x"])
+    if "confirm_samples" in d:
+        _integer(d, "confirm_samples", "detector.", 1, MAX_CONFIRM_SAMPLES)
     _numbers(d, "hi", "detector.", len(CHANNELS), *LIMITS["channel_threshold"])
     _numbers(d, "lo", "detector.", len(CHANNELS), *LIMITS["channel_threshold"])
     _number(d, "combined", "detector.", *LIMITS["combined"])

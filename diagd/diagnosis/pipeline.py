@@ -190,6 +190,8 @@ class Diagnoser:
         self._count = 0
         self._runner = model.runner()
         self._det = self._detector_state(detector)
+        self._confirm_run = 0  # alarms in a row (DetectorConfig.confirm_samples)
+        self._bind_step()
         # the classifier's per-sample path, unfiltered outputs for (e0, e1, e2)
         self._class_raw = None if classifier is None else classifier.sample_predictor()
         self._compiled: bool | None = None  # use_compiled
@@ -287,6 +289,30 @@ class Diagnoser:
         self._det.e0, self._det.e1, self._det.e2 = old.e0, old.e1, old.e2
         if self._cstep is not None:
             self._cstep.set_detector(detector, self.envelope)
+        self._bind_step()
+
+    def _bind_step(self) -> None:
+        """``step`` confirms detections (``DetectorConfig.confirm_samples`` > 1) by an instance
+        attribute over the method, so that a detector without (the shipped default) pays
+        nothing for it on the per-sample path."""
+        if self.detector.confirm_samples > 1:
+            self.step = self._step_confirmed  # type: ignore[method-assign]
+        else:
+            self.__dict__.pop("step", None)
+
+    def _step_confirmed(self, sample: Sample) -> Verdict:
+        """``step`` with the detection confirmed after ``confirm_samples`` alarms in a row
+        (``diagd.diagnosis.detect.confirmed``): an alarm not yet confirmed is a verdict without
+        detection and without isolation."""
+        v = Diagnoser.step(self, sample)
+        k = self.detector.confirm_samples
+        run = self._confirm_run = min(self._confirm_run + 1, k) if v.detected else 0
+        if v.detected and run < k:
+            return _new_verdict(
+                v.sample, v.time_s, v.residuals, v.combined, False, NO_FAULT, 0.0,
+                v.class_outputs, v.warming_up,
+            )  # fmt: skip
+        return v
 
     def _detector_state(self, detector: DetectorConfig) -> ResidualDetector:
         env = self.envelope
@@ -305,6 +331,7 @@ class Diagnoser:
         self._last_us = None  # scaled inputs of the last diagnosed sample
         self._hold_left = 0  # samples the filters still hold after an input step in a gap
         self._guard_left = 0  # samples still held after an input outside its trained range
+        self._confirm_run = 0
 
     def _scaled(self, s: Sample):
         ul, ui, yl, yi = self._u_lo, self._u_inv, self._y_lo, self._y_inv
@@ -375,9 +402,9 @@ class Diagnoser:
         if runner.started:
             missing = self._missing(t, _counter_of(sample))
             if missing > self.max_gap_samples:
-                guard = self._guard_left  # a restart for a gap keeps the range hold
+                guard, run = self._guard_left, self._confirm_run  # a restart for a gap keeps
                 self.reset()  # too long to bridge: restart from this sample
-                self._guard_left = guard
+                self._guard_left, self._confirm_run = guard, run  # the range hold and the run
             elif missing:
                 held = self._last_us
                 assert held is not None  # set by every diagnosed sample since the start
@@ -518,7 +545,9 @@ class Diagnoser:
         """What ``step`` carries to the next sample (``run(resume=True)`` goes on from it)."""
         if self._cstep is not None:
             s = self._cstep.get()
-            return batchrun.OnlineState(**s, guard_left=self._guard_left)
+            return batchrun.OnlineState(
+                **s, guard_left=self._guard_left, confirm_run=self._confirm_run
+            )
         r = self._runner
         return batchrun.OnlineState(
             started=r.started,
@@ -531,6 +560,7 @@ class Diagnoser:
             hold_left=self._hold_left,
             since_start=self._since_start,
             guard_left=self._guard_left,
+            confirm_run=self._confirm_run,
         )
 
     def set_online_state(self, st: batchrun.OnlineState) -> None:
@@ -551,3 +581,4 @@ class Diagnoser:
         self._last_t, self._last_c, self._last_us = st.last_t, st.last_c, st.last_us
         self._hold_left, self._since_start = st.hold_left, st.since_start
         self._guard_left = st.guard_left
+        self._confirm_run = st.confirm_run

@@ -98,6 +98,9 @@ class DefaultSettings:
     # ... and the verdicts held this long after an input above its trained range, s (the
     # model extrapolates there; ThresholdEnvelope.hold_above_s)
     hold_above_s: float = 2.0
+    # ... and a detection confirmed after this many alarms in a row, the thresholds
+    # calibrated for it (DetectorConfig.confirm_samples)
+    confirm_samples: int = 3
 
 
 @dataclass
@@ -221,6 +224,7 @@ def train_diagnoser(
             filter_x=s.filter_x**k,
             class_filter_x=s.class_filter_x**k,
             warmup_samples=max(1, round(s.warmup_samples / k)),
+            confirm_samples=max(1, round(s.confirm_samples / k)),
         )
     warm = s.warmup_samples
     selection = None
@@ -271,8 +275,9 @@ def train_diagnoser(
                 scales = [envelope.scale(d[:, 0], d[:, 1]) for d in desc]
             try:
                 calibration = calibrate_thresholds(
-                    filt, s.filter_x, sample_time_s, false_alarms_per_hour, scales=scales
-                )
+                    filt, s.filter_x, sample_time_s, false_alarms_per_hour, scales=scales,
+                    confirm_samples=s.confirm_samples,
+                )  # fmt: skip
                 det = calibration.detector
                 if envelope is not None:
                     notes.append(envelope.describe())

@@ -215,20 +215,25 @@ def test_the_verdicts_are_held_after_an_input_above_its_range_in_every_path(gapp
     assert base.detected[newly].any()  # it detected there before: the hold is what stops it
     assert (ref.detected == base.detected)[~newly].all()  # and nothing else changed
     n = len(part["time_s"])
+    # split inside each stretch above the range and inside a hold after one
+    cuts = ((0, 1100), (1100, 1250), (1250, 4020), (4020, n))
+    same_on_every_path(d, part, ref, cuts, ("warming_up", "detected"))
+
+
+def same_on_every_path(d, part, ref, cuts, fields) -> None:
+    """The batch of ``part`` in chunks (``cuts``: (start, end) pairs), the numpy step and the
+    compiled step give ``ref``'s ``fields`` (VerdictArrays of the batch at once)."""
     d.reset()
-    chunks = [  # split inside each stretch above the range and inside a hold after one
-        d.run({k: v[a:b] for k, v in part.items()}, resume=True)
-        for a, b in ((0, 1100), (1100, 1250), (1250, 4020), (4020, n))
-    ]
-    assert np.array_equal(np.concatenate([c.warming_up for c in chunks]), ref.warming_up)
-    assert np.array_equal(np.concatenate([c.detected for c in chunks]), ref.detected)
+    chunks = [d.run({k: v[a:b] for k, v in part.items()}, resume=True) for a, b in cuts]
+    for f in fields:
+        assert np.array_equal(np.concatenate([getattr(c, f) for c in chunks]), getattr(ref, f))
     samples = _samples(part)
     for compiled in (False, True):
         if compiled and not d.use_compiled(True):
             continue
         step = _steps(d, samples)
-        assert [v.warming_up for v in step] == ref.warming_up.tolist(), compiled
-        assert [v.detected for v in step] == ref.detected.tolist(), compiled
+        for f in fields:
+            assert [getattr(v, f) for v in step] == getattr(ref, f).tolist(), (f, compiled)
     d.use_compiled(None)
     d.reset()
 

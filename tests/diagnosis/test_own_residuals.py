@@ -52,16 +52,21 @@ def test_calibrated_thresholds_are_those_of_the_running_model(ten_minutes):
     diag, rep = train_diagnoser(ten_minutes, false_alarms_per_hour=0.1)
     runs = [io_arrays(r) for r in ten_minutes]
     filt, desc = own_residuals_with_descriptors(diag.model, runs, 0.9, 150)
-    env = fit_envelope(desc, [side_excursions(f) for f in filt])
+    k = DefaultSettings().confirm_samples
+    env = fit_envelope(desc, [side_excursions(f) for f in filt], hold_above_s=2.0)
     np.testing.assert_array_equal(diag.envelope.factors, env.factors)
+    assert diag.envelope.hold_above_s == env.hold_above_s == 2.0
     scales = [env.scale(d[:, 0], d[:, 1]) for d in desc]
-    cal = calibrate_thresholds(filt, 0.9, 0.02, 0.1, scales=scales)
+    cal = calibrate_thresholds(filt, 0.9, 0.02, 0.1, scales=scales, confirm_samples=k)
+    assert k > 1 and diag.detector.confirm_samples == k  # confirmed after k alarms in a row
     assert diag.detector == cal.detector == rep.calibration.detector
     assert any("operating cell" in n for n in rep.notes)
 
     plain, rep = train_diagnoser(
         ten_minutes, false_alarms_per_hour=0.1, settings=DefaultSettings(threshold_envelope=False)
     )
-    cal = calibrate_thresholds(own_residuals(plain.model, runs, 0.9, 150), 0.9, 0.02, 0.1)
+    cal = calibrate_thresholds(
+        own_residuals(plain.model, runs, 0.9, 150), 0.9, 0.02, 0.1, confirm_samples=k
+    )
     assert plain.envelope is None
     assert plain.detector == cal.detector == rep.calibration.detector
