@@ -18,6 +18,7 @@ LAYERS = {
     "diagd": 0,  # __init__: the version only
     "diagd.errors": 0,
     "diagd.schema": 0,
+    "diagd.lazylog": 0,  # a module's logger, logging imported at its first message
     "diagd.resources": 1,
     "diagd.diagnosis": 2,
     "diagd.can": 2,
