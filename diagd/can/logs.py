@@ -18,7 +18,6 @@ Two ways out: :func:`iter_log_frames` here yields ``can.Message`` objects (any f
 
 from __future__ import annotations
 
-import gzip
 import io
 import os
 import sys
@@ -153,6 +152,8 @@ class BoundedGzip(io.RawIOBase):
     def __init__(self, name: str) -> None:
         self.name = name
         self.out = 0  # bytes decompressed so far
+        import gzip  # only for .gz logs
+
         self._raw = open(name, "rb")  # noqa: SIM115 (closed with this object)
         self._gz = gzip.GzipFile(fileobj=self._raw, mode="rb")
 

@@ -30,13 +30,12 @@ import math
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from diagd.dtc.debounce import FAILED, PASSED, PREFAILED, PREPASSED
 from diagd.dtc.records import DtcChange, DtcEntry, DtcRecord
 from diagd.dtc.snapshot import Signals, finite_or_none, freeze_frame
 from diagd.dtc.status import STATUS_AVAILABILITY_MASK, Status
-from diagd.dtc.store import DtcStore
 from diagd.dtc.table import (
     DEFAULT_TABLE,
     GROUP_ALL,
@@ -50,6 +49,9 @@ from diagd.dtc.table import (
 )
 from diagd.dtc.tails import TAIL_S, FaultTails
 from diagd.schema import NO_FAULT, SAMPLE_TIME_S, Verdict
+
+if TYPE_CHECKING:  # the store (sqlite3) is imported only where one is opened
+    from diagd.dtc.store import DtcStore
 
 # DtcChange and DtcRecord are what DtcManager returns.
 __all__ = ["TAIL_S", "DtcChange", "DtcManager", "DtcRecord"]

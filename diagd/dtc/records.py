@@ -6,12 +6,31 @@ and a DIAG_DTC frame); `DtcEntry` converts to both and to and from a stored row 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 from diagd.dtc.status import STATUS_AFTER_CLEAR, Status, status_names
-from diagd.dtc.store import StoredDtc
 from diagd.dtc.table import DtcDef
+
+
+@dataclass(frozen=True, slots=True)
+class StoredDtc:
+    """One DTC's persistent state, as a row of the ``dtc`` table (`diagd.dtc.store` keeps it).
+
+    Defined here, not beside the store, so that diagnosing without a store (replay) does not
+    import sqlite3."""
+
+    dtc: int  # 3-byte DTC number (SAE J2012 code << 8 | failure type byte)
+    status: int  # ISO 14229-1 status byte 0..255
+    fdc: int  # fault detection counter, -128..127
+    occurrence: int  # times testFailed went 0 -> 1 since the last clear, 0..255
+    aging: int  # fault-free completed operation cycles since confirmed, >= 0
+    failed_cycles: int  # operation cycles with a qualified failure (toward confirmation)
+    max_fdc_cycle: int  # max FDC this operation cycle, -128..127
+    max_fdc_since_clear: int  # max FDC since the last clear, -128..127
+    confidence: float  # classifier confidence at the last failing sample, 0..1
+    snapshot: Mapping[str, Any] | None = field(default=None)  # freeze frame, None before one
 
 
 @dataclass(frozen=True, slots=True)

@@ -31,10 +31,10 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from diagd.dtc.records import StoredDtc
 from diagd.errors import DiagdError
 
 SCHEMA_VERSION = 2
@@ -83,22 +83,6 @@ class StoreCorruptError(StoreError):
 
 class StoreForeignError(StoreError):
     """The file is a SQLite database, but not a diagd DTC store (or a newer schema)."""
-
-
-@dataclass(frozen=True, slots=True)
-class StoredDtc:
-    """One DTC's persistent state, as a row of the ``dtc`` table."""
-
-    dtc: int  # 3-byte DTC number (SAE J2012 code << 8 | failure type byte)
-    status: int  # ISO 14229-1 status byte 0..255
-    fdc: int  # fault detection counter, -128..127
-    occurrence: int  # times testFailed went 0 -> 1 since the last clear, 0..255
-    aging: int  # fault-free completed operation cycles since confirmed, >= 0
-    failed_cycles: int  # operation cycles with a qualified failure (toward confirmation)
-    max_fdc_cycle: int  # max FDC this operation cycle, -128..127
-    max_fdc_since_clear: int  # max FDC since the last clear, -128..127
-    confidence: float  # classifier confidence at the last failing sample, 0..1
-    snapshot: Mapping[str, Any] | None = field(default=None)  # freeze frame, None before one
 
 
 def default_store_path() -> Path:
