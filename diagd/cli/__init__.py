@@ -18,7 +18,7 @@ import importlib
 import sys
 from collections.abc import Iterable
 
-from diagd import __version__
+from diagd import __version__, startup
 from diagd.cli.options import HelpFormatter, Parser, exit_codes
 from diagd.errors import DiagdError
 
@@ -115,12 +115,25 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line ``argv`` (default: the program's own arguments) and return its exit
     status. As the program itself (``argv`` None), a command that sets ``exit_at_once`` (replay)
-    ends the process here, see :func:`_exit_at_once`."""
-    args = parse(argv)
-    rc = _run(args)
+    ends the process here, see :func:`_exit_at_once`. The garbage collector waits out the
+    start-up of a command in ``_HELD_UNTIL_READY`` (`diagd.startup`)."""
+    startup.hold(freeze=argv is None)
+    try:
+        args = parse(argv)
+        if getattr(args, "command", None) not in _HELD_UNTIL_READY:
+            startup.ready()
+        rc = _run(args)
+    finally:
+        startup.ready()
     if argv is None and getattr(args, "exit_at_once", False):
         _exit_at_once(rc)
     return rc
+
+
+# The commands whose start-up runs without the garbage collector: they call
+# diagd.cli.components.build_components, which lets it run again once the DBC, the model and
+# the DTC memory are loaded (None: the live daemon). Any other command: after the parse.
+_HELD_UNTIL_READY = {"replay", "demo", None}
 
 
 def _exit_at_once(rc: int) -> None:

@@ -10,6 +10,7 @@ import argparse
 import sys
 from typing import Any
 
+from diagd import startup
 from diagd.cli.options import use_ambient
 
 
@@ -33,7 +34,6 @@ def build_components(
     from diagd.diagnosis.modelfile import ModelFileError
     from diagd.diagnosis.pipeline import Diagnoser
     from diagd.dtc.manager import DtcManager
-    from diagd.dtc.store import DtcStore, StoreError
 
     def warn(msg: str) -> None:
         print(f"diagd: warning: {msg}", file=sys.stderr)
@@ -66,11 +66,14 @@ def build_components(
     moved = None
     store_path = getattr(args, "store", None)
     if store_path is not None or store_default:
+        from diagd.dtc.store import DtcStore, StoreError  # sqlite3: only with a store
+
         try:
             store, moved = DtcStore.open_or_recover(store_path)
         except StoreError as exc:
             raise SystemExit(_err(str(exc))) from None
     dtc = DtcManager(store=store, sample_time_s=diagnoser.sample_time_s)
+    startup.ready()  # what lives as long as the run is made: the collector runs again
     return {
         "db": db,
         "signals": smap,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 
@@ -111,8 +112,10 @@ def test_a_command_line_that_starts_with_its_subcommand_parses_as_the_full_parse
 
 
 def test_a_short_replay_imports_nothing_it_does_not_use(tmp_path):
-    """A healthy log without a problem logs nothing and writes no cache: no logging, tempfile
-    or difflib (3-4 ms of start-up together), nor the daemon's option machinery."""
+    """A healthy log without a problem logs nothing and, its caches warm, writes none: no
+    logging, tempfile or difflib, no tomllib (the shipped map's content is cached), sqlite3
+    (no DTC store asked for), gzip (the log is not gzipped), nor the daemon's option machinery.
+    The first run (cold caches) may import what writing them needs; the second may not."""
     import dataclasses
 
     from virtual_ecu.record import record
@@ -121,15 +124,93 @@ def test_a_short_replay_imports_nothing_it_does_not_use(tmp_path):
     log = tmp_path / "two.log"
     record(dataclasses.replace(load_scenario("healthy"), samples=1), log)
     probe = (
-        f"import sys\nfrom diagd.cli import main\nmain(['replay', '-q', {str(log)!r}])\n"
-        "print(' '.join(sys.modules))"
+        f"import gc, sys\nfrom diagd.cli import main\nmain(['replay', '-q', {str(log)!r}])\n"
+        "print(gc.isenabled(), ' '.join(sys.modules))"
     )
-    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    mods = set(r.stdout.split())
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    env.pop("DIAGD_NO_DBC_CACHE", None)
+    for _ in ("cold", "warm"):
+        r = subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, env=env
+        )
+        assert r.returncode == 0, r.stderr
+    enabled, *mods = r.stdout.split()
+    assert enabled == "True"  # the collector runs again after the start-up
     assert "diagd.runtime.bulk_replay" in mods  # it did replay
-    unused = {"logging", "tempfile", "difflib", "diagd.cli.live", "diagd.cli.service_config"}
-    assert not mods & unused, sorted(mods & unused)
+    unused = {"logging", "tempfile", "difflib", "tomllib", "sqlite3", "gzip"}
+    unused |= {"diagd.cli.live", "diagd.cli.service_config", "diagd.dtc.store"}
+    assert not set(mods) & unused, sorted(set(mods) & unused)
+
+
+def test_the_collector_waits_out_a_replays_start_up_and_runs_for_its_work(tmp_path, monkeypatch):
+    """No collection while diagd.startup holds it (imports, DBC, model, DTC memory); it is
+    held until build_components has loaded them, and enabled again after."""
+    import dataclasses
+    import gc
+
+    from diagd import startup
+    from diagd.cli import components, main
+    from virtual_ecu.record import record
+    from virtual_ecu.scenario import load_scenario
+
+    log = tmp_path / "two.log"
+    record(dataclasses.replace(load_scenario("healthy"), samples=20), log)
+    seen = {"held_at_build": None, "collections_held": 0, "ready_at_work": None}
+    build = components.build_components
+
+    def spy_build(*a, **k):
+        seen["held_at_build"] = startup.held() and not gc.isenabled()
+        parts = build(*a, **k)
+        seen["ready_at_work"] = not startup.held() and gc.isenabled()
+        return parts
+
+    def on_gc(phase, info):
+        if phase == "start" and startup.held():
+            seen["collections_held"] += 1
+
+    monkeypatch.setattr(components, "build_components", spy_build)
+    gc.callbacks.append(on_gc)
+    try:
+        assert main(["replay", "-q", str(log)]) == 0
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert seen == {"held_at_build": True, "collections_held": 0, "ready_at_work": True}
+    assert gc.isenabled() and gc.get_freeze_count() == 0  # in-process: nothing frozen
+    # a command outside the held set (here `config example`) runs with the collector on
+    from diagd.cli import config
+
+    state = []
+    monkeypatch.setattr(config, "run_example", lambda args: state.append(gc.isenabled()) or 0)
+    assert main(["config", "example"]) == 0 and state == [True]
+
+
+def test_startup_hold_and_ready_restore_the_collector_as_they_found_it():
+    import gc
+
+    from diagd import startup
+
+    assert gc.isenabled()
+    startup.hold()
+    assert not gc.isenabled() and startup.held()
+    startup.ready()
+    assert gc.isenabled() and not startup.held()
+    startup.ready()  # twice: nothing more
+    assert gc.isenabled()
+    gc.disable()  # someone else's choice: hold() and ready() leave it alone
+    try:
+        startup.hold()
+        assert not startup.held()
+        startup.ready()
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    before = gc.get_freeze_count()
+    startup.hold(freeze=True)
+    startup.ready()
+    try:
+        assert gc.get_freeze_count() > before and gc.isenabled()
+    finally:
+        gc.unfreeze()
 
 
 def test_parse_gives_the_chosen_subcommand_its_own_options():
