@@ -16,7 +16,6 @@ shipped map ``dbc/engine.signals.toml`` describes ``engine.dbc`` and is the defa
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -169,15 +168,11 @@ def load_signal_map(path: str | Path) -> SignalMap:
         raise SignalMapError(f"signal map not found: {p}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SignalMapError(f"cannot read signal map {p}: {exc}") from None
-    # only here: a model's own map (the usual case) is not TOML
-    if sys.version_info >= (3, 11):
-        import tomllib
-    else:  # pragma: no cover
-        import tomli as tomllib
+    from diagd.can import tomlcache  # only here: a model's own map (the usual case) is not TOML
 
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+        data = tomlcache.loads(text)
+    except ValueError as exc:  # tomllib.TOMLDecodeError
         raise SignalMapError(f"{p}: not valid TOML: {exc}") from None
     return parse_signal_map(data, source=str(p))
 
@@ -188,8 +183,21 @@ def default_signals_path() -> Path:
 
 
 def default_signal_map() -> SignalMap:
-    """The shipped signal map of ``engine.dbc`` (what every model without a map uses)."""
-    return load_signal_map(default_signals_path())
+    """The shipped signal map of ``engine.dbc`` (what every model without a map uses).
+
+    Parsed once while the file is unchanged (its size and mtime): a start-up asks for it twice."""
+    p = default_signals_path()
+    try:
+        st = p.stat()
+        key = (str(p), st.st_size, st.st_mtime_ns)
+    except OSError:
+        return load_signal_map(p)  # its error names the file
+    if _default_map[0] != key:
+        _default_map[:] = [key, load_signal_map(p)]
+    return _default_map[1]
+
+
+_default_map: list[Any] = [None, None]  # [(path, size, mtime_ns), SignalMap] (frozen: shared)
 
 
 _TOP_KEYS = {"sample_time", "outputs", "inputs", "messages", "tx", "uds"}
