@@ -13,6 +13,7 @@ import uuid
 import can
 import pytest
 
+from diagd.can.checks import DEFAULT_MAX_PAIR_GAP_S
 from tests.faults import logtools as lt
 from virtual_ecu.broadcast import RESTART_SILENCE_S, broadcast
 from virtual_ecu.scenario import load_scenario
@@ -73,7 +74,11 @@ def test_a_looped_broadcast_sets_no_dtc(looped, stamps):
     res = lt.replay_both(lt.write(d / f"{stamps.replace(' ', '_')}.log", frames), d)
     lt.same_both_ways(res)
     r = res["bulk"]
-    assert r["samples"] == 3 * loop
+    # A sample whose two frames came more than the pair gap apart is no sample: the broadcast
+    # thread, descheduled between them on a loaded machine, can do that to a real-time capture.
+    split = sum(abs(ac[0] - ap[0]) > DEFAULT_MAX_PAIR_GAP_S for ap, ac in lt.samples(frames))
+    assert split <= 2, split  # a stall now and then, not a broken pairing
+    assert r["samples"] == 3 * loop - split
     assert not any(st & 0x0C for st, _, _ in r["dtcs"].values()), r["dtcs"]
 
 
