@@ -18,8 +18,8 @@ LAYERS = {
     "diagd": 0,  # __init__: the version only
     "diagd.errors": 0,
     "diagd.schema": 0,
-    "diagd.lazylog": 0,
-    "diagd.startup": 0,  # the garbage collector held off during a command's start-up  # a module's logger, logging imported at its first message
+    "diagd.lazylog": 0,  # a module's logger, logging imported at its first message
+    "diagd.startup": 0,  # the garbage collector held off during a command's start-up
     "diagd.resources": 1,
     "diagd.diagnosis": 2,
     "diagd.can": 2,

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from diagd.diagnosis.inputfilters import TAU_MAX_SAMPLES, augment, coefficients
 from diagd.diagnosis.rbf import RBFNetwork
 from diagd.schema import CHANNELS
 
@@ -96,7 +97,9 @@ class ModelConfig:
     and of all three own outputs (>= 1) in that channel's regressor. ``shared`` = one network
     with three outputs over a common regressor (the paper), else one network per channel.
     u_inputs / y_channels: per channel, which of INPUTS and which of CHANNELS (indices) its
-    regressor holds; None = all of them.
+    regressor holds; None = all of them. u_filters: low-passed inputs, (index into INPUTS, time
+    constant in samples) each, the model's inputs after INPUTS (`diagd.diagnosis.inputfilters`;
+    u_inputs indices from len(INPUTS) on read them).
     """
 
     form: str = "incremental"
@@ -116,6 +119,12 @@ class ModelConfig:
     extra: dict = field(default_factory=dict)
     u_inputs: tuple[tuple[int, ...], ...] | None = None
     y_channels: tuple[tuple[int, ...], ...] | None = None
+    u_filters: tuple[tuple[int, float], ...] = ()
+
+    @property
+    def n_inputs(self) -> int:
+        """The model's inputs: INPUTS and the low-passed ones."""
+        return len(INPUTS) + len(self.u_filters)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -128,6 +137,10 @@ class ModelConfig:
                 del d[key]
             else:
                 d[key] = [list(v) for v in d[key]]
+        if self.u_filters:
+            d["u_filters"] = [[int(j), float(tau)] for j, tau in self.u_filters]
+        else:
+            del d["u_filters"]  # as u_inputs: files without filters keep their bytes
         return d
 
     @classmethod
@@ -138,6 +151,7 @@ class ModelConfig:
         for key in ("u_inputs", "y_channels"):
             if d.get(key) is not None:
                 d[key] = tuple(tuple(int(x) for x in v) for v in d[key])
+        d["u_filters"] = tuple((int(j), float(tau)) for j, tau in d.get("u_filters") or ())
         return cls(**d)
 
 
@@ -153,10 +167,13 @@ def regressor_layout(cfg: ModelConfig):
         raise ValueError("input lags must be >= 0 and output lags >= 1")
     lu = max(used_u) if used_u else 0
     ly = max(used_y)
-    terms = [("u", j, lag) for j in range(len(INPUTS)) for lag in range(0, lu + 1)]
+    n_in = cfg.n_inputs
+    if any(not (0 <= j < len(INPUTS) and 0 < tau <= TAU_MAX_SAMPLES) for j, tau in cfg.u_filters):
+        raise ValueError(f"u_filters: (input 0..{len(INPUTS) - 1}, tau in samples, 0..1000]")
+    terms = [("u", j, lag) for j in range(n_in) for lag in range(0, lu + 1)]
     terms += [("y", i, lag) for i in range(len(CHANNELS)) for lag in range(1, ly + 1)]
     reads: dict[str, tuple[tuple[int, ...], ...]] = {}
-    for kind, given, n_sig in (("u", cfg.u_inputs, len(INPUTS)), ("y", cfg.y_channels, len(CHANNELS))):  # fmt: skip
+    for kind, given, n_sig in (("u", cfg.u_inputs, n_in), ("y", cfg.y_channels, len(CHANNELS))):  # fmt: skip
         every = tuple(range(n_sig))
         reads[kind] = given or (every,) * len(CHANNELS)
         if len(reads[kind]) != len(CHANNELS) or any(j not in every for r in reads[kind] for j in r):
@@ -270,7 +287,7 @@ class EngineModel:
         L = max(lu, ly)
         Zs, Ts = [], []
         for ur, yr in runs:
-            us, ys = self.scaling_.u(ur), self.scaling_.y(yr)
+            us, ys = augment(self.scaling_.u(ur), cfg.u_filters), self.scaling_.y(yr)
             Zs.append(build_regressors(cfg, us, ys))
             t = ys[L:] - ys[L - 1 : -1] if cfg.form == "incremental" else ys[L:]
             Ts.append(t)
@@ -310,8 +327,10 @@ class EngineModel:
         self.y_depth_ = ly  # outputs y(k-1)..y(k-ly)
         self.stack_ = StackedRBF(self.nets_, cols, len(terms), self.config.shared)
         self.incremental_ = self.config.form == "incremental"
-        # z(k) = src[gather_] with src = [u(k) (2), y(k-1) (3), z(k-1) (D)].
-        n_u, n_y = len(INPUTS), len(CHANNELS)
+        # z(k) = src[gather_] with src = [u(k) (n_u: INPUTS, then the low-passed ones), y(k-1)
+        # (3), z(k-1) (D)].
+        n_u, n_y = self.config.n_inputs, len(CHANNELS)
+        self.n_u_ = n_u
         pos = {t: n for n, t in enumerate(terms)}
         gather = []
         for kind, j, lag in terms:
@@ -368,7 +387,10 @@ class FreeRunner:
         self._gather = model.gather_
         self._incr = model.incremental_
         self._w = np.ones(2 * st.dim + 1)
-        self._src = np.zeros(len(INPUTS) + len(CHANNELS) + st.dim)
+        self._nb, self._nu = len(INPUTS), model.n_u_  # the inputs given, and with the filtered
+        self._filters = model.config.u_filters
+        self._fa = coefficients(self._filters)
+        self._src = np.zeros(self._nu + len(CHANNELS) + st.dim)
         self._lo, self._hi = CLIP_SCALED
         self.reset()
 
@@ -380,19 +402,25 @@ class FreeRunner:
 
         The histories are filled as if the engine had sat at this sample's inputs and outputs.
         """
-        n_u, n_y = len(INPUTS), len(CHANNELS)
+        n_u, n_y = self._nu, len(CHANNELS)
         src = self._src
-        src[:n_u] = us
+        src[: self._nb] = us
+        for i, (j, _) in enumerate(self._filters):  # started at their input
+            src[self._nb + i] = us[j]
         src[n_u : n_u + n_y] = ys
         for n, (kind, j, _) in enumerate(self.model.terms_):
-            src[n_u + n_y + n] = us[j] if kind == "u" else ys[j]
+            src[n_u + n_y + n] = src[j] if kind == "u" else ys[j]
         self.started = True
         return src[n_u : n_u + n_y].copy()
 
     def step(self, us: np.ndarray | tuple[float, float]) -> np.ndarray:
         """Prediction y(k) (3,), scaled, from scaled inputs u(k) (2,) and the model's own past."""
         src = self._src
-        src[0:2] = us
+        nb, nu = self._nb, self._nu
+        src[:nb] = us
+        if self._filters:
+            for i, ((j, _), a) in enumerate(zip(self._filters, self._fa, strict=True)):
+                src[nb + i] = a * src[nb + i] + (1.0 - a) * us[j]
         z = src[self._gather]
         w = self._w
         d = self._D
@@ -402,10 +430,10 @@ class FreeRunner:
         k = self._K
         out = self._Gt @ np.exp(q[:k]) + q[k:]
         if self._incr:
-            out += src[2:5]
+            out += src[nu : nu + 3]
         np.minimum(np.maximum(out, self._lo, out=out), self._hi, out=out)
-        src[2:5] = out
-        src[5:] = z
+        src[nu : nu + 3] = out
+        src[nu + 3 :] = z
         return out
 
     @property
@@ -439,9 +467,10 @@ class FreeRunner:
         if n == 0:
             return out
         terms = self.model.terms_
+        nu = self._nu
         if state is None:
             k0 = 1
-            steps = us
+            steps = augment(us, self._filters)
             assert ys0 is not None
             Wu, MuT, My, gy, src = self._prepare(steps, ys0)
             full = out
@@ -450,12 +479,13 @@ class FreeRunner:
             # the inputs' history from the state's regressor: u_j(-1 - l) for l < the depth
             lu = self.model.u_depth_ - 1
             pos = {t: i for i, t in enumerate(terms)}
-            hist = [[state[5 + pos[("u", j, lu - 1 - r)]] for j in range(len(INPUTS))]
+            hist = [[state[nu + 3 + pos[("u", j, lu - 1 - r)]] for j in range(nu)]
                     for r in range(lu)]  # fmt: skip
             k0 = lu
-            steps = np.vstack((np.array(hist, dtype=float).reshape(lu, len(INPUTS)), us))
-            Wu, MuT, My, gy, src = self._prepare(steps, state[2:5])
-            src[n_c:] = [state[5 + i] for i, t in enumerate(terms) if t[0] == "y"]
+            new = augment(us, self._filters, prev=state[self._nb : nu])
+            steps = np.vstack((np.array(hist, dtype=float).reshape(lu, nu), new))
+            Wu, MuT, My, gy, src = self._prepare(steps, state[nu : nu + 3])
+            src[n_c:] = [state[nu + 3 + i] for i, t in enumerate(terms) if t[0] == "y"]
             full = np.empty((len(steps), n_c))
         if compiled is not None:
             # Qu a block at a time: 4,096 rows stay in the cache (all of it: 31 MB for 100,000
@@ -480,16 +510,17 @@ class FreeRunner:
         batch loop's final src [y(k), zy(k)] and the inputs (the first held before the start)."""
         terms = self.model.terms_
         n_c = len(CHANNELS)
-        st = np.empty(len(INPUTS) + n_c + len(terms))
-        st[: len(INPUTS)] = steps[-1]
-        st[len(INPUTS) : len(INPUTS) + n_c] = src[:n_c]
+        nu = self._nu
+        st = np.empty(nu + n_c + len(terms))
+        st[:nu] = steps[-1]
+        st[nu : nu + n_c] = src[:n_c]
         ny = 0
         last = len(steps) - 1
         for i, (kind, j, lag) in enumerate(terms):
             if kind == "u":
-                st[5 + i] = steps[max(last - lag, 0), j]
+                st[nu + n_c + i] = steps[max(last - lag, 0), j]
             else:
-                st[5 + i] = src[n_c + ny]
+                st[nu + n_c + i] = src[n_c + ny]
                 ny += 1
         return st
 

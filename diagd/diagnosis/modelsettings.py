@@ -16,6 +16,7 @@ from diagd.diagnosis.calibration import RANGES
 from diagd.diagnosis.classify import FaultClassifier
 from diagd.diagnosis.detect import MAX_CONFIRM_SAMPLES
 from diagd.diagnosis.envelope import ThresholdEnvelope
+from diagd.diagnosis.inputfilters import TAU_MAX_SAMPLES
 from diagd.diagnosis.model import INPUTS, ModelConfig
 from diagd.schema import CHANNELS
 
@@ -179,15 +180,30 @@ def _reads(d: dict, key: str, n: int) -> list[list[int]] | None:
     return v
 
 
+def _filters(d: dict) -> int:
+    """model.u_filters: [input index, time constant in samples] pairs; how many."""
+    v = d.get("u_filters", [])
+    if type(v) is not list or len(v) > 8:
+        raise _Bad("model.u_filters", f"must be up to 8 [input, tau] pairs, got {_show(v)}")
+    for i, pair in enumerate(v):
+        where = f"model.u_filters[{i}]"
+        if type(pair) is not list or len(pair) != 2:
+            raise _Bad(where, f"must be [input index, tau in samples], got {_show(pair)}")
+        _integer({"[0]": pair[0]}, "[0]", where, 0, len(INPUTS) - 1)
+        _number({"[1]": pair[1]}, "[1]", where, 1e-3, TAU_MAX_SAMPLES)
+    return len(v)
+
+
 def _check_model(meta: dict) -> None:
     defaults = ModelConfig().to_dict()
-    optional = set(defaults) | {"u_inputs", "y_channels"}
+    optional = set(defaults) | {"u_inputs", "y_channels", "u_filters"}
     d = {**defaults, **_section(meta, "model", {"u_lags", "y_lags"}, optional)}
     _apply(d, "model.", _MODEL_RULES)
     if type(d["extra"]) is not dict:
         raise _Bad("model.extra", f"must be an object, got {_show(d['extra'])}")
     u, y = _lags(d, "u_lags", 0), _lags(d, "y_lags", 1)
-    u_in = _reads(d, "u_inputs", len(INPUTS)) or [list(range(len(INPUTS)))] * len(CHANNELS)
+    n_in = len(INPUTS) + _filters(d)
+    u_in = _reads(d, "u_inputs", n_in) or [list(range(n_in))] * len(CHANNELS)
     y_in = _reads(d, "y_channels", len(CHANNELS)) or [list(range(len(CHANNELS)))] * len(CHANNELS)
     if not any(y[c] and y_in[c] for c in range(len(CHANNELS))):
         raise _Bad("model.y_lags", "needs at least one output lag")

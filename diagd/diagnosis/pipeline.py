@@ -217,9 +217,11 @@ class Diagnoser:
         reference; None (the default): ``step`` on numpy, ``run`` compiled on long batches
         (``kernels.BATCH_MIN_SAMPLES``) or once the kernels are loaded. The running state
         carries over. Returns whether ``step`` is now compiled (False too when the kernels
-        cannot be loaded: one warning, the numpy path)."""
+        cannot be loaded: one warning, the numpy path; and for a model with low-passed inputs,
+        ``ModelConfig.u_filters``, which the compiled step does not carry: its batch runs
+        compiled, its step on numpy)."""
         self._compiled = on
-        fn = kernels.step_kernel() if on else None
+        fn = kernels.step_kernel() if on and not self.model.config.u_filters else None
         if (fn is not None) != (self._cstep is not None):
             st = self.online_state()
             self._cstep = None if fn is None else stepkernel.CompiledStep(fn, self)

@@ -8,7 +8,9 @@ minutes of driving here). It starts from the default structure and walks coordin
 
 1. per channel, in turn, other input/output lags (one channel's lags changed at a time);
 2. the node count per network;
-3. the ridge (the prior's ``delta``: ridge = 1/delta).
+3. the ridge (the prior's ``delta``: ridge = 1/delta);
+4. speed reading the fuel command low-passed (the port-wall film's lag, which speed follows:
+   ``diagd.diagnosis.inputfilters``), at a few time constants.
 
 A change is kept when the sum over channels of tail / starting tail falls by more than
 ``KEEP_MARGIN``, the tail being the 99th percentile of the absolute eq. 8 filtered
@@ -30,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from diagd.diagnosis.detect import eq8_filter
-from diagd.diagnosis.model import EngineModel, ModelConfig, free_run_residuals
+from diagd.diagnosis.model import INPUTS, EngineModel, ModelConfig, free_run_residuals
 
 U_LAG_CHOICES: tuple[tuple[int, ...], ...] = (
     (0, 1), (1,), (0, 1, 2), (1, 2), (0,), (0, 1, 2, 3), (1, 2, 3), (0, 2),
@@ -40,6 +42,10 @@ U_LAG_CHOICES: tuple[tuple[int, ...], ...] = (
 Y_LAG_CHOICES: tuple[tuple[int, ...], ...] = ((1, 2), (1,), (1, 2, 3), (2,), (1, 2, 3, 4), (2, 3))
 CENTRE_CHOICES = (12, 8, 16, 24)
 DELTA_CHOICES = (1e8, 1e5, 1e3)
+# Time constants (s) of the low-passed fuel speed may read: the film's lag is 0.05-1.5 s, mostly
+# 0.2-0.6 (docs/engine-model.md). Measured on four engines (docs/method.md): 0.3 s lowered the
+# speed channel's tail on three, 0.2 + 0.6 s on the same three.
+FUEL_FILTER_CHOICES_S: tuple[tuple[float, ...], ...] = ((0.3,), (0.2, 0.6), (0.6,))
 DEFAULT_BUDGET = 40
 # The 99th percentile: the 99.9th of ten minutes rests on a handful of excursions, and 40
 # candidates kept on such a noisy score chose the lucky ones (fresh-run tails up to twice the
@@ -90,10 +96,10 @@ def _errors(errs: list[np.ndarray], warmup: int, filter_x: float):
     return mae, tail
 
 
-Move = tuple[str, Any]  # ("u" | "y", (channel, lags)), ("centres", n) or ("delta", d)
+Move = tuple[str, Any]  # ("u" | "y", (channel, lags)), ("centres", n), ("delta", d), ("fuel", taus)
 
 
-def _moves(base: ModelConfig) -> list[Move]:
+def _moves(base: ModelConfig, sample_time_s: float = 0.02) -> list[Move]:
     """The coordinate moves in the order they are tried (round robin over the channels, so a
     small budget treats them alike)."""
     per_channel: list[list[Move]] = [[], [], []]
@@ -114,7 +120,10 @@ def _moves(base: ModelConfig) -> list[Move]:
     head, tail = moves[:6], moves[6:]
     wide: list[Move] = [("centres", n) for n in CENTRE_CHOICES if n != base.n_centres]
     wide += [("delta", d) for d in DELTA_CHOICES if d != base.delta]
-    return head + wide + tail
+    fuel: list[Move] = [
+        ("fuel", tuple(t / sample_time_s for t in taus)) for taus in FUEL_FILTER_CHOICES_S
+    ]
+    return head + wide + fuel + tail
 
 
 def _apply(cfg: ModelConfig, move: Move) -> tuple[ModelConfig, str]:
@@ -130,9 +139,25 @@ def _apply(cfg: ModelConfig, move: Move) -> tuple[ModelConfig, str]:
         y = list(cfg.y_lags)
         y[c] = lags
         return dataclasses.replace(cfg, y_lags=tuple(y)), f"{names[c]} output lags {lags}"
+    if kind == "fuel":
+        return with_fuel_filters(cfg, arg), "speed reads the fuel low-passed, tau " + ", ".join(
+            f"{t:g}" for t in arg
+        ) + " samples"
     if kind == "centres":
         return dataclasses.replace(cfg, n_centres=int(arg)), f"{arg} nodes"
     return dataclasses.replace(cfg, delta=float(arg)), f"ridge {1.0 / float(arg):g}"
+
+
+def with_fuel_filters(cfg: ModelConfig, taus: Sequence[float]) -> ModelConfig:
+    """``cfg`` with the fuel command low-passed at each time constant (samples) as inputs that
+    speed reads (replacing any filters before), the other channels reading what they read."""
+    n_base = len(INPUTS)
+    every = tuple(range(n_base))
+    reads = [tuple(j for j in r if j < n_base) for r in (cfg.u_inputs or (every,) * 3)]
+    reads[0] = reads[0] + tuple(range(n_base, n_base + len(taus)))
+    fuel = INPUTS.index("fuel")
+    filters = tuple((fuel, float(t)) for t in taus)
+    return dataclasses.replace(cfg, u_filters=filters, u_inputs=tuple(reads))
 
 
 def cross_validated_errors(
@@ -158,6 +183,7 @@ def select_structure(
     budget: int = DEFAULT_BUDGET,
     warmup: int = 150,
     filter_x: float = 0.9,
+    sample_time_s: float = 0.02,
 ) -> Selection:
     """Search from ``base`` within ``budget`` candidates; ``train``/``validation``: runs as
     (u (N, 2), y (N, 3)) in physical units; ``filter_x``: the eq. 8 filter the tails are
@@ -176,7 +202,7 @@ def select_structure(
     best_score = float(np.sum(np.asarray(start_tail) / norm))
     best_mae, best_tail = start, start_tail
     tried: list[Candidate] = []
-    for move in _moves(base)[: max(int(budget), 0)]:
+    for move in _moves(base, sample_time_s)[: max(int(budget), 0)]:
         cfg, what = _apply(best_cfg, move)
         try:
             mae, tail = cross_validated_errors(cfg, folds, warmup, filter_x)

@@ -231,7 +231,7 @@ def train_diagnoser(
     if budget > 0 and preset != "paper":
         selection = select_structure(
             [(u, y) for _, u, y in h], [(u, y) for _, u, y in v], cfg, budget=budget,
-            warmup=warm, filter_x=s.filter_x,
+            warmup=warm, filter_x=s.filter_x, sample_time_s=sample_time_s,
         )  # fmt: skip
         model = selection.model
         notes.append(
@@ -404,7 +404,10 @@ def describe_config(cfg: ModelConfig) -> str:
     lags = "; ".join(
         f"{n} u{list(u)} y{list(y)}" for n, u, y in zip(names, cfg.u_lags, cfg.y_lags, strict=True)
     )
-    return f"{lags}; {cfg.n_centres} nodes; ridge {1.0 / cfg.delta:g}"
+    fuel = "".join(
+        f"; speed reads the fuel low-passed, tau {t:g} samples" for _, t in cfg.u_filters
+    )
+    return f"{lags}; {cfg.n_centres} nodes; ridge {1.0 / cfg.delta:g}{fuel}"
 
 
 def coverage_gaps(
