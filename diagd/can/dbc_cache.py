@@ -23,24 +23,21 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from diagd.can import cachefiles
 from diagd.can.dbc import _load_cached, default_dbc_path, load_database, logger
 from diagd.errors import DbcError
 
 FORMAT = 1  # bump when frame_specs' content or meaning changes
-ENV_OFF = "DIAGD_NO_DBC_CACHE"
+ENV_OFF = cachefiles.ENV_OFF  # DIAGD_NO_DBC_CACHE: one switch for both caches
 
 
 def cache_dir() -> Path | None:
     """Where entries live (None: the cache is off)."""
-    if os.environ.get(ENV_OFF, "") not in ("", "0"):
-        return None
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "diagd" / "dbc"
+    return cachefiles.cache_dir("dbc")
 
 
 def parser_id() -> str:
@@ -98,23 +95,7 @@ def write_entry(sha: str, frames: list, problem: str | None, folder: Path | None
         "frames": frames,
         "digest": _digest(frames),
     }
-    import tempfile  # here: only the first run with a DBC writes its entry
-
-    tmp = None
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{sha[:12]}-", suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(entry, fh)
-        os.replace(tmp, folder / f"{sha}.json")
-    except OSError:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-        return False
-    return True
+    return cachefiles.write_json(folder / f"{sha}.json", entry)
 
 
 class CachedDatabase:

@@ -12,28 +12,26 @@ small JSON file instead, named by the SHA-256 of the TOML text:
 - a cache that cannot be written (read-only home, full disk) is no error.
 
 It sits in ``$XDG_CACHE_HOME/diagd/toml`` (``~/.cache/...``); ``DIAGD_NO_DBC_CACHE=1`` turns it
-off with the DBC layout cache (:mod:`diagd.can.dbc_cache`).
+off with the DBC layout cache (:mod:`diagd.can.dbc_cache`, :mod:`diagd.can.cachefiles`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from diagd.can import cachefiles
+
 FORMAT = 1
-ENV_OFF = "DIAGD_NO_DBC_CACHE"  # one switch for both caches of a bus description
+ENV_OFF = cachefiles.ENV_OFF  # DIAGD_NO_DBC_CACHE: one switch for both caches
 
 
 def cache_dir() -> Path | None:
     """Where entries live (None: the cache is off)."""
-    if os.environ.get(ENV_OFF, "") not in ("", "0"):
-        return None
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "diagd" / "toml"
+    return cachefiles.cache_dir("toml")
 
 
 def parser_id() -> str:
@@ -85,27 +83,8 @@ def loads(text: str, folder: Path | None = None) -> dict[str, Any]:
         carried = False
     if carried:
         entry = {"format": FORMAT, "sha256": sha, "parser": parser_id(), "data": data}
-        _write(entry_path, {**entry, "digest": _digest(data)})
+        cachefiles.write_json(entry_path, {**entry, "digest": _digest(data)})
     return data
-
-
-def _write(path: Path, entry: dict[str, Any]) -> None:
-    """Store atomically (a reader sees the old file or the new one); a failure is no error."""
-    import tempfile  # here: only the first run with a file writes its entry
-
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem[:12]}-", suffix=".tmp")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(entry, fh)
-        os.replace(tmp, path)
-    except OSError:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
 
 
 __all__ = ["cache_dir", "loads"]
