@@ -38,7 +38,8 @@ def augment(
     """Scaled inputs ``us`` (N, n) with each filter's column appended: (N, n + len(filters)).
 
     ``prev``: each filter's value before the first row (None: started at the first row's
-    input). The same numbers as :func:`step`, row by row, to round-off (~1e-15)."""
+    input). The same numbers as the recursion row by row (``FreeRunner.step``), to round-off
+    (~1e-15)."""
     us = np.asarray(us, dtype=float)
     if not filters:
         return us
@@ -64,9 +65,4 @@ def augment(
     return out
 
 
-def step(prev: Sequence[float], u: Sequence[float], filters, coefs: Sequence[float]) -> list:
-    """Each filter's value at this sample from its value before and this sample's inputs."""
-    return [a * p + (1.0 - a) * u[j] for p, (j, _), a in zip(prev, filters, coefs, strict=True)]
-
-
-__all__ = ["TAU_MAX_SAMPLES", "augment", "coefficients", "step"]
+__all__ = ["TAU_MAX_SAMPLES", "augment", "coefficients"]

@@ -190,7 +190,7 @@ def _filters(d: dict) -> int:
         if type(pair) is not list or len(pair) != 2:
             raise _Bad(where, f"must be [input index, tau in samples], got {_show(pair)}")
         _integer({"[0]": pair[0]}, "[0]", where, 0, len(INPUTS) - 1)
-        _number({"[1]": pair[1]}, "[1]", where, 1e-3, TAU_MAX_SAMPLES)
+        _number({"[1]": pair[1]}, "[1]", where, 0.0, TAU_MAX_SAMPLES, lo_open=True)
     return len(v)
 
 

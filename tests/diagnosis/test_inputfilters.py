@@ -51,10 +51,6 @@ def test_the_closed_form_is_the_recursion_over_long_runs_and_from_a_value_before
     np.testing.assert_allclose(got[:, 3], _recursion(us[:, 0], tau), rtol=0, atol=1e-12)
     later = inputfilters.augment(us[2000:], [(1, tau)], prev=[got[1999, 2]])
     np.testing.assert_allclose(later[:, 2], got[2000:, 2], rtol=0, atol=1e-12)
-    step = inputfilters.step(
-        [got[1999, 2]], us[2000], [(1, tau)], inputfilters.coefficients([(1, tau)])
-    )
-    assert abs(step[0] - got[2000, 2]) < 1e-12
     assert inputfilters.augment(us, []) is not None and inputfilters.augment(
         us[:0], [(1, tau)]
     ).shape == (0, 3)
