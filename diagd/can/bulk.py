@@ -11,7 +11,6 @@ same line numbers, and with ``strict=True`` after the frames before them.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -125,12 +124,14 @@ def read_frames(paths, **kwargs) -> tuple[FrameArrays, LogStats]:
     return FrameArrays.concatenate(parts), stats
 
 
-@dataclass(slots=True)
 class ReadStats:
     """What :func:`read_samples` counted: the log side and the frame-check side."""
 
-    log: LogStats
-    decoder: DecoderStats
+    __slots__ = ("log", "decoder")
+
+    def __init__(self, log: LogStats, decoder: DecoderStats) -> None:
+        self.log = log
+        self.decoder = decoder
 
     @property
     def bad_lines(self) -> int:

@@ -24,8 +24,7 @@ vectorized block parser (:mod:`diagd.can.candump_blocks`) accepts exactly what i
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from diagd.can.checks import FLAG_ERROR, FLAG_EXTENDED, FLAG_FD, FLAG_REMOTE
 
@@ -60,8 +59,7 @@ class LineProblem(Exception):
         self.code = code
 
 
-@dataclass(frozen=True, slots=True)
-class CandumpRecord:
+class CandumpRecord(NamedTuple):
     """One good candump line's frame."""
 
     timestamp: float

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -153,29 +152,44 @@ def _ts_digits_ok(template: re.Match) -> bool:
     return len(template.group(1).replace(".", "")) <= 18
 
 
-@dataclass(slots=True)
 class Block:
     """What one block of lines holds, in line order."""
 
-    frames: FrameArrays
-    # For the can.Message view (``records``, ``channels``, ``rx``), made only when it is asked
-    # for: bulk replay reads the arrays alone, and a Python object a frame cost about as much
-    # as the vectorized parsing. Rows are line indices in the block.
-    kept: np.ndarray  # the frames' rows
-    parsed: dict[int, CandumpRecord]  # row -> the careful parser's record
-    channel_rows: list[tuple[np.ndarray, str]]  # rows the vectorized route parsed, channel
-    rx_rows: np.ndarray  # per row: received (the R/T suffix; True without one)
-    lines: int = 0
-    skipped: int = 0
-    vectorized: int = 0
-    # bad lines, in line order: line numbers, byte spans in ``buf``, codes and reasons
-    bad_line_no: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    bad_span: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
-    bad_code: list[str] = field(default_factory=list)
-    bad_reason: list[str] = field(default_factory=list)
-    buf: bytes = b""
-    name: str = ""
-    errors: str = "replace"
+    __slots__ = (
+        "frames", "kept", "parsed", "channel_rows", "rx_rows", "lines", "skipped", "vectorized",
+        "bad_line_no", "bad_span", "bad_code", "bad_reason", "buf", "name", "errors",
+    )  # fmt: skip
+
+    def __init__(
+        self,
+        *,
+        frames: FrameArrays,
+        kept: np.ndarray,
+        parsed: dict[int, CandumpRecord],
+        channel_rows: list[tuple[np.ndarray, str]],
+        rx_rows: np.ndarray,
+        bad_line_no: np.ndarray,
+        bad_span: np.ndarray,
+        bad_code: list[str],
+        bad_reason: list[str],
+        buf: bytes = b"",
+        name: str = "",
+        errors: str = "replace",
+    ) -> None:
+        self.frames = frames
+        # For the can.Message view (``records``, ``channels``, ``rx``), made only when it is
+        # asked for: bulk replay reads the arrays alone, and a Python object a frame cost about
+        # as much as the vectorized parsing. Rows are line indices in the block.
+        self.kept = kept  # the frames' rows
+        self.parsed = parsed  # row -> the careful parser's record
+        self.channel_rows = channel_rows  # rows the vectorized route parsed, channel
+        self.rx_rows = rx_rows  # per row: received (the R/T suffix; True without one)
+        self.lines = self.skipped = self.vectorized = 0
+        # bad lines, in line order: line numbers (int64 (n,)), byte spans in ``buf`` (int64
+        # (n, 2)), codes and reasons
+        self.bad_line_no, self.bad_span = bad_line_no, bad_span
+        self.bad_code, self.bad_reason = bad_code, bad_reason
+        self.buf, self.name, self.errors = buf, name, errors
 
     @property
     def records(self) -> list[CandumpRecord | None]:

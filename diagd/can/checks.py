@@ -163,7 +163,6 @@ class DecoderStats:
 PendingAirPath = tuple[float, int, tuple[float, ...], int, bool]
 
 
-@dataclass(slots=True, eq=False)
 class DecoderState:
     """What a decoder carries from one frame (or batch) to the next.
 
@@ -173,14 +172,17 @@ class DecoderState:
     mixed.
     """
 
-    stats: DecoderStats = field(default_factory=DecoderStats)
-    pending: PendingAirPath | None = None
-    last_counter: int | None = None
-    # the last valid ECM_AirPath's (time s, counter, values), duplicates included: a frame
-    # equal to it (counter and values) within DUPLICATE_WINDOW_S is a duplicate
-    last_airpath: tuple[float, int, tuple[float, ...]] | None = None
-    # (counter, values) of the last valid frame when it was an ECM_Actuation (None: an AirPath)
-    last_actuation: tuple[int, tuple[float, ...]] | None = None
+    __slots__ = ("stats", "pending", "last_counter", "last_airpath", "last_actuation")
+
+    def __init__(self) -> None:
+        self.stats = DecoderStats()
+        self.pending: PendingAirPath | None = None
+        self.last_counter: int | None = None
+        # the last valid ECM_AirPath's (time s, counter, values), duplicates included: a frame
+        # equal to it (counter and values) within DUPLICATE_WINDOW_S is a duplicate
+        self.last_airpath: tuple[float, int, tuple[float, ...]] | None = None
+        # (counter, values) of the last valid frame when it was an ECM_Actuation (None: AirPath)
+        self.last_actuation: tuple[int, tuple[float, ...]] | None = None
 
     @property
     def reasons(self) -> dict[str, int]:

@@ -9,10 +9,9 @@ The DBC file is the single source of truth for frame IDs, signal layout and the 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from diagd.can.e2e import profile2_crc
 from diagd.errors import DbcError
@@ -84,8 +83,7 @@ def require_messages(db, names, path: str | Path | None = None) -> None:
             raise DbcError(f"DBC file{where} has no message {name}") from None
 
 
-@dataclass(frozen=True)
-class E2EProfile2:
+class E2EProfile2(NamedTuple):
     """AUTOSAR E2E profile 2 as used here: byte 0 CRC, low nibble of byte 1 the alive counter."""
 
     data_id: int

@@ -12,8 +12,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -27,8 +26,7 @@ _SAMPLE_FIELDS_OF_FRAME: dict[str, tuple[str, ...]] = {
 }
 
 
-@dataclass(frozen=True)
-class Signal:
+class Signal(NamedTuple):
     """One physical signal of a frame, as the fast decoders read it."""
 
     field: str  # Sample field name
@@ -42,8 +40,7 @@ class Signal:
     np_format: str  # numpy dtype string, little-endian
 
 
-@dataclass(frozen=True)
-class FrameLayout:
+class FrameLayout(NamedTuple):
     """One frame's ID, length, E2E data ID and compiled signal readers."""
 
     frame_id: int

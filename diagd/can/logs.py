@@ -22,9 +22,9 @@ import io
 import os
 import sys
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from diagd.can.candump import record_message
 from diagd.can.candump_blocks import Block, byte_blocks, line_groups, parse_block
@@ -55,8 +55,7 @@ GZIP_MAX_RATIO = 50
 GZIP_MAX_BYTES = 64 << 30
 
 
-@dataclass(frozen=True, slots=True)
-class LogReader:
+class LogReader(NamedTuple):
     """How one log format is read."""
 
     # python-can's reader class, by name (python-can is imported only to read such a log);
@@ -64,7 +63,7 @@ class LogReader:
     python_can: str | None
     binary: bool = False  # a gzipped log is opened in binary mode (else text)
     gzip: bool = True  # may be gzipped
-    kwargs: Mapping[str, Any] = field(default_factory=dict)  # for the reader
+    kwargs: Mapping[str, Any] = MappingProxyType({})  # for the reader
 
 
 LOG_READERS: dict[str, LogReader] = {

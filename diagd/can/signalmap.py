@@ -19,7 +19,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from diagd.errors import DiagdError
 from diagd.resources import default_dbc_path
@@ -51,8 +51,7 @@ class SignalMapError(DiagdError):
     """A signal map that cannot be read or does not fit its DBC; the message names the key."""
 
 
-@dataclass(frozen=True)
-class SignalRef:
+class SignalRef(NamedTuple):
     """One mapped signal: physical value in the role's unit = DBC value x scale + offset."""
 
     message: str
@@ -69,8 +68,7 @@ class SignalRef:
         return d
 
 
-@dataclass(frozen=True)
-class CrcSpec:
+class CrcSpec(NamedTuple):
     """A message's protection: AUTOSAR E2E profile 2 (byte 0 CRC, counter in byte 1's low
     nibble; one data ID, or 16 chosen by the counter) or an XOR of all other bytes (``xor8``)."""
 
@@ -90,8 +88,7 @@ class CrcSpec:
         return d
 
 
-@dataclass(frozen=True)
-class MessageChecks:
+class MessageChecks(NamedTuple):
     """Optional per-message checks: alive counter, CRC/checksum, largest age of a value, s."""
 
     counter: str | None = None

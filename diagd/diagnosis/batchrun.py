@@ -14,8 +14,6 @@ outputs to about 1e-15, as BLAS sums a matrix product in an order that depends o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from diagd.diagnosis import kernels
@@ -32,21 +30,40 @@ from diagd.diagnosis.gaps import _counter_array, batch_gaps, missing_before
 from diagd.schema import FAULTS
 
 
-@dataclass
 class OnlineState:
     """What ``step`` carries from one sample to the next (``Diagnoser.online_state``)."""
 
-    started: bool = False
-    src: np.ndarray | None = None  # the model's [u(k), y(k), z(k)] (scaled), when started
-    e: tuple[float, float, float] = (0.0, 0.0, 0.0)  # residual filters
-    co: np.ndarray | None = None  # classifier output filters (5,), None = zeros
-    last_t: float | None = None  # latest finite time since the (re)start
-    last_c: int | None = None  # alive counter of the last diagnosed sample
-    last_us: tuple[float, float] | None = None  # its scaled inputs
-    hold_left: int = 0
-    since_start: int = 0
-    guard_left: int = 0  # samples still held after an input outside its trained range
-    confirm_run: int = 0  # alarms in a row so far (DetectorConfig.confirm_samples)
+    __slots__ = (
+        "started", "src", "e", "co", "last_t", "last_c", "last_us", "hold_left", "since_start",
+        "guard_left", "confirm_run",
+    )  # fmt: skip
+
+    def __init__(
+        self,
+        *,
+        started: bool = False,
+        src: np.ndarray | None = None,
+        e: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        co: np.ndarray | None = None,
+        last_t: float | None = None,
+        last_c: int | None = None,
+        last_us: tuple[float, float] | None = None,
+        hold_left: int = 0,
+        since_start: int = 0,
+        guard_left: int = 0,
+        confirm_run: int = 0,
+    ) -> None:
+        self.started = started
+        self.src = src  # the model's [u(k), y(k), z(k)] (scaled), when started
+        self.e = e  # residual filters
+        self.co = co  # classifier output filters (5,), None = zeros
+        self.last_t = last_t  # latest finite time since the (re)start
+        self.last_c = last_c  # alive counter of the last diagnosed sample
+        self.last_us = last_us  # its scaled inputs
+        self.hold_left = hold_left
+        self.since_start = since_start
+        self.guard_left = guard_left  # samples still held after an input outside its trained range
+        self.confirm_run = confirm_run  # alarms in a row so far (DetectorConfig.confirm_samples)
 
     @property
     def co_array(self) -> np.ndarray:

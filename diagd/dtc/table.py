@@ -8,7 +8,7 @@ confirmation and aging cycles); `validate_table` checks a table before `DtcManag
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from diagd.dtc.debounce import DIRECT, Debounce
 from diagd.schema import FAULTS, SAMPLE_TIME_S
@@ -49,22 +49,19 @@ def decode_dtc(dtc: int) -> tuple[str, int]:
     return f"{_LETTERS[high >> 14]}{(high >> 12) & 3}{high & 0xFFF:03X}", dtc & 0xFF
 
 
-@dataclass(frozen=True, slots=True)
-class FaultMonitor:
+class FaultMonitor(NamedTuple):
     """A fault DTC tested by each trusted verdict: PREFAILED iff detected and isolated to kind."""
 
     kind: str  # a diagd.schema.FAULTS member
 
 
-@dataclass(frozen=True, slots=True)
-class TimeoutMonitor:
+class TimeoutMonitor(NamedTuple):
     """FAILED when no complete sample arrives for more than ``timeout_s``; PASSED on the next."""
 
     timeout_s: float = 0.5
 
 
-@dataclass(frozen=True, slots=True)
-class FrameRateMonitor:
+class FrameRateMonitor(NamedTuple):
     """Invalid-frame ratio over a sliding window: FAILED above ``fail_ratio``, PASSED at or
     below ``pass_ratio`` (hysteresis between), no result with fewer than ``min_frames``."""
 
@@ -74,8 +71,7 @@ class FrameRateMonitor:
     min_frames: int = 50  # half a second of traffic at 2 frames per 20 ms sample
 
 
-@dataclass(frozen=True, slots=True)
-class DtcDef:
+class DtcDef(NamedTuple):
     """One row of the DTC table."""
 
     code: str  # SAE J2012, e.g. "P0106"
@@ -83,7 +79,7 @@ class DtcDef:
     fault_class: int  # DBC DIAG_DTC.FaultClass value
     description: str  # SAE J2012 meaning
     monitor: FaultMonitor | TimeoutMonitor | FrameRateMonitor
-    debounce: Debounce = field(default_factory=Debounce)
+    debounce: Debounce = Debounce()
     confirm_cycles: int = 1  # operation cycles with a FAILED before confirmedDTC
     aging_cycles: int = 40  # fault-free completed cycles before a confirmed DTC is forgotten
     ftb: int = 0  # SAE J2012 failure type byte

@@ -32,8 +32,7 @@ import dataclasses
 import math
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -63,8 +62,7 @@ SUSPECT_RESTART = 3  # irregular samples in one stretch that restart the model a
 PERIOD_S = 1.0  # DIAG_Status, DIAG_DTC repeats, bad-frame summaries
 
 
-@dataclass(frozen=True)
-class FrameCounts:
+class FrameCounts(NamedTuple):
     """The decoder's cumulative counters at one moment (what the 1 s summary reports)."""
 
     accepted: int
@@ -73,7 +71,6 @@ class FrameCounts:
     last: str  # the last rejection, one line
 
 
-@dataclass
 class SenderWatch:
     """The second-sender judgement, once a period: two ECUs sending the engine's frames
     interleave two alive-counter sequences, so most samples jump (the decoder's
@@ -81,9 +78,12 @@ class SenderWatch:
     ``SECOND_SENDER_SHARE`` jumps a sample over a period of at least ``SENDER_MIN_SAMPLES``
     samples, off at a quarter of it."""
 
-    mark: tuple[int, int] = (0, 0)  # (counter jumps, samples) at the last judgement
-    on: bool = False
-    foreign: int = 0  # counter jumps while a second sender was reported (toward U0401)
+    __slots__ = ("mark", "on", "foreign")
+
+    def __init__(self) -> None:
+        self.mark: tuple[int, int] = (0, 0)  # (counter jumps, samples) at the last judgement
+        self.on = False
+        self.foreign = 0  # counter jumps while a second sender was reported (toward U0401)
 
     def judge(self, jumps: int, samples: int) -> tuple[str | None, int, int]:
         """One period's judgement from the cumulative counts: ("second_sender",
@@ -106,7 +106,6 @@ class SenderWatch:
         return None, dj, dn
 
 
-@dataclass
 class SequenceWatch:
     """Per sample: does it continue the stream? Irregular is a sample whose alive counter is
     not the last one's + 1 where the time since the last does not show the samples the counter
@@ -122,14 +121,20 @@ class SequenceWatch:
     the silence: then early says nothing, and the silence is taken as a restart). :meth:`step`
     is one sample (streaming), :meth:`run` a batch of them with the same result (bulk replay)."""
 
-    last_t: float = float("nan")  # time of the last sample (NaN: none, or not finite)
-    last_c: int = -1  # its alive counter (-1: none)
-    last_off: bool = False  # it came off schedule
-    behind_s: float = 0.0  # how late the stream runs: sum of (dt - sample time), floored at 0
-    quiet_for: int = SUSPECT_HOLD  # samples since the last irregular one (capped)
-    stretch: int = 0  # irregular samples in the current suspect stretch
-    resumed: bool = False  # the last one resumed a silence at counter 0 after 15 (ambiguous)
-    resumed_fast: bool = False  # ... and the one before the silence came off schedule
+    __slots__ = (
+        "last_t", "last_c", "last_off", "behind_s", "quiet_for", "stretch", "resumed",
+        "resumed_fast",
+    )  # fmt: skip
+
+    def __init__(self) -> None:
+        self.last_t = float("nan")  # time of the last sample (NaN: none, or not finite)
+        self.last_c = -1  # its alive counter (-1: none)
+        self.last_off = False  # it came off schedule
+        self.behind_s = 0.0  # how late the stream runs: sum of (dt - sample time), floored at 0
+        self.quiet_for = SUSPECT_HOLD  # samples since the last irregular one (capped)
+        self.stretch = 0  # irregular samples in the current suspect stretch
+        self.resumed = False  # the last one resumed a silence at counter 0 after 15 (ambiguous)
+        self.resumed_fast = False  # ... and the one before the silence came off schedule
 
     def step(self, t: float, counter: int | None, sample_time_s: float) -> tuple[bool, bool]:
         """(suspect, restart the model before it) for one sample."""
@@ -233,13 +238,17 @@ def _counter(sample: Sample) -> int | None:
     return c if 0 <= c <= 15 else None
 
 
-@dataclass
 class SessionStats:
-    samples: int = 0  # samples diagnosed
-    tx_errors: int = 0  # DIAG frames the bus refused (dropped, counted)
-    frames_seen: int = 0  # frames handed to on_frame
-    cycles: int = 1  # operation cycles (a new log file or time going back starts one)
-    held: int = 0  # samples whose engine test results were held (irregular stream, 2nd sender)
+    """A session's counters."""
+
+    __slots__ = ("samples", "tx_errors", "frames_seen", "cycles", "held")
+
+    def __init__(self) -> None:
+        self.samples = 0  # samples diagnosed
+        self.tx_errors = 0  # DIAG frames the bus refused (dropped, counted)
+        self.frames_seen = 0  # frames handed to on_frame
+        self.cycles = 1  # operation cycles (a new log file or time going back starts one)
+        self.held = 0  # samples whose engine test results were held (irregular stream, 2nd sender)
 
 
 class DiagSession:
