@@ -16,6 +16,12 @@ The daemon's start is ``diagd -i virtual --no-uds --duration 0.01``: options, DB
 compiled step's load (numba, from its cache), the DTC store, the bus, READY, then an immediate
 stop. Before the numba cache exists the first run compiles (seconds); run the script twice, or
 see bench/bench_core.py for the cold figure.
+
+``--against REV [REV ...]`` also times the 2-frame replay of other git revisions, each checked
+out in a temporary worktree, beside this tree's, round by round (the same interpreter and venv,
+``PYTHONPATH`` to each tree, the working directory outside both), and prints this tree's median
+as a ratio to each: issue 14 asks for half the start-up of the tree it measured,
+``--against de7ef1e``.
 """
 
 from __future__ import annotations
@@ -56,9 +62,11 @@ def commands(tmp: Path) -> dict[str, list[str]]:
     }
 
 
-def run_once(cmd: list[str]) -> float:
+def run_once(cmd: list[str], env: dict[str, str] | None = None, cwd: Path | None = None) -> float:
     t = time.perf_counter()
-    r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    r = subprocess.run(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd
+    )
     dt = time.perf_counter() - t
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({r.returncode}): {r.stderr.strip()}")
@@ -83,6 +91,10 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--repeat", type=int, default=7, help="runs of each command (median)")
+    ap.add_argument(
+        "--against", nargs="+", metavar="REV", default=[],
+        help="git revisions whose 2-frame replay to time beside this tree's (e.g. de7ef1e)",
+    )  # fmt: skip
     args = ap.parse_args()
     # What an install runs: modules from their bytecode (pip writes it for site-packages, an
     # editable install writes diagd's on its first run), not compiled from source each run.
@@ -105,7 +117,48 @@ def main() -> int:
             + (f"  imports: {', '.join(heavy) or 'none of ' + '/'.join(HEAVY)}" if heavy or
                "diagd" in name else "")
         )  # fmt: skip
+    if args.against:
+        against(cmds["diagd replay, a 2-frame log"], args.against, args.repeat, tmp)
     return 0
+
+
+def against(cmd: list[str], revs: list[str], repeat: int, tmp: Path) -> None:
+    """The 2-frame replay of this tree and of each of ``revs``, rounds interleaved."""
+    repo = Path(__file__).resolve().parents[1]
+    trees = {"this tree": repo}
+    try:
+        for rev in revs:
+            where = tmp / f"tree-{rev}"
+            subprocess.run(
+                ["git", "-C", str(repo), "worktree", "add", "--detach", "-f", str(where), rev],
+                check=True, capture_output=True,
+            )  # fmt: skip
+            trees[rev] = where
+        envs = {name: {**os.environ, "PYTHONPATH": str(path)} for name, path in trees.items()}
+        for name in trees:  # each tree's bytecode written, caches filled; not counted
+            run_once(cmd, envs[name], tmp)
+        times: dict[str, list[float]] = {name: [] for name in trees}
+        for _ in range(repeat):
+            for name in trees:
+                times[name].append(run_once(cmd, envs[name], tmp))
+        med = {name: statistics.median(ts) for name, ts in times.items()}
+        low = {name: min(ts) for name, ts in times.items()}
+        print(f"2-frame replay against other trees, {repeat} rounds (median; fastest):")
+        for name in trees:
+            ratio = (
+                ""
+                if name == "this tree"
+                else f"  this tree = {med['this tree'] / med[name]:.3f}x"
+                f" ({low['this tree'] / low[name]:.3f}x of the fastest)"
+            )
+            print(f"  {name:<12} {1e3 * med[name]:5.0f} ms; {1e3 * low[name]:5.0f} ms{ratio}")
+    finally:
+        for name, path in trees.items():
+            if name != "this tree":
+                subprocess.run(
+                    ["git", "-C", str(repo), "worktree", "remove", "--force", str(path)],
+                    capture_output=True,
+                )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 # Reasons a frame is dropped; ``rejected`` is their sum. ``counter_jump`` is an event (the frame
 # may still be used), counted in the same dict for the daemon's bad-frame summaries; how many
@@ -96,8 +96,7 @@ def counter_jump_detail(last: int, counter: int) -> str:
     return f"alive counter {last} -> {counter} ({lost} sample(s) lost if time shows a gap)"
 
 
-@dataclass(frozen=True, slots=True)
-class FrameIssue:
+class FrameIssue(NamedTuple):
     """Why a frame was rejected (or where the alive counter jumped), for logs and events."""
 
     reason: str  # a REASONS member

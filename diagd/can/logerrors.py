@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from diagd.errors import DiagdError
 
@@ -31,8 +31,7 @@ class LogFileError(LogError):
     """The log file is missing or cannot be opened."""
 
 
-@dataclass(frozen=True, slots=True)
-class BadLine:
+class BadLine(NamedTuple):
     """One line (or record) of a log that could not be used."""
 
     path: str

@@ -7,15 +7,13 @@ and a DIAG_DTC frame); `DtcEntry` converts to both and to and from a stored row 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from diagd.dtc.status import STATUS_AFTER_CLEAR, Status, status_names
 from diagd.dtc.table import DtcDef
 
 
-@dataclass(frozen=True, slots=True)
-class StoredDtc:
+class StoredDtc(NamedTuple):
     """One DTC's persistent state, as a row of the ``dtc`` table (`diagd.dtc.store` keeps it).
 
     Defined here, not beside the store, so that diagnosing without a store (replay) does not
@@ -30,11 +28,10 @@ class StoredDtc:
     max_fdc_cycle: int  # max FDC this operation cycle, -128..127
     max_fdc_since_clear: int  # max FDC since the last clear, -128..127
     confidence: float  # classifier confidence at the last failing sample, 0..1
-    snapshot: Mapping[str, Any] | None = field(default=None)  # freeze frame, None before one
+    snapshot: Mapping[str, Any] | None = None  # freeze frame, None before one
 
 
-@dataclass(frozen=True, slots=True)
-class DtcChange:
+class DtcChange(NamedTuple):
     """A status change of one DTC (what the daemon turns into an event and a DIAG_DTC frame).
 
     ``what`` lists, in order: failed (testFailed 0->1), pending, confirmed, healed
@@ -74,8 +71,7 @@ class DtcChange:
         }
 
 
-@dataclass(frozen=True, slots=True)
-class DtcRecord:
+class DtcRecord(NamedTuple):
     """A read-only view of one DTC's memory (what UDS 0x19 reports)."""
 
     code: str
