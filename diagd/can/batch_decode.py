@@ -20,6 +20,8 @@ decoder's ``record_*`` and ``explain_rejection`` methods, which count nothing.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from diagd.can.arrays import SampleArrays
@@ -44,67 +46,38 @@ _ACTUATION_FIELDS = ("throttle_deg", "fuel_gps")
 _OUTCOME_CODE = {name: k for k, name in enumerate(OUTCOMES)}
 
 
-class _Checked:
-    """The per-frame checks of a batch: masks over its n frames and the decoded values."""
+class _Checked(NamedTuple):
+    """The per-frame checks of a batch: masks over its n frames and the decoded values (the
+    arrays are filled in place, the fields never rebound)."""
 
-    __slots__ = ("is_ap", "ok", "bad_kind", "bad_len", "bad_crc", "bad_range", "values", "dup_ap")
-
-    def __init__(
-        self,
-        is_ap: np.ndarray,
-        ok: np.ndarray,
-        bad_kind: np.ndarray,
-        bad_len: np.ndarray,
-        bad_crc: np.ndarray,
-        bad_range: np.ndarray,
-        values: dict[str, np.ndarray],
-        dup_ap: np.ndarray,
-    ) -> None:
-        self.is_ap = is_ap  # a standard-ID ECM_AirPath that is no error frame
-        self.ok = ok  # passed every check
-        self.bad_kind, self.bad_len, self.bad_crc, self.bad_range = (
-            bad_kind, bad_len, bad_crc, bad_range,
-        )  # fmt: skip
-        self.values = values  # field -> physical value per frame (0 where not decoded)
-        self.dup_ap = dup_ap  # a valid ECM_AirPath that repeats the last one (not in ``ok``)
+    is_ap: np.ndarray  # a standard-ID ECM_AirPath that is no error frame
+    ok: np.ndarray  # passed every check
+    bad_kind: np.ndarray
+    bad_len: np.ndarray
+    bad_crc: np.ndarray
+    bad_range: np.ndarray
+    values: dict[str, np.ndarray]  # field -> physical value per frame (0 where not decoded)
+    dup_ap: np.ndarray  # a valid ECM_AirPath that repeats the last one (not in ``ok``)
 
     def bad_rows(self) -> np.ndarray:
         return np.flatnonzero(self.bad_kind | self.bad_len | self.bad_crc | self.bad_range)
 
 
-class _Valid:
+class _Valid(NamedTuple):
     """The sequence of frames that passed the checks, in order; with a pending ECM_AirPath
     from before the batch it comes first (``off`` = 1) and has no row of its own."""
 
-    __slots__ = (
-        "idx", "ap", "ctr", "t", "off", "pending", "pair", "unpaired_ap", "unpaired_act",
-        "trailing_pending", "dup_act",
-    )  # fmt: skip
-
-    def __init__(
-        self,
-        idx: np.ndarray,
-        ap: np.ndarray,
-        ctr: np.ndarray,
-        t: np.ndarray,
-        off: int,
-        pending: PendingAirPath | None,
-        pair: np.ndarray,
-        unpaired_ap: np.ndarray,
-        unpaired_act: np.ndarray,
-        trailing_pending: bool,
-        dup_act: np.ndarray,
-    ) -> None:
-        self.idx = idx  # rows of the batch's valid frames
-        self.ap = ap  # per element: an ECM_AirPath (else an ECM_Actuation)
-        self.ctr = ctr  # alive counter
-        self.t = t  # time, s
-        self.off = off
-        self.pending = pending  # the decoder's pending ECM_AirPath at the batch's start
-        self.pair = pair  # pair[k]: element k (AirPath) pairs with k + 1
-        self.unpaired_ap, self.unpaired_act = unpaired_ap, unpaired_act
-        self.trailing_pending = trailing_pending  # the last element is an AirPath still waiting
-        self.dup_act = dup_act  # an ECM_Actuation that repeats the one before it
+    idx: np.ndarray  # rows of the batch's valid frames
+    ap: np.ndarray  # per element: an ECM_AirPath (else an ECM_Actuation)
+    ctr: np.ndarray  # alive counter
+    t: np.ndarray  # time, s
+    off: int
+    pending: PendingAirPath | None  # the decoder's pending ECM_AirPath at the batch's start
+    pair: np.ndarray  # pair[k]: element k (AirPath) pairs with k + 1
+    unpaired_ap: np.ndarray
+    unpaired_act: np.ndarray
+    trailing_pending: bool  # the last element is an ECM_AirPath still waiting
+    dup_act: np.ndarray  # an ECM_Actuation that repeats the one before it
 
     @property
     def m(self) -> int:
