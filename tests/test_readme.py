@@ -22,6 +22,8 @@ from pathlib import Path
 
 import pytest
 
+from diagd.diagnosis.envelope import BINS
+
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
 SETUP = re.compile(r"^python3 -m venv \.venv && \.venv/bin/pip install -q -e \S+ && ")
@@ -95,4 +97,4 @@ def test_readme_blocks_run_as_written(scratch):
     # the recipe's model calibrated its thresholds, per operating cell (diagd.diagnosis.envelope)
     meta = json.loads((scratch / "my-model.json").read_text())
     assert meta["info"]["calibration"]["false_alarms_per_hour"] == 0.1
-    assert meta["envelope"]["bins"] == 5
+    assert meta["envelope"]["bins"] == BINS

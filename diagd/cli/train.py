@@ -97,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--fixed-thresholds",
         action="store_true",
         help="one threshold per side of each residual everywhere; by default they move with "
-        "the operating point (5 x 5 cells of throttle and the model's predicted speed: wider "
+        "the operating point (8 x 8 cells of throttle and the model's predicted speed: wider "
         "where the healthy driving shows the model errs more or was sparse, narrower where "
         "it is well known; docs/method.md)",
     )
@@ -253,8 +253,8 @@ def run(args: argparse.Namespace) -> int:
                 f"  {f.side:<15} {f.threshold:.4f} ({f.low:.4f}..{f.high:.4f}), "
                 f"{f.peaks} episodes above {f.base:.4f}"
             )
-        # the interval is the tail fit's; what other driving brings is not in it (measured:
-        # 35-60x the asked rate on three of five engines, docs/method.md)
+        # the interval is the tail fit's; what other driving brings is not in it (measured over
+        # 10 unseen hours: 0-1.3/h for 0.1/h, docs/method.md, "Thresholds alone")
         print(
             f"note: the rate is extrapolated from {cal.hours * 60:.1f} min to "
             f"{1.0 / cal.rate_per_hour:g} h of driving, and driving unlike these logs can "

@@ -45,7 +45,13 @@ from diagd.diagnosis.detect import DetectorConfig, combined_residual, side_thres
 
 N_SIDES = 7  # SIDES of diagd.diagnosis.calibrate, in that order
 FACTOR_RANGE = (0.5, 4.0)
-BINS = 5
+# Cells per axis. 8 since 2026-12-25 (5 before): finer cells set the rare corners of the map
+# apart (a closed throttle at high speed, a long hold at full load near the top of the speed
+# range), where the prior widens the thresholds, from the well-driven middle. Measured with
+# bench/threshold_designs.py, 10 h of unseen healthy driving per engine, the five engines of the
+# family x three k-means draws: false-alarm episodes 121 -> 74, per-sample detection (m >= 0.10)
+# up on 12 rows of 15 (down on 2), mean 0.955 -> 0.956 (docs/method.md, "Thresholds alone").
+BINS = 8
 PRIOR = 100.0  # effective samples
 PRIOR_RATIO = 1.5
 QUANTILE = 0.99

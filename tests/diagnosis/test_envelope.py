@@ -36,7 +36,7 @@ def test_a_cell_with_larger_excursions_gets_a_larger_factor_and_an_empty_one_the
     x = np.abs(rng.normal(size=(n, 7)))
     loud = (d[:, 0] < 0.2) & (d[:, 1] < 0.2)  # cell 0
     x[loud] *= 3.0
-    env = fit_envelope([d], [x])
+    env = fit_envelope([d], [x], bins=5)  # the cells below are of a 5 x 5 grid
     f = env.factors
     assert f[0].min() > 1.5  # the loud cell (its 3x also raises the whole driving's quantile)
     quiet = [c for c in range(5, 15)]  # throttle 0.2..0.6: visited, ordinary
@@ -257,3 +257,17 @@ def test_the_hold_above_the_range_is_kept_in_the_model_file(tmp_path):
     assert Diagnoser.from_file(q).range_hold_samples == 0
     with pytest.raises(ValueError, match="hold_above_s"):
         ThresholdEnvelope(5, np.ones((25, 7)), hold_above_s=-1.0)
+
+
+def test_train_help_names_the_cells_train_fits():
+    """`diagd train --help` says how many cells the thresholds move over; the parser does not
+    import the numerics (start-up), so the number is written there: it must be BINS."""
+    import argparse
+
+    from diagd.cli import train as train_cli
+    from diagd.diagnosis.envelope import BINS
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    train_cli.register(sub)
+    text = " ".join(sub.choices["train"].format_help().split())
+    assert f"({BINS} x {BINS} cells of throttle" in text
