@@ -3,27 +3,16 @@
 Same code as `python bench/generalisation.py`; asserts the issue-3 targets the model meets.
 """
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
 pytest.importorskip("virtual_ecu.simulate")
 
 
-def _bench():
-    path = Path(__file__).resolve().parents[2] / "bench" / "generalisation.py"
-    spec = importlib.util.spec_from_file_location("generalisation_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.slow
-def test_default_model_generalises_to_unseen_scenarios():
+def test_default_model_generalises_to_unseen_scenarios(bench):
     from diagd.diagnosis.pipeline import Diagnoser
 
-    g = _bench()
+    g = bench("generalisation")
     res = g.evaluate(Diagnoser.from_file())
     assert res["scenarios"] >= 20
     assert res["tdr_ge_0.10"] >= 0.95, res["tdr_ge_0.10"]

@@ -3,8 +3,6 @@ diagd would do only if that detector is diagd's. Checked against ``Diagnoser.run
 envelope, a range hold and a confirmation, on a fault run and with the thresholds changed."""
 
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,16 +15,8 @@ simulate = pytest.importorskip("virtual_ecu.simulate").simulate
 load_scenario = pytest.importorskip("virtual_ecu.scenario").load_scenario
 
 
-def _bench():
-    path = Path(__file__).resolve().parents[2] / "bench" / "threshold_designs.py"
-    spec = importlib.util.spec_from_file_location("threshold_designs_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_the_bench_detector_is_diagds():
-    b = _bench()
+def test_the_bench_detector_is_diagds(bench):
+    b = bench("threshold_designs")
     parts = modelfile.load_parts()
     rng = np.random.default_rng(5)
     env = ThresholdEnvelope(8, rng.uniform(0.5, 2.0, (64, 7)), hold_above_s=2.0)
