@@ -108,22 +108,22 @@ def score(design, unseen: Runs, faults: Runs) -> str:
 
 
 def recalibrated(diag, healthy, *, bins=None, prior=None, confirm=None):
-    """Cells and thresholds fitted as ``diagd train`` fits them, on the ``healthy`` (t, u, y)
-    runs, with one setting changed."""
-    from diagd.diagnosis import envelope as envmod
-    from diagd.diagnosis.calibrate import calibrate_thresholds
-    from diagd.diagnosis.train import own_residuals_with_descriptors
+    """Cells and thresholds fitted as ``diagd train`` fits them
+    (``diagd.diagnosis.train.calibrate_model``), on the ``healthy`` (t, u, y) runs, with one
+    setting changed."""
+    from diagd.diagnosis.train import DefaultSettings, calibrate_model
 
     det = diag.detector
-    k = confirm or det.confirm_samples
-    filt, desc = own_residuals_with_descriptors(diag.model, healthy, det.filter_x,
-                                                diag.warmup_samples)  # fmt: skip
-    env = envmod.fit_envelope(desc, [envmod.side_excursions(f) for f in filt],
-                              bins=bins or envmod.BINS, prior=prior or envmod.PRIOR,
-                              hold_above_s=diag.envelope.hold_above_s)  # fmt: skip
-    cal = calibrate_thresholds(filt, det.filter_x, diag.sample_time_s, 0.1, confirm_samples=k,
-                               scales=[env.scale(d[:, 0], d[:, 1]) for d in desc])  # fmt: skip
-    return _thresholds(cal.detector), env, k
+    s = dataclasses.replace(
+        DefaultSettings(),
+        filter_x=det.filter_x,
+        warmup_samples=diag.warmup_samples,
+        hold_above_s=diag.envelope.hold_above_s,
+        confirm_samples=confirm or det.confirm_samples,
+    )
+    kw = {k: v for k, v in (("bins", bins), ("prior", prior)) if v is not None}
+    env, cal = calibrate_model(diag.model, healthy, s, diag.sample_time_s, 0.1, **kw)
+    return _thresholds(cal.detector), env, s.confirm_samples
 
 
 def engine_rows(name: str, hours: float, extra_hours: float, model_seed: int = 0) -> list[str]:

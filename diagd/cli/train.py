@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
                 f"{f.peaks} episodes above {f.base:.4f}"
             )
         # the interval is the tail fit's; what other driving brings is not in it (measured over
-        # 10 unseen hours: 0-1.3/h for 0.1/h, docs/method.md, "Thresholds alone")
+        # 10 unseen hours: 0-2.2/h for 0.1/h on seven engines, docs/method.md, "Thresholds alone")
         print(
             f"note: the rate is extrapolated from {cal.hours * 60:.1f} min to "
             f"{1.0 / cal.rate_per_hour:g} h of driving, and driving unlike these logs can "

@@ -266,23 +266,14 @@ def train_diagnoser(
             full = [io(a) for a in healthy]
             model = EngineModel(cfg_final).fit([r[1] for r in full], [r[2] for r in full])
             judged = full + ([io(a) for a in validation] if validation else [])
-            filt, desc = own_residuals_with_descriptors(model, judged, s.filter_x, warm)
-            scales = None
-            if s.threshold_envelope:
-                envelope = fit_envelope(
-                    desc, [side_excursions(f) for f in filt], hold_above_s=s.hold_above_s
-                )
-                scales = [envelope.scale(d[:, 0], d[:, 1]) for d in desc]
             try:
-                calibration = calibrate_thresholds(
-                    filt, s.filter_x, sample_time_s, false_alarms_per_hour, scales=scales,
-                    confirm_samples=s.confirm_samples,
-                )  # fmt: skip
+                envelope, calibration = calibrate_model(
+                    model, judged, s, sample_time_s, false_alarms_per_hour
+                )
                 det = calibration.detector
                 if envelope is not None:
                     notes.append(envelope.describe())
             except CalibrationError as exc:
-                envelope = None
                 if not force:
                     raise
                 warnings.append(f"{exc}; trained anyway (--force) with quantile thresholds")
@@ -372,6 +363,34 @@ def ambient_compensation(
     t, u, y = (np.concatenate(c) for c in zip(*(io_arrays(a) for a in healthy), strict=True))
     p0 = zero_flow_pressure(y[:, 1], y[:, 2], y[:, 0], u[:, 1])
     return AmbientCompensation(ref, p0, ref_degc=ref_t)
+
+
+def calibrate_model(
+    model: EngineModel,
+    runs,
+    s: DefaultSettings,
+    sample_time_s: float,
+    false_alarms_per_hour: float,
+    **envelope_kw,
+):
+    """The thresholds ``diagd train`` gives ``model`` from the healthy (t, u, y) ``runs``: its own
+    filtered free-running residuals, the operating cells' factors (when
+    ``s.threshold_envelope``; ``envelope_kw`` go to :func:`fit_envelope`, e.g. ``bins``) and the
+    tail fit for ``false_alarms_per_hour``. Returns (ThresholdEnvelope or None, Calibration).
+
+    :raises CalibrationError: too little healthy driving for the tail fit."""
+    filt, desc = own_residuals_with_descriptors(model, runs, s.filter_x, s.warmup_samples)
+    envelope, scales = None, None
+    if s.threshold_envelope:
+        envelope = fit_envelope(
+            desc, [side_excursions(f) for f in filt], hold_above_s=s.hold_above_s, **envelope_kw
+        )
+        scales = [envelope.scale(d[:, 0], d[:, 1]) for d in desc]
+    calibration = calibrate_thresholds(
+        filt, s.filter_x, sample_time_s, false_alarms_per_hour, scales=scales,
+        confirm_samples=s.confirm_samples,
+    )  # fmt: skip
+    return envelope, calibration
 
 
 def own_residuals(model: EngineModel, runs, filter_x: float, warm: int) -> list[np.ndarray]:
