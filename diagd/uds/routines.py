@@ -185,8 +185,11 @@ class RoutineServices:
                 STATUS_RUNNING, threading.Event(), threading.Event(), threading.Lock()
             )
             self._self_test_run = run
+            # "running" whatever the worker does before this returns: a short estimate could
+            # complete first under load, and a start's answer must not depend on the scheduler
+            answer = encode_self_test(STATUS_RUNNING)
             self.spawn(lambda: self._self_test_worker(run))
-            return encode_self_test(run.status)
+            return answer
         if run is None:
             raise Nrc(NRC_REQUEST_SEQUENCE_ERROR)  # never started (since the last reset)
         if sub == STOP:

@@ -230,6 +230,23 @@ def test_self_test_needs_enough_samples(tmp_path):
         assert c.start_routine(0xF000).service_data.routine_status_record == b"\x01"
 
 
+def test_a_start_answers_running_even_when_the_estimate_finishes_first(tmp_path):
+    """Under load the worker may finish a short estimate before the start is answered (seen
+    once in CI: 0x02, completed); the answer to a start is "running" whatever the scheduler
+    did. Here the worker runs to its end inside the start request."""
+
+    def spawn_now(fn):
+        fn()
+
+    with LiveRig(tmp_path, spawn=spawn_now) as r:
+        r.feed(600)
+        c = r.client
+        c.change_session(0x03)
+        assert c.start_routine(0xF000).service_data.routine_status_record == b"\x01"
+        got = decode_self_test(c.get_routine_result(0xF000).service_data.routine_status_record)
+        assert got["status"] == "completed"
+
+
 def gated_spawn():
     """A spawn that starts the routine's thread only when ``gate`` is set."""
     gate = threading.Event()
