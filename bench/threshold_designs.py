@@ -41,6 +41,8 @@ from generalisation import (  # noqa: E402
     train_on_engine,
 )
 
+from diagd.diagnosis.detect import confirmed, side_thresholds  # noqa: E402
+
 BIG = 0.1 - 1e-9  # m >= 0.10
 
 
@@ -71,25 +73,12 @@ class Runs:
         self.hours = sum(len(row["x"]) for row in self.rows) * diag.sample_time_s / 3600.0
 
 
-def _thresholds(det) -> np.ndarray:
-    """The seven sides' thresholds (positive), diagd.diagnosis.calibrate.SIDES order."""
-    return np.array([det.hi[0], det.lo[0], det.hi[1], det.lo[1], det.hi[2], det.lo[2],
-                     det.combined])  # fmt: skip
-
-
-def _confirmed(alarm: np.ndarray, k: int) -> np.ndarray:
-    """True where the alarm has held k samples, this one included (DetectorConfig)."""
-    if k <= 1:
-        return alarm
-    pad = np.concatenate((np.zeros(k - 1, dtype=bool), alarm))
-    return np.lib.stride_tricks.sliding_window_view(pad, k).all(axis=1)
-
-
 def detect(row, th: np.ndarray, env, k: int) -> np.ndarray:
-    """The detector of ``diagd.diagnosis.batchrun`` on one run of :class:`Runs`."""
+    """The detector of ``diagd.diagnosis.batchrun`` on one run of :class:`Runs` (its alarms on
+    the side excursions, then its confirmation)."""
     scale = 1.0 if env is None else env.scale(row["d"][:, 0], row["d"][:, 1])
     alarm = (row["x"] > th * scale).any(axis=1) & ~row["warm"]
-    return _confirmed(alarm, k) & ~row["warm"]
+    return confirmed(alarm, k)[0] & ~row["warm"]
 
 
 def score(design, unseen: Runs, faults: Runs) -> str:
@@ -123,7 +112,7 @@ def recalibrated(diag, healthy, *, bins=None, prior=None, confirm=None):
     )
     kw = {k: v for k, v in (("bins", bins), ("prior", prior)) if v is not None}
     env, cal = calibrate_model(diag.model, healthy, s, diag.sample_time_s, 0.1, **kw)
-    return _thresholds(cal.detector), env, s.confirm_samples
+    return side_thresholds(cal.detector), env, s.confirm_samples
 
 
 def engine_rows(name: str, hours: float, extra_hours: float, model_seed: int = 0) -> list[str]:
@@ -148,7 +137,7 @@ def engine_rows(name: str, hours: float, extra_hours: float, model_seed: int = 0
     train = [io_arrays(sim(dataclasses.replace(h, seed=s))) for s in TRAIN_SEEDS[:5]]
     unseen = Runs(diag, long_runs(3000, hours))
     faults = Runs(diag, [sim(sc) for sc in scenarios()])
-    th0, env0, k0 = _thresholds(diag.detector), diag.envelope, diag.detector.confirm_samples
+    th0, env0, k0 = side_thresholds(diag.detector), diag.envelope, diag.detector.confirm_samples
     same = all((detect(r, th0, env0, k0) == r["detected"]).all()
                for r in unseen.rows + faults.rows)  # fmt: skip
     high = np.array([f.high for f in rep.calibration.fits])

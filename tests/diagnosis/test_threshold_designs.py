@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from diagd.diagnosis import modelfile
+from diagd.diagnosis.detect import side_thresholds
 from diagd.diagnosis.envelope import ThresholdEnvelope
 from diagd.diagnosis.pipeline import Diagnoser
 
@@ -26,7 +27,7 @@ def test_the_bench_detector_is_diagds(bench):
     r.fuel_gps[2000:2100] = fuel_hi * 1.05  # above the trained range: the hold
     for factor in (1.0, 0.7):  # as given, and lower: other detections to agree on
         d = Diagnoser(**{**parts, "detector": det, "envelope": env})
-        th = b._thresholds(det) * factor
+        th = side_thresholds(det) * factor
         d.set_detector(dataclasses.replace(det, hi=tuple(th[[0, 2, 4]]),
                                            lo=tuple(th[[1, 3, 5]]), combined=th[6]))  # fmt: skip
         (row,) = b.Runs(d, [r]).rows
